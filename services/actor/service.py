@@ -1,0 +1,239 @@
+"""The actor service: one emulated device acting in Meta-World and streaming to the learner."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from modec.budget_client import BudgetClient
+from modec.batching import TransitionBatcher
+from modec.devices import COMPONENTS, get_profile
+from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
+from modec.errors import TransportError, WireError
+from modec.keys import Keys
+from modec.policies import Policy, make_policy
+from modec.rollout import Rollout
+from modec.sac.learning import load_policy_state
+from modec.telemetry import Telemetry
+from modec.transport import Transport
+from modec.wire.codec import decode, encode
+from modec.wire.models import ActorStats, Credits, Weights
+from modec_services.actor.metrics import ActorMetrics
+from modec_services.actor.settings import ActorSettings
+
+log = logging.getLogger(__name__)
+
+UNLIMITED_MS = 1e9
+
+
+def full_latency_ms(policy: Policy, obs: np.ndarray, rng: np.random.Generator) -> float:
+    """The device's latency for the full network: nominal for a model, median of 30 runs on host."""
+    if not policy.device.measured:
+        return policy.device.nominal_ms(policy.act(obs, UNLIMITED_MS).trace.units)
+    runs = [policy.device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
+    return float(np.median(runs))
+
+
+class ActorService:
+    """Steps until ``settings.steps`` env steps are done (or ``stop``), then reports."""
+
+    def __init__(self, settings: ActorSettings, transport: Transport, telemetry: Telemetry) -> None:
+        self.s, self.transport, self.telemetry = settings, transport, telemetry
+        self.keys = Keys(settings.run_id)
+        torch.set_num_threads(settings.torch_threads)
+        torch.manual_seed(settings.seed * 7919 + settings.actor_index)
+        task_names = resolve_tasks(settings.tasks)
+        task_ids = assign_tasks(task_names, settings.n_actors, settings.actor_index)
+        self.env = MultiTaskEnv(task_names, task_ids, seed=settings.seed * 1000 + settings.actor_index,
+                                max_episode_steps=settings.max_episode_steps)
+        self.device = get_profile(settings.device)
+        self.policy = make_policy(settings.policy, self.env.obs_dim, self.env.action_dim, self.device, settings.net)
+        self.rollout = Rollout(self.env, self.policy, self.device, seed=settings.seed * 1000 + settings.actor_index)
+        self.full_latency_ms = full_latency_ms(self.policy, self.rollout.obs, np.random.default_rng(0))
+        self.budget = BudgetClient(
+            transport, self.keys, settings.actor_id, settings.device, self.full_latency_ms,
+            default_ms=settings.default_constraint_ms or self.full_latency_ms,
+        )
+        self.batcher = TransitionBatcher(
+            settings.actor_id, settings.device, settings.transition_batch, settings.transition_max_delay_ms / 1e3
+        )
+        self.metrics = ActorMetrics(telemetry, settings.actor_id)
+        self.policy_version = -1
+        self.granted = 0
+        self.transitions_sent = 0
+        self.deadline_misses = 0
+        self.weight_versions_applied = 0
+        self.rejected = 0
+        self.credit_wait_s = 0.0
+
+    # ---------------------------------------------------------------- learner messages
+    def _apply_weights(self, weights_sub) -> None:
+        newest: Weights | None = None
+        for sample in weights_sub.drain():
+            try:
+                w = decode(sample.payload, Weights)
+            except WireError as exc:
+                self.rejected += 1
+                log.warning("dropped a weights message: %s", exc)
+                continue
+            if w.version > self.policy_version and (newest is None or w.version > newest.version):
+                newest = w
+        if newest is not None:
+            self._load(newest)
+
+    def _load(self, weights: Weights) -> None:
+        try:
+            load_policy_state(self.policy.network, weights.tensors)
+        except ValueError as exc:
+            self.rejected += 1
+            log.warning("dropped weights version %d: %s", weights.version, exc)
+            return
+        self.policy_version = weights.version
+        self.weight_versions_applied += 1
+        delay_ms = max(0.0, (time.time() - weights.published_at) * 1e3)
+        self.metrics.weights_applied(self.rollout.env_step, weights.version, delay_ms)
+
+    def _read_credits(self, credits_sub, timeout: float | None = None) -> None:
+        samples = credits_sub.drain()
+        if not samples and timeout:
+            first = credits_sub.get(timeout)
+            samples = [first] if first is not None else []
+        for sample in samples:
+            try:
+                c = decode(sample.payload, Credits)
+            except WireError as exc:
+                self.rejected += 1
+                log.warning("dropped a credits message: %s", exc)
+                continue
+            if c.actor_id == self.s.actor_id:
+                self.granted = max(self.granted, c.granted_env_steps)
+
+    def _initial_weights(self, stop: threading.Event) -> None:
+        deadline = time.monotonic() + self.s.weights_timeout_s
+        while not stop.is_set() and self.policy_version < 0:
+            for payload in self.transport.request_sync(self.keys.weights(), b"", timeout=1.0):
+                try:
+                    self._load(decode(payload, Weights))
+                except WireError as exc:
+                    self.rejected += 1
+                    log.warning("dropped a weights reply: %s", exc)
+            if self.policy_version < 0:
+                if time.monotonic() > deadline:
+                    raise TransportError(
+                        f"no weights from the learner on {self.keys.weights()} within "
+                        f"{self.s.weights_timeout_s:g} s; is the learner running on the same run_id?"
+                    )
+                self._publish_stats(done=False)
+                stop.wait(0.2)
+
+    # ---------------------------------------------------------------- outputs
+    def _publish(self) -> None:
+        batch = self.batcher.take()
+        if batch is not None:
+            self.transport.put(self.keys.transitions(self.s.actor_id), encode(batch))
+            self.transitions_sent += batch.size
+
+    def _publish_stats(self, done: bool) -> None:
+        stats = ActorStats(
+            actor_id=self.s.actor_id,
+            device=self.s.device,
+            env_step=self.rollout.env_step,
+            target_env_steps=self.s.steps,
+            episodes=self.rollout.stats.episodes,
+            transitions_sent=self.transitions_sent,
+            deadline_misses=self.deadline_misses,
+            budget_default_steps=self.budget.default_steps,
+            policy_version=self.policy_version,
+            success_rate=self.rollout.stats.success_rate,
+            done=done,
+        )
+        self.transport.put(self.keys.actor_stats(self.s.actor_id), encode(stats))
+
+    # ---------------------------------------------------------------- the loop
+    def run(self, stop: threading.Event) -> dict:
+        s = self.s
+        weights_sub = self.transport.subscribe(self.keys.weights())
+        credits_sub = self.transport.subscribe(self.keys.credits(s.actor_id))
+        token = self.transport.announce(self.keys.alive("actor", s.actor_id))
+        started = time.monotonic()
+        try:
+            self._initial_weights(stop)
+            self.budget.prefetch(wait_s=2.0)
+            log.info("actor %s on %s starts: full latency %.2f ms, policy version %d",
+                     s.actor_id, s.device, self.full_latency_ms, self.policy_version)
+            emulated_s, wall_start = 0.0, time.monotonic()
+            last_stats = time.monotonic()
+            while self.rollout.env_step < s.steps and not stop.is_set():
+                self._apply_weights(weights_sub)
+                if s.flow_control:
+                    self._read_credits(credits_sub)
+                    if self.rollout.env_step >= self.granted:
+                        self._publish()  # the learner needs what we have before it grants more
+                        waited = time.monotonic()
+                        self._read_credits(credits_sub, timeout=0.05)
+                        self.credit_wait_s += time.monotonic() - waited
+                        if time.monotonic() - last_stats > s.stats_every_s:
+                            self._publish_stats(done=False)
+                            last_stats = time.monotonic()
+                        continue
+                episodes_before = self.rollout.stats.episodes
+                constraint = self.budget.next(self.rollout.episode_started)
+                record = self.rollout.step(constraint, self.policy_version)
+                self.deadline_misses += int(record.deadline_miss)
+                self.metrics.record(record)
+                if self.rollout.stats.episodes > episodes_before:
+                    self.metrics.episode_end(record.env_step, self.rollout.stats.last_return,
+                                             self.rollout.stats.last_success)
+                self.batcher.add(record)
+                if self.batcher.due():
+                    self._publish()
+                if s.realtime:
+                    emulated_s += constraint / 1e3  # one control period per step
+                    ahead = emulated_s - (time.monotonic() - wall_start)
+                    if ahead > 0:
+                        stop.wait(ahead)
+                if time.monotonic() - last_stats > s.stats_every_s:
+                    self._publish_stats(done=False)
+                    self.metrics.flush()
+                    last_stats = time.monotonic()
+            self._publish()
+            self._publish_stats(done=True)
+        finally:
+            self.metrics.flush()
+            token.close()
+            weights_sub.close()
+            credits_sub.close()
+            self.env.close()
+        return self.summary(time.monotonic() - started)
+
+    def summary(self, elapsed_s: float) -> dict:
+        apply = np.asarray(self.metrics.weight_apply_ms or [0.0])
+        return {
+            "actor_id": self.s.actor_id,
+            "device": self.s.device,
+            "policy": self.s.policy,
+            "env_steps": self.rollout.env_step,
+            "transitions_sent": self.transitions_sent,
+            "deadline_misses": self.deadline_misses,
+            "deadline_miss_rate": round(self.deadline_misses / max(1, self.rollout.env_step), 4),
+            "episodes": self.rollout.stats.episodes,
+            "success_rate": round(self.rollout.stats.success_rate, 4),
+            "latency_ms": self.metrics.latency_percentiles(),
+            "full_network_latency_ms": round(self.full_latency_ms, 4),
+            "latency_components": list(COMPONENTS),
+            "weight_versions_applied": self.weight_versions_applied,
+            "final_policy_version": self.policy_version,
+            "weight_apply_delay_ms": {"p50": round(float(np.percentile(apply, 50)), 3),
+                                      "max": round(float(apply.max()), 3)},
+            "budget_samples_received": self.budget.received,
+            "budget_default_steps": self.budget.default_steps,
+            "budget_preset": self.budget.preset,
+            "messages_rejected": self.rejected + self.budget.rejected,
+            "credit_wait_s": round(self.credit_wait_s, 3),
+            "elapsed_s": round(elapsed_s, 3),
+            "env_steps_per_s": round(self.rollout.env_step / max(elapsed_s, 1e-9), 2),
+        }

@@ -1,0 +1,90 @@
+"""The budget service: answers each actor's requests for constraint samples."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+
+from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, get_preset
+from modec.errors import WireError
+from modec.keys import Keys
+from modec.telemetry import Telemetry, entity
+from modec.transport import Transport
+from modec.wire.codec import decode, encode
+from modec.wire.models import BudgetChunk, BudgetRequest
+from modec_services.budget.settings import BudgetSettings
+
+log = logging.getLogger(__name__)
+
+
+class BudgetService:
+    """Serves ``budget/<actor_id>``: one reproducible constraint stream per actor."""
+
+    def __init__(self, settings: BudgetSettings, transport: Transport, telemetry: Telemetry) -> None:
+        self.settings, self.transport, self.telemetry = settings, transport, telemetry
+        self.keys = Keys(settings.run_id)
+        self._streams: dict[str, tuple[str, ConstraintStream]] = {}
+        self._lock = threading.Lock()
+        self.samples_sent: Counter[str] = Counter()
+        self.requests_rejected = 0
+
+    def preset_for(self, actor_id: str, device: str) -> str:
+        presets = self.settings.presets
+        name = presets.get(actor_id) or presets.get(device) or DEFAULT_PRESET_BY_DEVICE.get(device)
+        if name is None:
+            raise WireError(f"no budget preset for device {device!r}")
+        return name
+
+    def handle(self, key: str, payload: bytes) -> bytes | None:
+        """Answer one request; a bad one is counted and dropped."""
+        try:
+            request = decode(payload, BudgetRequest)
+            if key != self.keys.budget(request.actor_id):
+                raise WireError(f"request for {request.actor_id!r} arrived on {key!r}")
+            with self._lock:
+                if request.actor_id not in self._streams:
+                    name = self.preset_for(request.actor_id, request.device)
+                    stream = ConstraintStream(get_preset(name), self.settings.seed, request.actor_id)
+                    self._streams[request.actor_id] = (name, stream)
+                    log.info("actor %s (%s) gets preset %s", request.actor_id, request.device, name)
+                name, stream = self._streams[request.actor_id]
+            values = stream.take(request.start_seq, request.count, request.full_latency_ms)
+        except (WireError, ValueError) as exc:
+            self.requests_rejected += 1
+            log.warning("dropped a budget request on %s: %s", key, exc)
+            return None
+        self.samples_sent[request.actor_id] += request.count
+        chunk = BudgetChunk(
+            actor_id=request.actor_id,
+            preset=name,
+            resample=self.settings.resample,
+            start_seq=request.start_seq,
+            constraints_ms=values,
+        )
+        return encode(chunk)
+
+    def run(self, stop: threading.Event) -> dict:
+        """Serve until ``stop`` is set; return the summary part."""
+        queryable = self.transport.serve(self.keys.budget_all(), self.handle)
+        token = self.transport.announce(self.keys.alive("budget", "main"))
+        tick = 0
+        try:
+            while not stop.wait(self.settings.stats_every_s):
+                tick += 1
+                for actor_id, count in list(self.samples_sent.items()):
+                    self.telemetry.scalar(entity("budget", "main", "samples", actor_id), count, {"budget_tick": tick})
+        finally:
+            token.close()
+            queryable.close()
+        return self.summary()
+
+    def summary(self) -> dict:
+        return {
+            "samples_sent": sum(self.samples_sent.values()),
+            "samples_sent_by_actor": dict(self.samples_sent),
+            "requests_rejected": self.requests_rejected,
+            "presets": {a: name for a, (name, _) in self._streams.items()},
+            "resample": self.settings.resample,
+        }

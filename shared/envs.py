@@ -1,0 +1,328 @@
+"""Meta-World task sets and a round-robin multi-task environment for actors.
+
+Task names are the Meta-World 3.1.1 ``-v3`` names. Importing this module is cheap: Meta-World
+(and with it MuJoCo and gymnasium) is imported only when a name list from it (``MT10``, ``MT50``)
+or an environment is first needed.
+
+Seeding (measured on metaworld 3.1.1, see the tests): the raw env ignores ``reset(seed=...)``.
+``gym.make("Meta-World/MT1", env_name=..., seed=s)`` draws the task's 50 goal variations from
+``np.random.seed(s)`` (restoring the global state afterwards) and picks one of them, with
+replacement, at every reset from the env's own generator, also seeded with ``s``. So the goal
+sequence over episodes is a pure function of ``s``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from modec.errors import ConfigError, ModecError
+
+__all__ = [
+    "MT10",
+    "MT50",
+    "SEED_TASKS",
+    "STATE_DIM",
+    "MultiTaskEnv",
+    "StepResult",
+    "assign_tasks",
+    "resolve_tasks",
+]
+
+logger = logging.getLogger(__name__)
+
+STATE_DIM = 39
+"""Size of Meta-World's state observation (before our one-hot is appended)."""
+ACTION_DIM = 4
+"""Size of Meta-World's action (xyz hand delta + gripper effort), each in [-1, 1]."""
+META_WORLD_MAX_STEPS = 500
+"""Meta-World's own episode length; its raw env refuses to step past it."""
+
+SEED_TASKS: tuple[str, ...] = (
+    "button-press-v3",
+    "door-lock-v3",
+    "door-unlock-v3",
+    "drawer-close-v3",
+    "faucet-open-v3",
+    "faucet-close-v3",
+    "reach-v3",
+    "reach-wall-v3",
+    "window-close-v3",
+    "handle-press-v3",
+)
+"""The seed paper's ten tasks (the default set); not the official MT10."""
+
+# Filled lazily from metaworld by the module ``__getattr__`` below (importing it costs ~0.5 s).
+MT10: tuple[str, ...]
+"""The official MT10, in Meta-World's order (``metaworld.env_dict.MT10_V3``)."""
+MT50: tuple[str, ...]
+"""The official MT50, in Meta-World's order (``metaworld.env_dict.MT50_V3``)."""
+
+
+@functools.cache
+def _metaworld_lists() -> dict[str, tuple[str, ...]]:
+    from metaworld import env_dict
+
+    return {"MT10": tuple(env_dict.MT10_V3), "MT50": tuple(env_dict.MT50_V3)}
+
+
+def __getattr__(name: str) -> tuple[str, ...]:
+    if name in ("MT10", "MT50"):
+        return _metaworld_lists()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+_NAMED_SETS = ("seed10", "mt10", "mt50")
+
+
+def resolve_tasks(spec: str = "seed10") -> tuple[str, ...]:
+    """Turn a task-set setting into a tuple of distinct ``-v3`` task names (order = task ids).
+
+    ``spec`` is ``seed10`` (the default, :data:`SEED_TASKS`), ``mt10`` or ``mt50``, in any case,
+    or a comma-separated list of Meta-World task names, each with or without the ``-v3`` suffix
+    (order kept). Raises :class:`ConfigError` for an empty spec, an unknown name (the message
+    names it and lists what is accepted) or a task named twice.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"task set spec must be a non-empty string, got {spec!r}")
+    key = spec.strip().lower()
+    if key == "seed10":
+        return SEED_TASKS
+    if key in ("mt10", "mt50"):
+        return _metaworld_lists()[key.upper()]
+    known = _metaworld_lists()["MT50"]
+    names: list[str] = []
+    for raw in key.split(","):
+        item = raw.strip()
+        name = item if item.endswith("-v3") else f"{item}-v3"
+        if not item or name not in known:
+            accepted = ", ".join(n.removesuffix("-v3") for n in known)
+            raise ConfigError(
+                f"unknown task {raw.strip()!r} in task set {spec!r}; accepted: one of "
+                f"{', '.join(_NAMED_SETS)}, or a comma-separated list of Meta-World tasks "
+                f"(with or without -v3): {accepted}"
+            )
+        if name in names:
+            raise ConfigError(f"task {name!r} appears more than once in task set {spec!r}")
+        names.append(name)
+    return tuple(names)
+
+
+def assign_tasks(tasks: Sequence[str], n_actors: int, index: int) -> tuple[int, ...]:
+    """Task ids (indices into ``tasks``) that actor ``index`` of ``n_actors`` runs.
+
+    Round-robin split: the ids of ``tasks[index::n_actors]``; with more actors than tasks every
+    actor still gets one task, ``index % len(tasks)``. Raises :class:`ConfigError` if ``tasks``
+    is empty, ``n_actors < 1`` or ``index`` is not in ``[0, n_actors)``.
+    """
+    if len(tasks) == 0:
+        raise ConfigError("task set is empty; cannot assign tasks to actors")
+    if n_actors < 1:
+        raise ConfigError(f"n_actors must be >= 1, got {n_actors}")
+    if not 0 <= index < n_actors:
+        raise ConfigError(f"actor index must be in [0, {n_actors}), got {index}")
+    if index < len(tasks):
+        return tuple(range(index, len(tasks), n_actors))
+    return (index % len(tasks),)
+
+
+def task_seed(seed: int, task_id: int) -> int:
+    """The seed given to Meta-World for task ``task_id``: a 32-bit mix of ``(seed, task_id)``."""
+    return int(np.random.SeedSequence([seed, task_id]).generate_state(1, np.uint32)[0])
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """One environment step. ``next_obs`` is float32 ``(obs_dim,)`` and finite."""
+
+    next_obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    success: bool
+
+
+class MultiTaskEnv:
+    """Several Meta-World tasks behind one env, visited round-robin, one per episode.
+
+    ``task_names`` is the whole task set (it fixes the one-hot width ``n_tasks_total`` and the
+    task ids); ``task_ids`` are the ids this env runs, in the order they are visited. The first
+    :meth:`reset` starts ``task_ids[0]``, the next one ``task_ids[1]``, and so on, wrapping.
+    Observations are the 39-dim Meta-World state followed by a one-hot of the task id over
+    ``n_tasks_total``, float32. Each task's gymnasium env is built on its first episode (about
+    0.7 s each) and seeded with :func:`task_seed` ``(seed, task_id)``: two instances with equal
+    arguments give identical observations and rewards for identical actions, and each task's
+    goal position varies from episode to episode. Not thread-safe.
+    """
+
+    def __init__(
+        self,
+        task_names: Sequence[str],
+        task_ids: Sequence[int],
+        seed: int,
+        max_episode_steps: int = META_WORLD_MAX_STEPS,
+    ) -> None:
+        """Validate the settings (raising :class:`ConfigError`); builds no simulator yet.
+
+        ``max_episode_steps`` must be in ``[1, 500]``: Meta-World's raw env refuses to step past
+        its own 500-step limit. ``seed`` must be a non-negative int.
+        """
+        names = tuple(task_names)
+        known = _metaworld_lists()["MT50"]
+        if not names:
+            raise ConfigError("task_names is empty")
+        for name in names:
+            if name not in known:
+                raise ConfigError(f"task_names: {name!r} is not a Meta-World v3 task")
+        if len(set(names)) != len(names):
+            raise ConfigError(f"task_names has duplicates: {names}")
+        ids = tuple(int(i) for i in task_ids)
+        if not ids:
+            raise ConfigError("task_ids is empty; this env would have no task to run")
+        if any(not 0 <= i < len(names) for i in ids) or len(set(ids)) != len(ids):
+            raise ConfigError(f"task_ids must be distinct ids in [0, {len(names)}), got {ids}")
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative int, got {seed!r}")
+        if (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, int | np.integer)
+            or not 0 < max_episode_steps <= META_WORLD_MAX_STEPS
+        ):
+            raise ConfigError(
+                f"max_episode_steps must be an int in [1, {META_WORLD_MAX_STEPS}], "
+                f"got {max_episode_steps!r}"
+            )
+        self.task_names: tuple[str, ...] = names
+        self.task_ids: tuple[int, ...] = ids
+        self.seed = int(seed)
+        self.max_episode_steps = int(max_episode_steps)
+        self.n_tasks_total = len(names)
+        self.obs_dim = STATE_DIM + len(names)
+        self.action_dim = ACTION_DIM
+        self._envs: dict[int, Any] = {}
+        self._experts: dict[int, Any] = {}
+        self._slot = -1  # index into task_ids of the current episode; -1 before the first reset
+        self._steps = 0
+        self._done = True
+        self._closed = False
+
+    @property
+    def task_id(self) -> int:
+        """Id (into ``task_names``) of the current episode's task; needs a prior :meth:`reset`."""
+        if self._slot < 0:
+            raise ModecError("MultiTaskEnv has no episode yet; call reset() first")
+        return self.task_ids[self._slot]
+
+    @property
+    def task_name(self) -> str:
+        """Name of the current episode's task; needs a prior :meth:`reset`."""
+        return self.task_names[self.task_id]
+
+    def _env(self, task_id: int) -> Any:
+        env = self._envs.get(task_id)
+        if env is None:
+            import gymnasium as gym
+            import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+
+            name, seed = self.task_names[task_id], task_seed(self.seed, task_id)
+            start = time.perf_counter()
+            env = gym.make("Meta-World/MT1", env_name=name, seed=seed, disable_env_checker=True)
+            self._envs[task_id] = env
+            logger.debug(
+                "built %s (task id %d, seed %d) in %.2f s",
+                name,
+                task_id,
+                seed,
+                time.perf_counter() - start,
+            )
+        return env
+
+    def _observe(self, state: np.ndarray) -> np.ndarray:
+        obs = np.zeros(self.obs_dim, dtype=np.float32)
+        obs[:STATE_DIM] = state
+        if not np.isfinite(obs[:STATE_DIM]).all():
+            raise ModecError(f"{self.task_name}: simulator returned a non-finite observation")
+        obs[STATE_DIM + self.task_id] = 1.0
+        return obs
+
+    def reset(self) -> np.ndarray:
+        """End any current episode, start one on the next task (round-robin); return its obs."""
+        if self._closed:
+            raise ModecError("MultiTaskEnv is closed")
+        self._slot = (self._slot + 1) % len(self.task_ids)
+        state, _ = self._env(self.task_id).reset()
+        self._steps = 0
+        self._done = False
+        return self._observe(state)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        """Apply ``action`` (shape (4,), clipped to [-1, 1]; must be finite) to the current task.
+
+        ``truncated`` is True once the episode has ``max_episode_steps`` steps or the env says
+        so; ``terminated`` is Meta-World's (always False: it never ends on success). After either
+        is True the next call must be :meth:`reset`, or :class:`ModecError` is raised.
+        """
+        if self._done:
+            raise ModecError("no running episode: call reset() first (or after it ended)")
+        act = np.asarray(action, dtype=np.float32)
+        if act.shape != (ACTION_DIM,) or not np.isfinite(act).all():
+            raise ModecError(f"action must be finite with shape ({ACTION_DIM},), got {action!r}")
+        state, reward, terminated, truncated, info = self._envs[self.task_id].step(
+            np.clip(act, -1.0, 1.0)
+        )
+        self._steps += 1
+        truncated = bool(truncated) or self._steps >= self.max_episode_steps
+        terminated = bool(terminated)
+        self._done = terminated or truncated
+        reward = float(reward)
+        if not math.isfinite(reward):
+            raise ModecError(f"{self.task_name}: simulator returned reward {reward}")
+        return StepResult(
+            next_obs=self._observe(state),
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            success=float(info.get("success", 0.0)) == 1.0,
+        )
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        """Meta-World's scripted expert for the current task, given one of our observations.
+
+        The one-hot is stripped and the 39-dim state handed to ``metaworld.policies``; the
+        result is float32 ``(4,)`` clipped to [-1, 1].
+        """
+        obs = np.asarray(obs)
+        if obs.shape != (self.obs_dim,):
+            raise ModecError(f"obs must have shape ({self.obs_dim},), got {obs.shape}")
+        task_id = self.task_id
+        expert = self._experts.get(task_id)
+        if expert is None:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            expert = self._experts[task_id] = ENV_POLICY_MAP[self.task_names[task_id]]()
+        with warnings.catch_warnings():
+            # the experts warn whenever their gain saturates; harmless, the action is clipped
+            warnings.simplefilter("ignore", UserWarning)
+            action = expert.get_action(obs[:STATE_DIM].astype(np.float64))
+        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+    def close(self) -> None:
+        """Close every env built so far; idempotent. The instance cannot be reset afterwards."""
+        self._closed = True
+        self._done = True
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+    def __enter__(self) -> MultiTaskEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

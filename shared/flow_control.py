@@ -1,0 +1,52 @@
+"""Flow control (DESIGN decision 7): the learner owns the replay ratio and grants actors credits.
+
+An actor may take env steps up to its cumulative grant. The learner grants more only while the
+collected total stays within what its updates justify at the configured replay ratio
+(``updates / replay_ratio``, and at least ``learning_starts`` before learning starts), so a
+slow learner holds actors back instead of flooding the buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class CreditController:
+    replay_ratio: float
+    learning_starts: int
+    chunk: int
+    granted: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.replay_ratio <= 0 or self.chunk < 1:
+            raise ValueError("replay_ratio must be > 0 and chunk >= 1")
+
+    def allowed_total(self, updates: int) -> float:
+        """Env steps the fleet may have collected, given ``updates`` done so far."""
+        return max(float(self.learning_starts), updates / self.replay_ratio)
+
+    def updates_due(self, received_total: int, buffer_size: int) -> int:
+        """Total updates that should have been done once ``received_total`` steps arrived."""
+        if buffer_size < self.learning_starts:
+            return 0
+        return int(received_total * self.replay_ratio)
+
+    def grant(self, received: dict[str, int], updates: int, active: set[str]) -> dict[str, int]:
+        """New cumulative grants (only the actors whose grant grew)."""
+        allowed = self.allowed_total(updates)
+        outstanding = sum(max(0, self.granted.get(a, 0) - received.get(a, 0)) for a in active)
+        budget = allowed - sum(received.values()) - outstanding
+        changed: dict[str, int] = {}
+        # the actor with the least credit left goes first, so no actor starves
+        for actor in sorted(active, key=lambda a: self.granted.get(a, 0) - received.get(a, 0)):
+            left = max(0, self.granted.get(actor, 0) - received.get(actor, 0))
+            if left >= self.chunk // 2:
+                continue
+            give = min(self.chunk - left, int(budget))
+            if give <= 0:
+                break
+            self.granted[actor] = max(self.granted.get(actor, 0), received.get(actor, 0)) + give
+            budget -= give
+            changed[actor] = self.granted[actor]
+        return changed

@@ -1,0 +1,107 @@
+"""Soft-modular base network (DESIGN "MoDeC, as we implement it"), state configuration.
+
+L layers x M modules. A state encoder and a task encoder feed a routing network that emits the
+routing weights between consecutive layers' modules and over the last layer's modules
+((L-1) x M x M + M logits: 52 for 4 x 4, as in the seed's Table A.2). A module mask says which
+modules run: masked modules are not computed, and the routing weights renormalise over the
+modules that are selected.
+"""
+
+from __future__ import annotations
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+STATE_DIM = 39
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class ModularNetConfig(BaseModel):
+    """Sizes of the soft-modular network (state configuration)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    layers: int = Field(default=4, ge=1, description="modular layers L")
+    modules: int = Field(default=4, ge=1, description="modules per layer M")
+    hidden: int = Field(default=128, ge=8, description="width of embeddings and modules")
+    routing_hidden: int = Field(default=128, ge=8, description="width of the routing network")
+    head_hidden: tuple[int, ...] = Field(default=(256, 256), description="actor head widths")
+
+    @property
+    def routing_outputs(self) -> int:
+        return (self.layers - 1) * self.modules * self.modules + self.modules
+
+
+class SoftModularActor(nn.Module):
+    """The actor: ``forward(obs, mask) -> (mean, log_std)`` of a tanh-Gaussian policy.
+
+    ``obs`` is the 39-dim state followed by the task one-hot. ``mask`` is a bool (L, M) tensor shared
+    by the whole minibatch, or None for the full network.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, config: ModularNetConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or ModularNetConfig()
+        n_tasks = obs_dim - STATE_DIM
+        if n_tasks < 1:
+            raise ValueError(f"obs_dim {obs_dim} must be 39 state dims plus a task one-hot")
+        h, m, n_layers = config.hidden, config.modules, config.layers
+        self.state_encoder = nn.Linear(STATE_DIM, h)
+        self.task_encoder = nn.Linear(n_tasks, h)
+        self.routing = nn.Sequential(
+            nn.Linear(h, config.routing_hidden), nn.SiLU(),
+            nn.Linear(config.routing_hidden, config.routing_hidden), nn.SiLU(),
+            nn.Linear(config.routing_hidden, config.routing_outputs),
+        )
+        # Module weights of a layer stacked on a leading module axis: (M, in, out).
+        self.module_weight = nn.ParameterList(
+            [nn.Parameter(torch.empty(m, h, h)) for _ in range(n_layers)]
+        )
+        self.module_bias = nn.ParameterList([nn.Parameter(torch.zeros(m, h)) for _ in range(n_layers)])
+        for weight in self.module_weight:
+            for i in range(m):
+                nn.init.kaiming_uniform_(weight.data[i].T, a=5**0.5)
+        head: list[nn.Module] = []
+        width = h
+        for out in config.head_hidden:
+            head += [nn.Linear(width, out), nn.SiLU()]
+            width = out
+        self.head = nn.Sequential(*head, nn.Linear(width, 2 * action_dim))
+
+    def full_mask(self) -> Tensor:
+        return torch.ones(self.config.layers, self.config.modules, dtype=torch.bool)
+
+    def forward(self, obs: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        cfg = self.config
+        state = F.silu(self.state_encoder(obs[:, :STATE_DIM]))
+        task = F.silu(self.task_encoder(obs[:, STATE_DIM:]))
+        logits = self.routing(state * task)
+        if mask is not None and not bool(mask.any(dim=1).all()):
+            raise ValueError("every modular layer needs at least one selected module")
+
+        def selected(layer: int) -> Tensor | slice:
+            # the full network skips the gathers: a slice selects every module
+            return slice(None) if mask is None else mask[layer].nonzero().squeeze(1)
+
+        between = logits[:, : -cfg.modules].reshape(-1, cfg.layers - 1, cfg.modules, cfg.modules)
+        final = logits[:, -cfg.modules :]
+
+        active = selected(0)
+        # (B, k, h): every selected module of layer 1 reads the state embedding
+        out = F.silu(torch.einsum("bh,khd->bkd", state, self.module_weight[0][active]) + self.module_bias[0][active])
+        for layer in range(1, cfg.layers):
+            nxt = selected(layer)
+            # routing from the selected modules of the previous layer into the selected ones here,
+            # renormalised over the selected sources
+            route = torch.softmax(between[:, layer - 1][:, nxt][:, :, active], dim=-1)  # (B, k', k)
+            mixed = torch.bmm(route, out)  # (B, k', h)
+            w, b = self.module_weight[layer][nxt], self.module_bias[layer][nxt]
+            out = F.silu(torch.einsum("bkh,khd->bkd", mixed, w) + b)
+            active = nxt
+        weights = torch.softmax(final[:, active], dim=-1).unsqueeze(1)  # (B, 1, k)
+        features = torch.bmm(weights, out).squeeze(1)
+        mean, log_std = self.head(features).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std

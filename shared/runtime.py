@@ -1,0 +1,59 @@
+"""What every service process needs around its loop: transport, telemetry, signals, files."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from modec.settings import ServiceSettings
+from modec.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
+from modec.transport import ZenohTransport, zenoh_config
+
+
+def open_transport(settings: ServiceSettings) -> ZenohTransport:
+    z = settings.zenoh
+    return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect))
+
+
+def open_telemetry(settings: ServiceSettings, service: str, instance: str) -> Telemetry:
+    """Rerun to the viewer at ``rerun_url``, else to ``<run folder>/rerun/<service>-<instance>.rrd``."""
+    if not settings.rerun:
+        return RecordingTelemetry()
+    path = settings.folder / "rerun" / f"{service}-{instance}.rrd"
+    return RerunTelemetry(settings.run_id, rrd_path=path, url=settings.rerun_url)
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``stop``: the loop finishes its step, flushes and exits cleanly."""
+
+    def handler(signum: int, _frame: object) -> None:
+        logging.getLogger("modec").info("received signal %d, stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON so that readers see the old file or the new one, never half of one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

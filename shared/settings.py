@@ -1,0 +1,49 @@
+"""Settings shared by every service: run identity, output folder, Zenoh and Rerun."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from modec.keys import check_chunk
+from modec.transport import Mode
+
+
+class ZenohSettings(BaseModel):
+    """How this process joins the Zenoh network."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Mode = Field(default="peer", description="peer (embedded default), client (to a router) or router")
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
+
+
+class ServiceSettings(BaseSettings):
+    """Identity, outputs and network of the run a service belongs to (each service extends it)."""
+
+    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", frozen=True)
+
+    run_id: str = Field(default="default", description="run id: Zenoh key prefix and Rerun recording id")
+    out: Path | None = Field(default=None, description="run folder (default runs/<run_id>)")
+    seed: int = Field(default=0, ge=0, description="master seed")
+    rerun_url: str | None = Field(
+        default=None, description="stream to a Rerun viewer (rerun+http://host:9876/proxy) instead of .rrd files"
+    )
+    rerun: bool = Field(default=True, description="log to Rerun at all")
+
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
+
+    @field_validator("run_id")
+    @classmethod
+    def _run_id(cls, value: str) -> str:
+        return check_chunk(value, "run_id")
+
+    @property
+    def folder(self) -> Path:
+        return self.out if self.out is not None else Path("runs") / self.run_id

@@ -1,0 +1,54 @@
+"""The one codec: pydantic message <-> msgpack bytes (DESIGN decision 2).
+
+Decoding order: cap the payload size, unpack msgpack (no extension types, nothing executable),
+check the message kind and schema version, then validate with pydantic.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import msgpack
+from pydantic import ValidationError
+
+from modec.errors import (
+    InvalidMessage,
+    MalformedPayload,
+    PayloadTooLarge,
+    SchemaVersionMismatch,
+)
+from modec.wire.models import Message
+
+M = TypeVar("M", bound=Message)
+
+
+def encode(message: Message) -> bytes:
+    """Serialise a message to msgpack bytes."""
+    return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+
+
+def decode(payload: bytes | bytearray, model: type[M], max_bytes: int | None = None) -> M:
+    """Decode ``payload`` as ``model``; raise a WireError subclass naming the problem."""
+    cap = model.max_bytes() if max_bytes is None else max_bytes
+    if len(payload) > cap:
+        raise PayloadTooLarge(f"{model.KIND} payload of {len(payload)} bytes exceeds the cap of {cap}")
+    try:
+        raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+    except (msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+        raise MalformedPayload(f"{model.KIND}: not valid msgpack ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise MalformedPayload(f"{model.KIND}: top level must be a map, got {type(raw).__name__}")
+    kind = raw.get("kind")
+    if kind != model.KIND:
+        raise InvalidMessage(f"expected a {model.KIND!r} message, got kind {kind!r}")
+    version = raw.get("schema_version")
+    if version != model.SCHEMA_VERSION:
+        raise SchemaVersionMismatch(
+            f"{model.KIND} schema version {version!r}; this build speaks {model.SCHEMA_VERSION}"
+        )
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InvalidMessage(f"{model.KIND}: field {where}: {first['msg']}") from exc

@@ -1,0 +1,207 @@
+"""One pydantic model per message on the wire, each with a kind tag and a schema version."""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from modec.wire.arrays import Array
+
+KiB = 1024
+MiB = 1024 * KiB
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    KIND: ClassVar[str] = "message"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * KiB
+
+    schema_version: int = 1
+
+    @classmethod
+    def max_bytes(cls) -> int:
+        return cls.MAX_BYTES
+
+    @field_validator("schema_version")
+    @classmethod
+    def _known_version(cls, value: int) -> int:
+        if value != cls.SCHEMA_VERSION:
+            raise ValueError(f"schema version {value}; this build speaks {cls.SCHEMA_VERSION}")
+        return value
+
+
+def _finite(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
+# (field, dtype, trailing dims: None = 1-d, "obs"/"action" = 2-d with that width)
+_TRANSITION_FIELDS: tuple[tuple[str, str, str | None], ...] = (
+    ("env_step", "int64", None),
+    ("task_id", "int32", None),
+    ("obs", "float32", "obs"),
+    ("action", "float32", "action"),
+    ("reward", "float32", None),
+    ("next_obs", "float32", "obs"),
+    ("terminated", "bool", None),
+    ("truncated", "bool", None),
+    ("constraint_ms", "float32", None),
+    ("latency_ms", "float32", None),
+    ("deadline_miss", "bool", None),
+    ("executed_fraction", "float32", None),
+    ("policy_version", "int64", None),
+)
+
+
+class TransitionBatch(Message):
+    """Consecutive transitions of one actor, column-wise (row i of every array is one step)."""
+
+    KIND: ClassVar[str] = "transition_batch"
+    MAX_BYTES: ClassVar[int] = 16 * MiB
+
+    kind: Literal["transition_batch"] = "transition_batch"
+    actor_id: str
+    device: str
+    seq: int = Field(ge=0, description="batch sequence number per actor, from 0, no gaps")
+    sent_at: float = Field(description="unix time (s) at publication, for transport latency")
+    env_step: Array
+    task_id: Array
+    obs: Array
+    action: Array
+    reward: Array
+    next_obs: Array
+    terminated: Array
+    truncated: Array
+    constraint_ms: Array
+    latency_ms: Array
+    deadline_miss: Array
+    executed_fraction: Array
+    policy_version: Array
+
+    @property
+    def size(self) -> int:
+        return int(self.reward.shape[0])
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TransitionBatch:
+        n = self.reward.shape[0] if self.reward.ndim == 1 else -1
+        if n < 1:
+            raise ValueError("reward must be a non-empty 1-d array")
+        widths = {"obs": self.obs.shape[-1] if self.obs.ndim == 2 else -1,
+                  "action": self.action.shape[-1] if self.action.ndim == 2 else -1}
+        for name, dtype, trailing in _TRANSITION_FIELDS:
+            array: np.ndarray = getattr(self, name)
+            if array.dtype.name != dtype:
+                raise ValueError(f"{name} must be {dtype}, got {array.dtype.name}")
+            shape = (n,) if trailing is None else (n, widths[trailing])
+            if array.shape != shape or (trailing is not None and widths[trailing] < 1):
+                raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+            if array.dtype.kind == "f" and not np.isfinite(array).all():
+                raise ValueError(f"{name} contains NaN or infinity")
+        return self
+
+
+class Weights(Message):
+    """A policy's parameters as safetensors bytes; versions only ever increase."""
+
+    KIND: ClassVar[str] = "weights"
+    MAX_BYTES: ClassVar[int] = 256 * MiB
+
+    kind: Literal["weights"] = "weights"
+    version: int = Field(ge=0)
+    learner_step: int = Field(ge=0)
+    policy: str
+    published_at: float
+    tensors: bytes = Field(min_length=8, description="safetensors serialisation of the state dict")
+
+
+class Credits(Message):
+    """Flow control: the total env steps an actor may have taken so far (cumulative, idempotent)."""
+
+    KIND: ClassVar[str] = "credits"
+
+    kind: Literal["credits"] = "credits"
+    actor_id: str
+    granted_env_steps: int = Field(ge=0)
+
+
+class BudgetRequest(Message):
+    """An actor asks the budget service for its next constraint samples."""
+
+    KIND: ClassVar[str] = "budget_request"
+
+    kind: Literal["budget_request"] = "budget_request"
+    actor_id: str
+    device: str
+    start_seq: int = Field(ge=0)
+    count: int = Field(ge=1, le=65536)
+    full_latency_ms: float = Field(gt=0, description="the device's full-network latency, for relative presets")
+
+    @field_validator("full_latency_ms")
+    @classmethod
+    def _finite_latency(cls, value: float) -> float:
+        return _finite("full_latency_ms", value)
+
+
+class BudgetChunk(Message):
+    """Constraint samples for one actor, numbered from ``start_seq``."""
+
+    KIND: ClassVar[str] = "budget_chunk"
+    MAX_BYTES: ClassVar[int] = 1 * MiB
+
+    kind: Literal["budget_chunk"] = "budget_chunk"
+    actor_id: str
+    preset: str
+    resample: Literal["step", "episode"]
+    start_seq: int = Field(ge=0)
+    constraints_ms: Array
+
+    @field_validator("constraints_ms")
+    @classmethod
+    def _positive(cls, value: np.ndarray) -> np.ndarray:
+        if value.ndim != 1 or value.dtype.name != "float32" or value.size == 0:
+            raise ValueError("constraints_ms must be a non-empty 1-d float32 array")
+        if not (np.isfinite(value).all() and (value > 0).all()):
+            raise ValueError("constraints_ms must be finite and positive")
+        return value
+
+
+class ActorStats(Message):
+    """An actor's running totals, published periodically and once more when it finishes."""
+
+    KIND: ClassVar[str] = "actor_stats"
+
+    kind: Literal["actor_stats"] = "actor_stats"
+    actor_id: str
+    device: str
+    env_step: int = Field(ge=0)
+    target_env_steps: int = Field(ge=0)
+    episodes: int = Field(ge=0)
+    transitions_sent: int = Field(ge=0)
+    deadline_misses: int = Field(ge=0)
+    budget_default_steps: int = Field(ge=0)
+    policy_version: int
+    success_rate: float
+    done: bool = False
+
+
+class LearnerStats(Message):
+    """The learner's running totals, published periodically."""
+
+    KIND: ClassVar[str] = "learner_stats"
+
+    kind: Literal["learner_stats"] = "learner_stats"
+    learner_step: int = Field(ge=0)
+    transitions_received: int = Field(ge=0)
+    transitions_rejected: int = Field(ge=0)
+    updates: int = Field(ge=0)
+    policy_version: int = Field(ge=0)
+    updates_per_s: float

@@ -1,0 +1,211 @@
+"""Tests for modec.envs against real Meta-World 3.1.1 (no mocks; each task env takes ~0.8 s)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from modec.envs import (
+    MT10,
+    MT50,
+    SEED_TASKS,
+    MultiTaskEnv,
+    StepResult,
+    assign_tasks,
+    resolve_tasks,
+)
+from modec.errors import ConfigError, ModecError
+
+REACH = SEED_TASKS.index("reach-v3")
+DRAWER_CLOSE = SEED_TASKS.index("drawer-close-v3")
+HANDLE_PRESS = SEED_TASKS.index("handle-press-v3")
+GOAL = slice(36, 39)  # goal position inside the 39-dim state
+
+
+def _actions(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, (n, 4)).astype(np.float32)
+
+
+# --- task sets -------------------------------------------------------------------------------
+
+
+def test_named_sets() -> None:
+    assert resolve_tasks("seed10") == SEED_TASKS == resolve_tasks()
+    assert resolve_tasks(" SEED10 ") == SEED_TASKS
+    assert len(SEED_TASKS) == 10 and all(t.endswith("-v3") for t in SEED_TASKS)
+    assert MT10 == (
+        "reach-v3",
+        "push-v3",
+        "pick-place-v3",
+        "door-open-v3",
+        "drawer-open-v3",
+        "drawer-close-v3",
+        "button-press-topdown-v3",
+        "peg-insert-side-v3",
+        "window-open-v3",
+        "window-close-v3",
+    )
+    assert resolve_tasks("MT10") == MT10 and resolve_tasks("mt50") == MT50
+    assert len(MT50) == len(set(MT50)) == 50
+    assert set(SEED_TASKS) <= set(MT50) and set(MT10) <= set(MT50)
+
+
+def test_comma_list_keeps_order_and_accepts_missing_suffix() -> None:
+    assert resolve_tasks("reach, push-v3,Door-Open") == ("reach-v3", "push-v3", "door-open-v3")
+    assert resolve_tasks("reach-wall") == ("reach-wall-v3",)
+
+
+@pytest.mark.parametrize("spec", ["reach,nope", "mt11", "reach,,push", "reach-v2", "", "  "])
+def test_unknown_or_empty_names_are_rejected(spec: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        resolve_tasks(spec)
+    if spec.strip():
+        assert "seed10" in str(err.value) and "button-press" in str(err.value)
+    if "nope" in spec:
+        assert "'nope'" in str(err.value)
+
+
+def test_duplicates_are_rejected() -> None:
+    with pytest.raises(ConfigError, match="reach-v3"):
+        resolve_tasks("reach,push,reach-v3")
+
+
+def test_assign_tasks() -> None:
+    tasks = [f"t{i}" for i in range(10)]
+    assert assign_tasks(tasks, 1, 0) == tuple(range(10))
+    assert assign_tasks(tasks, 3, 0) == (0, 3, 6, 9)
+    assert assign_tasks(tasks, 3, 2) == (2, 5, 8)
+    # every task is covered exactly once when actors <= tasks
+    assert sorted(i for a in range(4) for i in assign_tasks(tasks, 4, a)) == list(range(10))
+    # more actors than tasks: one task each, wrapping
+    assert [assign_tasks(tasks[:3], 5, a) for a in range(5)] == [(0,), (1,), (2,), (0,), (1,)]
+
+
+@pytest.mark.parametrize(("n_actors", "index"), [(3, 3), (3, -1), (0, 0)])
+def test_assign_tasks_rejects_bad_index(n_actors: int, index: int) -> None:
+    with pytest.raises(ConfigError):
+        assign_tasks(SEED_TASKS, n_actors, index)
+
+
+def test_assign_tasks_rejects_empty_set() -> None:
+    with pytest.raises(ConfigError):
+        assign_tasks((), 1, 0)
+
+
+def test_module_import_does_not_load_metaworld() -> None:
+    code = "import sys, modec.envs; assert 'metaworld' not in sys.modules, 'metaworld loaded'"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --- construction ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"max_episode_steps": 0},
+        {"max_episode_steps": -5},
+        {"max_episode_steps": 501},
+        {"max_episode_steps": 2.5},
+        {"seed": -1},
+        {"task_ids": ()},
+        {"task_ids": (10,)},
+        {"task_ids": (1, 1)},
+        {"task_names": ("reach-v3", "reach-v3")},
+        {"task_names": ("reach",)},
+    ],
+)
+def test_bad_settings_raise_config_error(kwargs: dict) -> None:
+    args = {"task_names": SEED_TASKS, "task_ids": (0,), "seed": 0} | kwargs
+    with pytest.raises(ConfigError):
+        MultiTaskEnv(**args)
+
+
+# --- episodes --------------------------------------------------------------------------------
+
+
+def test_obs_onehot_and_round_robin() -> None:
+    with MultiTaskEnv(SEED_TASKS, (HANDLE_PRESS, REACH), seed=7) as env:
+        assert (env.obs_dim, env.action_dim, env.n_tasks_total) == (49, 4, 10)
+        with pytest.raises(ModecError):
+            _ = env.task_id  # no episode yet
+        seen, goals = [], {}
+        for _ in range(5):
+            obs = env.reset()
+            assert obs.shape == (49,) and obs.dtype == np.float32 and np.isfinite(obs).all()
+            onehot = np.zeros(10, dtype=np.float32)
+            onehot[env.task_id] = 1.0
+            np.testing.assert_array_equal(obs[39:], onehot)
+            assert env.task_name == SEED_TASKS[env.task_id]
+            seen.append(env.task_id)
+            goals.setdefault(env.task_id, []).append(obs[GOAL].copy())
+            step = env.step(_actions(1)[0])
+            assert isinstance(step, StepResult)
+            assert step.next_obs.shape == (49,) and step.next_obs.dtype == np.float32
+            np.testing.assert_array_equal(step.next_obs[39:], onehot)
+            assert type(step.reward) is float and type(step.success) is bool
+        assert seen == [HANDLE_PRESS, REACH, HANDLE_PRESS, REACH, HANDLE_PRESS]
+        # task variations: the reach goal moves between episodes
+        assert not np.allclose(goals[REACH][0], goals[REACH][1])
+
+
+def test_reproducible_given_seed() -> None:
+    def rollout(env: MultiTaskEnv) -> tuple[list[np.ndarray], list[float]]:
+        firsts, rewards = [], []
+        for episode in range(3):  # reach, drawer-close (np.float32 rewards), reach again
+            firsts.append(env.reset())
+            for a in _actions(25, seed=episode):
+                rewards.append(env.step(a).reward)
+        return firsts, rewards
+
+    with (
+        MultiTaskEnv(SEED_TASKS, (REACH, DRAWER_CLOSE), seed=3) as a,
+        MultiTaskEnv(SEED_TASKS, (REACH, DRAWER_CLOSE), seed=3) as b,
+    ):
+        firsts_a, rewards_a = rollout(a)
+        firsts_b, rewards_b = rollout(b)
+    for x, y in zip(firsts_a, firsts_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert rewards_a == rewards_b
+    assert all(type(r) is float for r in rewards_a) and len(set(rewards_a)) > 10
+
+    # a task's seed depends on (seed, task id) only, not on the other tasks of the env
+    with MultiTaskEnv(SEED_TASKS, (REACH,), seed=3) as same:
+        np.testing.assert_array_equal(same.reset(), firsts_a[0])
+    with MultiTaskEnv(SEED_TASKS, (REACH,), seed=4) as other:
+        assert not np.allclose(other.reset()[GOAL], firsts_a[0][GOAL])
+
+
+def test_truncation_and_step_misuse() -> None:
+    with MultiTaskEnv(SEED_TASKS, (REACH,), seed=0, max_episode_steps=20) as env:
+        with pytest.raises(ModecError):
+            env.step(np.zeros(4, dtype=np.float32))  # before reset
+        env.reset()
+        flags = [env.step(a).truncated for a in _actions(20)]
+        assert flags == [False] * 19 + [True]
+        with pytest.raises(ModecError):
+            env.step(np.zeros(4, dtype=np.float32))  # after truncation, without reset
+        env.reset()
+        with pytest.raises(ModecError):
+            env.step(np.zeros(3, dtype=np.float32))
+        with pytest.raises(ModecError):
+            env.step(np.array([0.0, np.nan, 0.0, 0.0]))
+        # out-of-range actions are clipped, not rejected
+        assert np.isfinite(env.step(np.full(4, 7.0)).next_obs).all()
+    with pytest.raises(ModecError):
+        env.reset()  # closed
+
+
+def test_expert_solves_reach() -> None:
+    with MultiTaskEnv(SEED_TASKS, (REACH,), seed=0, max_episode_steps=200) as env:
+        obs = env.reset()
+        for _ in range(200):
+            action = env.expert_action(obs)
+            assert action.shape == (4,) and action.dtype == np.float32
+            step = env.step(action)
+            if step.success:
+                break
+            obs = step.next_obs
+        assert step.success
