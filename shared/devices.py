@@ -114,7 +114,7 @@ class DeviceProfile:
     reason: str
     measured: bool = False
     jitter: Jitter = field(default_factory=Jitter)
-    unit_ms: Mapping[str, float] = ORIN_UNIT_MS
+    unit_ms: Mapping[str, float] = field(default_factory=lambda: ORIN_UNIT_MS, hash=False)
 
     def unit_cost_ms(self, unit: str) -> float:
         try:

@@ -2,8 +2,9 @@
 
 An actor may take env steps up to its cumulative grant. The learner grants more only while the
 collected total stays within what its updates justify at the configured replay ratio
-(``updates / replay_ratio``, and at least ``learning_starts`` before learning starts), so a
-slow learner holds actors back instead of flooding the buffer.
+(``updates / replay_ratio``, and at least ``learning_starts`` before learning starts) plus one
+credit chunk per active actor of headroom, so a slow learner holds actors back instead of flooding
+the buffer, and neither side waits on the other (updates are due only once steps arrive).
 """
 
 from __future__ import annotations
@@ -22,9 +23,9 @@ class CreditController:
         if self.replay_ratio <= 0 or self.chunk < 1:
             raise ValueError("replay_ratio must be > 0 and chunk >= 1")
 
-    def allowed_total(self, updates: int) -> float:
+    def allowed_total(self, updates: int, n_active: int) -> float:
         """Env steps the fleet may have collected, given ``updates`` done so far."""
-        return max(float(self.learning_starts), updates / self.replay_ratio)
+        return max(float(self.learning_starts), updates / self.replay_ratio) + self.chunk * n_active
 
     def updates_due(self, received_total: int, buffer_size: int) -> int:
         """Total updates that should have been done once ``received_total`` steps arrived."""
@@ -34,7 +35,7 @@ class CreditController:
 
     def grant(self, received: dict[str, int], updates: int, active: set[str]) -> dict[str, int]:
         """New cumulative grants (only the actors whose grant grew)."""
-        allowed = self.allowed_total(updates)
+        allowed = self.allowed_total(updates, len(active))
         outstanding = sum(max(0, self.granted.get(a, 0) - received.get(a, 0)) for a in active)
         budget = allowed - sum(received.values()) - outstanding
         changed: dict[str, int] = {}

@@ -8,12 +8,15 @@ import os
 import signal
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from modec.settings import ServiceSettings
+from modec.settings import RunSettings, ServiceSettings
 from modec.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
-from modec.transport import ZenohTransport, zenoh_config
+from modec.transport import Transport, ZenohTransport, zenoh_config
+
+log = logging.getLogger(__name__)
 
 
 def open_transport(settings: ServiceSettings) -> ZenohTransport:
@@ -21,7 +24,7 @@ def open_transport(settings: ServiceSettings) -> ZenohTransport:
     return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect))
 
 
-def open_telemetry(settings: ServiceSettings, service: str, instance: str) -> Telemetry:
+def open_telemetry(settings: RunSettings, service: str, instance: str) -> Telemetry:
     """Rerun to the viewer at ``rerun_url``, else to ``<run folder>/rerun/<service>-<instance>.rrd``."""
     if not settings.rerun:
         return RecordingTelemetry()
@@ -57,3 +60,31 @@ def write_json_atomic(path: Path, data: Any) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+class Service(Protocol):
+    def run(self, stop: threading.Event) -> dict: ...
+
+
+def run_process(
+    settings: ServiceSettings,
+    service: str,
+    instance: str,
+    build: Callable[[Any, Transport, Telemetry], Service],
+) -> int:
+    """The process shell of a service: logging, signals, Zenoh, Rerun, run, summary part, exit code.
+
+    The summary part goes to ``<run folder>/parts/<service>-<instance>.json``.
+    """
+    configure_logging(settings.log_level)
+    stop = threading.Event()
+    stop_on_signals(stop)
+    telemetry = open_telemetry(settings, service, instance)
+    try:
+        with open_transport(settings) as transport:
+            summary = build(settings, transport, telemetry).run(stop)
+            log.info("%s %s done; closing Zenoh and Rerun", service, instance)
+    finally:
+        telemetry.close()
+    write_json_atomic(settings.folder / "parts" / f"{service}-{instance}.json", summary)
+    return 0

@@ -23,8 +23,8 @@ class ZenohSettings(BaseModel):
     connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
 
 
-class ServiceSettings(BaseSettings):
-    """Identity, outputs and network of the run a service belongs to (each service extends it)."""
+class RunSettings(BaseSettings):
+    """Identity and outputs of the run a process belongs to."""
 
     model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", frozen=True)
 
@@ -37,7 +37,6 @@ class ServiceSettings(BaseSettings):
     rerun: bool = Field(default=True, description="log to Rerun at all")
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
 
     @field_validator("run_id")
     @classmethod
@@ -47,3 +46,9 @@ class ServiceSettings(BaseSettings):
     @property
     def folder(self) -> Path:
         return self.out if self.out is not None else Path("runs") / self.run_id
+
+
+class ServiceSettings(RunSettings):
+    """A service's run identity plus how it joins the Zenoh network (each service extends it)."""
+
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")

@@ -10,6 +10,7 @@ import json
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -27,6 +28,7 @@ Mode = Literal["peer", "client", "router"]
 class Sample:
     key: str
     payload: bytes
+    received_at: float = 0.0  # unix time the transport handed it over (for transport latency)
 
 
 class Closeable(Protocol):
@@ -137,7 +139,7 @@ class ZenohTransport:
         subscription = Subscription()
 
         def on_sample(sample: zenoh.Sample) -> None:
-            subscription.push(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+            subscription.push(Sample(str(sample.key_expr), sample.payload.to_bytes(), time.time()))
 
         subscriber = self.session.declare_subscriber(key_expr, on_sample)
         subscription._on_close = subscriber.undeclare
@@ -233,7 +235,7 @@ class MemoryTransport:
         with self.bus.lock:
             targets = [s for e, s in self.bus.subscriptions if key_matches(e, key)]
         for subscription in targets:
-            subscription.push(Sample(key, bytes(payload)))
+            subscription.push(Sample(key, bytes(payload), time.time()))
 
     def subscribe(self, key_expr: str) -> Subscription:
         entry: tuple[str, Subscription]

@@ -211,7 +211,7 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
                 f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
                 f"the actor needs {tensor.dtype}{list(tensor.shape)}"
             )
-    unexpected = [name for name in loaded if name not in expected]
+    unexpected = sorted(name for name in loaded if name not in expected)
     if unexpected:
         raise ValueError(f"policy weights have {unexpected[0]!r}, which the actor does not")
     actor.load_state_dict(loaded)

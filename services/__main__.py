@@ -1,0 +1,3 @@
+from modec_services.cli import main
+
+raise SystemExit(main())

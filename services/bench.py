@@ -1,0 +1,148 @@
+"""``modec bench``: the system's speed figures, printed as a table and written to bench.json.
+
+* raw env steps/s of one process (env + policy forward + latency charge, no transport);
+* fleet steps/s with N actor processes and the learner running (``modec up`` without flow
+  control: collection capacity), and the ratio fleet-per-process / raw;
+* transition publish-to-receive latency p50/p99 and messages/s, as the learner measured them in
+  the fleet run;
+* the time for a weight version to reach every actor;
+* learner SAC updates/s at the configured batch size (update only, random minibatches).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from modec.devices import get_profile
+from modec.envs import MultiTaskEnv, resolve_tasks
+from modec.policies import make_policy
+from modec.rollout import Rollout
+from modec.runtime import write_json_atomic
+from modec.sac.bench import measure_updates_per_s
+from modec.sac.config import SACConfig
+
+
+class BenchSettings(BaseSettings):
+    """What to measure and for how long."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_BENCH_", extra="forbid", frozen=True)
+
+    out: Path = Field(default=Path("runs/bench"), description="folder for bench.json and the fleet run")
+    tasks: str = Field(default="seed10", description="task set")
+    policy: str = Field(default="static", description="policy to run")
+    raw_steps: int = Field(default=3000, ge=100, description="steps of the single-process measurement")
+    actors: int = Field(default=2, ge=1, description="actor processes in the fleet measurement")
+    fleet_steps: int = Field(default=3000, ge=100, description="env steps per actor in the fleet measurement")
+    sac_preset: str = Field(default="small", description="SAC preset (batch size) for the learner figures")
+    sac_seconds: float = Field(default=5.0, gt=0, description="how long to time SAC updates")
+    seed: int = Field(default=0, ge=0, description="seed")
+
+
+def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
+    torch.set_num_threads(1)
+    names = resolve_tasks(s.tasks)
+    env = MultiTaskEnv(names, range(len(names)), seed=s.seed)
+    device = get_profile("orin")
+    policy = make_policy(s.policy, env.obs_dim, env.action_dim, device)
+    rollout = Rollout(env, policy, device, seed=s.seed)
+    for _ in range(len(names) * 3):  # build every task's env before timing
+        rollout._end_episode()
+    for _ in range(200):
+        rollout.step(12.0, 0)
+    start = time.perf_counter()
+    for _ in range(s.raw_steps):
+        rollout.step(12.0, 0)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return {"steps_per_s": round(s.raw_steps / elapsed, 1), "steps": s.raw_steps}
+
+
+def fleet(s: BenchSettings) -> dict:
+    from modec_services.up import UpSettings, run_up
+
+    folder = s.out / "fleet"
+    up = UpSettings(
+        run_id=f"bench-{int(time.time())}", out=folder, steps=s.fleet_steps, devices=["orin"] * s.actors,
+        tasks=s.tasks, policy=s.policy, sac_preset=s.sac_preset, flow_control=False, rerun=False, seed=s.seed,
+    )
+    code = run_up(up)
+    summary = json.loads((folder / "summary.json").read_text())
+    if code != 0:
+        raise RuntimeError(f"the fleet run failed ({summary.get('status')}); see {folder / 'logs'}")
+    actors, learner = summary["actors"], summary["learner"]
+    rates = [a["env_steps_per_s"] for a in actors]
+    by_version: dict[str, list[float]] = {}
+    for a in actors:
+        for version, delay in a.get("weight_apply_delay_by_version", {}).items():
+            by_version.setdefault(version, []).append(delay)
+    reach = [max(d) for d in by_version.values() if len(d) == len(actors)]
+    return {
+        "actors": len(actors),
+        "steps_per_s_total": round(sum(rates), 1),
+        "steps_per_s_per_actor": round(float(np.mean(rates)), 1),
+        "transport_latency_ms": learner["transport_latency_ms"],
+        "transition_msgs_per_s": learner.get("transition_msgs_per_s", 0.0),
+        "transitions_lost": summary.get("transitions_lost"),
+        "weight_reach_all_ms": {
+            "p50": round(float(np.percentile(reach, 50)), 3) if reach else None,
+            "p99": round(float(np.percentile(reach, 99)), 3) if reach else None,
+            "versions": len(reach),
+        },
+        "learner_updates_during_fleet": learner["updates"],
+    }
+
+
+def run_bench(s: BenchSettings) -> int:
+    s.out.mkdir(parents=True, exist_ok=True)
+    raw = raw_steps_per_s(s)
+    config = SACConfig.preset(s.sac_preset)
+    names = resolve_tasks(s.tasks)
+    obs_dim = 39 + len(names)
+
+    def actor(o: int, a: int) -> torch.nn.Module:
+        return make_policy(s.policy, o, a, get_profile("host")).network
+
+    sac = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        sac[f"threads_{threads}"] = measure_updates_per_s(
+            config=config, actor_factory=actor, obs_dim=obs_dim, seconds=s.sac_seconds
+        )
+    fleet_figures = fleet(s)
+    result = {
+        "raw": raw,
+        "fleet": fleet_figures,
+        "fleet_to_raw_per_process": round(fleet_figures["steps_per_s_per_actor"] / raw["steps_per_s"], 3),
+        "sac": {"preset": s.sac_preset, "batch_size": config.batch_size, **sac},
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    write_json_atomic(s.out / "bench.json", result)
+    print(table(result))
+    print(f"written: {s.out / 'bench.json'}")
+    return 0
+
+
+def table(r: dict) -> str:
+    f, w = r["fleet"], r["fleet"]["weight_reach_all_ms"]
+    rows = [
+        ("raw env steps/s, 1 process (env + policy + charge)", r["raw"]["steps_per_s"]),
+        (f"fleet env steps/s, {f['actors']} actors + learner, total", f["steps_per_s_total"]),
+        ("fleet env steps/s per actor", f["steps_per_s_per_actor"]),
+        ("fleet per actor / raw", r["fleet_to_raw_per_process"]),
+        ("transition publish-to-receive p50 / p99 (ms)", f"{f['transport_latency_ms']['p50']} / {f['transport_latency_ms']['p99']}"),
+        ("transition messages/s at the learner", f["transition_msgs_per_s"]),
+        ("transitions lost", f["transitions_lost"]),
+        ("weight version reaches every actor p50 / p99 (ms)", f"{w['p50']} / {w['p99']} ({w['versions']} versions)"),
+    ]
+    for threads, figures in ((k, v) for k, v in r["sac"].items() if k.startswith("threads_")):
+        rows.append((f"SAC updates/s, batch {r['sac']['batch_size']}, {threads.split('_')[1]} thread(s)",
+                     round(figures["updates_per_s"], 1)))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(["| figure | value |", "|---|---|"] + [f"| {k:<{width}} | {v} |" for k, v in rows])

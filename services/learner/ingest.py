@@ -1,0 +1,77 @@
+"""Transitions arriving at the learner: decoded, checked for gaps, counted, measured."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter, deque
+
+import numpy as np
+
+from modec.errors import WireError
+from modec.keys import actor_id_of
+from modec.transport import Sample
+from modec.wire.codec import decode
+from modec.wire.models import TransitionBatch
+
+log = logging.getLogger(__name__)
+
+
+class Ingest:
+    """Accepts TransitionBatch payloads; a bad one is counted in ``rejected`` and dropped."""
+
+    def __init__(self, obs_dim: int, action_dim: int) -> None:
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.received: Counter[str] = Counter()  # transitions per actor
+        self.batches: Counter[str] = Counter()
+        self.rejected = 0  # transitions (or messages, when undecodable) refused
+        self.gaps = 0  # batches missing in an actor's sequence
+        self._next_seq: dict[str, int] = {}
+        self.transport_ms: deque[float] = deque(maxlen=100_000)
+        self.lag_sum = 0
+        self.lag_max = 0
+        self.lag_count = 0
+
+    def accept(self, sample: Sample, policy_version: int) -> TransitionBatch | None:
+        try:
+            batch = decode(sample.payload, TransitionBatch)
+            if batch.actor_id != actor_id_of(sample.key):
+                raise WireError(f"batch from {batch.actor_id!r} arrived on {sample.key!r}")
+            if batch.obs.shape[1] != self.obs_dim or batch.action.shape[1] != self.action_dim:
+                raise WireError(
+                    f"batch from {batch.actor_id} has obs {batch.obs.shape[1]} / action "
+                    f"{batch.action.shape[1]} dims; the learner expects {self.obs_dim} / {self.action_dim} "
+                    "(do the actors and the learner use the same task set?)"
+                )
+            expected = self._next_seq.get(batch.actor_id, 0)
+            if batch.seq < expected:
+                raise WireError(f"duplicate batch {batch.seq} from {batch.actor_id} (expected {expected})")
+        except WireError as exc:
+            self.rejected += 1
+            log.warning("dropped a transition message on %s: %s", sample.key, exc)
+            return None
+        if batch.seq > expected:
+            self.gaps += batch.seq - expected
+            log.warning("actor %s: %d batches missing before %d", batch.actor_id, batch.seq - expected, batch.seq)
+        self._next_seq[batch.actor_id] = batch.seq + 1
+        self.received[batch.actor_id] += batch.size
+        self.batches[batch.actor_id] += 1
+        self.transport_ms.append(((sample.received_at or time.time()) - batch.sent_at) * 1e3)
+        lag = policy_version - batch.policy_version
+        self.lag_sum += int(lag.sum())
+        self.lag_max = max(self.lag_max, int(lag.max()))
+        self.lag_count += batch.size
+        return batch
+
+    @property
+    def total(self) -> int:
+        return sum(self.received.values())
+
+    def lag_mean(self) -> float:
+        return self.lag_sum / self.lag_count if self.lag_count else 0.0
+
+    def transport_percentiles(self) -> dict[str, float]:
+        if not self.transport_ms:
+            return {"p50": 0.0, "p99": 0.0}
+        p50, p99 = np.percentile(np.asarray(self.transport_ms), [50, 99])
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}

@@ -1,0 +1,231 @@
+"""The learner service: one replay buffer fed by all actors, SAC updates, weights and credits out."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+from modec.devices import get_profile
+from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
+from modec.errors import WireError
+from modec.flow_control import CreditController
+from modec.keys import Keys, actor_id_of
+from modec.policies import make_policy
+from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
+from modec.sac.config import SACConfig
+from modec.sac.learning import SAC, policy_state_bytes
+from modec.sac.replay import ReplayBuffer
+from modec.telemetry import Telemetry, entity
+from modec.transport import Sample, Subscription, Transport
+from modec.wire.codec import decode, encode
+from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
+from modec_services.learner.ingest import Ingest
+from modec_services.learner.settings import LearnerSettings
+
+log = logging.getLogger(__name__)
+
+
+class LearnerService:
+    """Runs until ``stop``; publishes weights every K updates; checkpoints and resumes."""
+
+    def __init__(self, settings: LearnerSettings, transport: Transport, telemetry: Telemetry) -> None:
+        self.s, self.transport, self.telemetry = settings, transport, telemetry
+        self.keys = Keys(settings.run_id)
+        torch.set_num_threads(settings.torch_threads)
+        torch.manual_seed(settings.seed)
+        self.config = SACConfig.preset(settings.sac_preset)
+        self.obs_dim = STATE_DIM + len(resolve_tasks(settings.tasks))
+        self.action_dim = ACTION_DIM
+        # the policy's network is what gets trained; its device does not matter here
+        self.policy = make_policy(settings.policy, self.obs_dim, self.action_dim, get_profile("host"), settings.net)
+        self.sac = SAC(self.policy.network, self.obs_dim, self.action_dim, self.config, seed=settings.seed)
+        self.replay = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.action_dim, seed=settings.seed)
+        self.ingest = Ingest(self.obs_dim, self.action_dim)
+        self.credits = CreditController(self.config.replay_ratio, self.config.learning_starts, settings.credit_chunk)
+        self.version = 0
+        self.versions_published = 0
+        self.updates = 0
+        self.actors: dict[str, ActorStats] = {}
+        self.stats_rejected = 0
+        self._weights_payload = b""
+        self._weights_lock = threading.Lock()
+        self.checkpoint_dir = settings.folder / "learner"
+        self.resumed_from: int | None = None
+        self._update_seconds = 0.0
+        if settings.resume:
+            self._resume()
+
+    # ---------------------------------------------------------------- weights
+    def _publish_weights(self) -> None:
+        weights = Weights(
+            version=self.version,
+            learner_step=self.updates,
+            policy=self.s.policy,
+            published_at=time.time(),
+            tensors=policy_state_bytes(self.policy.network),
+        )
+        payload = encode(weights)
+        with self._weights_lock:
+            self._weights_payload = payload
+        self.transport.put(self.keys.weights(), payload)
+        self.versions_published += 1
+
+    def _serve_weights(self, _key: str, _payload: bytes) -> bytes | None:
+        with self._weights_lock:
+            return self._weights_payload or None
+
+    # ---------------------------------------------------------------- checkpoints
+    def _checkpoint(self) -> None:
+        tensors, tree = flatten_state(self.sac.state_dict())
+        meta = {
+            "sac": tree,
+            "version": self.version,
+            "updates": self.updates,
+            "received": dict(self.ingest.received),
+            "next_seq": dict(self.ingest._next_seq),
+            "granted": dict(self.credits.granted),
+            "sac_preset": self.s.sac_preset,
+            "policy": self.s.policy,
+            "obs_dim": self.obs_dim,
+        }
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        self.replay.save(self.checkpoint_dir / "replay.npz")
+        save_checkpoint(self.checkpoint_dir, tensors, meta)
+
+    def _resume(self) -> None:
+        loaded = load_checkpoint(self.checkpoint_dir)
+        if loaded is None:
+            return
+        tensors, meta = loaded
+        self.sac.load_state_dict(unflatten_state(tensors, meta["sac"]))
+        self.replay.load(self.checkpoint_dir / "replay.npz")
+        self.version, self.updates = int(meta["version"]), int(meta["updates"])
+        self.ingest.received.update(meta["received"])
+        self.ingest._next_seq.update(meta["next_seq"])
+        self.credits.granted.update(meta["granted"])
+        self.resumed_from = self.updates
+        log.info("resumed from %s: %d updates, version %d, %d transitions in replay",
+                 self.checkpoint_dir, self.updates, self.version, len(self.replay))
+
+    # ---------------------------------------------------------------- the loop
+    def _take(self, sample: Sample) -> None:
+        batch = self.ingest.accept(sample, self.version)
+        if batch is not None:
+            self.replay.add_batch(batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated)
+
+    def _take_transitions(self, subscription: Subscription) -> None:
+        for sample in subscription.drain(limit=256):
+            self._take(sample)
+
+    def _take_stats(self, subscription: Subscription) -> None:
+        for sample in subscription.drain():
+            try:
+                stats = decode(sample.payload, ActorStats)
+                if stats.actor_id != actor_id_of(sample.key):
+                    raise WireError(f"stats of {stats.actor_id!r} on {sample.key!r}")
+            except WireError as exc:
+                self.stats_rejected += 1
+                log.warning("dropped an actor stats message: %s", exc)
+                continue
+            self.actors[stats.actor_id] = stats
+
+    def _grant(self) -> None:
+        active = {a for a, st in self.actors.items() if not st.done}
+        for actor_id, granted in self.credits.grant(dict(self.ingest.received), self.updates, active).items():
+            self.transport.put(self.keys.credits(actor_id), encode(Credits(actor_id=actor_id, granted_env_steps=granted)))
+
+    def _update(self, log_every: int) -> None:
+        started = time.perf_counter()
+        info = self.sac.update(self.replay.sample(self.config.batch_size))
+        self._update_seconds += time.perf_counter() - started
+        self.updates += 1
+        if self.updates % log_every == 0:
+            times = {"learner_step": self.updates, "policy_version": self.version}
+            for name in ("critic_loss", "actor_loss", "alpha_loss"):
+                self.telemetry.scalar(entity("learner", "main", "loss", name), info[name], times)
+            for name in ("entropy", "alpha", "q_mean"):
+                self.telemetry.scalar(entity("learner", "main", "train", name), info[name], times)
+        if self.updates % self.config.weights_every == 0:
+            self.version += 1
+            self._publish_weights()
+        if self.config.checkpoint_every and self.updates % self.config.checkpoint_every == 0:
+            self._checkpoint()
+
+    def run(self, stop: threading.Event) -> dict:
+        transitions = self.transport.subscribe(self.keys.transitions_all())
+        actor_stats = self.transport.subscribe(self.keys.actor_stats_all())
+        queryable = self.transport.serve(self.keys.weights(), self._serve_weights)
+        token = self.transport.announce(self.keys.alive("learner", "main"))
+        self._publish_weights()
+        started = last_stats = time.monotonic()
+        updates_at_last = self.updates
+        try:
+            while not stop.is_set():
+                self._take_stats(actor_stats)
+                self._take_transitions(transitions)
+                due = self.credits.updates_due(self.ingest.total, len(self.replay))
+                for _ in range(min(due - self.updates, self.s.max_updates_per_loop)):
+                    self._update(log_every=10)
+                self._grant()
+                now = time.monotonic()
+                if now - last_stats >= self.s.stats_every_s:
+                    self._log_system(now - last_stats, self.updates - updates_at_last)
+                    last_stats, updates_at_last = now, self.updates
+                if due <= self.updates:
+                    sample = transitions.get(timeout=0.01)  # idle: wait for data, not spin
+                    if sample is not None:
+                        self._take(sample)
+            self._take_stats(actor_stats)
+            self._take_transitions(transitions)
+            log.info("stopping: %d updates, %d transitions; writing the checkpoint", self.updates, self.ingest.total)
+            self._checkpoint()
+            log.info("checkpoint written to %s", self.checkpoint_dir)
+        finally:
+            token.close()
+            queryable.close()
+            transitions.close()
+            actor_stats.close()
+        return self.summary(time.monotonic() - started)
+
+    def _log_system(self, seconds: float, updates: int) -> None:
+        rate = updates / seconds if seconds > 0 else 0.0
+        times = {"learner_step": self.updates, "policy_version": self.version}
+        self.telemetry.scalar(entity("learner", "main", "system", "updates_per_s"), rate, times)
+        self.telemetry.scalar(entity("learner", "main", "system", "policy_lag_mean"), self.ingest.lag_mean(), times)
+        self.telemetry.scalar(entity("learner", "main", "system", "replay_size"), len(self.replay), times)
+        self.telemetry.scalar(entity("learner", "main", "system", "transitions_received"), self.ingest.total, times)
+        stats = LearnerStats(
+            learner_step=self.updates,
+            transitions_received=self.ingest.total,
+            transitions_rejected=self.ingest.rejected,
+            updates=self.updates,
+            policy_version=self.version,
+            updates_per_s=rate,
+        )
+        self.transport.put(self.keys.learner_stats(), encode(stats))
+
+    def summary(self, elapsed_s: float) -> dict:
+        received = self.ingest.total
+        return {
+            "transitions_received": received,
+            "transitions_received_by_actor": dict(self.ingest.received),
+            "transitions_rejected": self.ingest.rejected,
+            "batches_missing": self.ingest.gaps,
+            "updates": self.updates,
+            "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,
+            "replay_ratio": {"configured": self.config.replay_ratio,
+                             "achieved": round(self.updates / received, 4) if received else 0.0},
+            "weight_versions_published": self.versions_published,
+            "final_policy_version": self.version,
+            "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
+            "transport_latency_ms": self.ingest.transport_percentiles(),
+            "replay_size": len(self.replay),
+            "sac_preset": self.s.sac_preset,
+            "resumed_from_updates": self.resumed_from,
+            "checkpoint": str(Path(self.checkpoint_dir) / "checkpoint.json"),
+            "elapsed_s": round(elapsed_s, 3),
+        }

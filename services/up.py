@@ -1,0 +1,309 @@
+"""``modec up``: the whole system on this machine, every service its own OS process.
+
+Zenoh peers on loopback TCP with multicast off: each child listens on its own free port and
+connects to the ports of the processes started before it, so the peers form a full mesh without
+any external service. The run stops by itself after ``--steps`` env steps per actor, or on
+Ctrl-C / SIGTERM; every child is reaped and the run folder gets summary.json and summary.md.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import SettingsConfigDict
+
+from modec import summary as run_summary
+from modec.budget import get_preset
+from modec.devices import PROFILES
+from modec.errors import ConfigError, WireError
+from modec.keys import Keys, check_chunk
+from modec.runtime import configure_logging, open_telemetry
+from modec.settings import RunSettings
+from modec.telemetry import RerunTelemetry
+from modec.transport import ZenohTransport, zenoh_config
+from modec.wire.codec import decode
+from modec.wire.models import ActorStats, LearnerStats
+
+log = logging.getLogger("modec.up")
+
+
+class UpSettings(RunSettings):
+    """Run budget service, learner and one actor per device on this machine."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_UP_")
+
+    run_id: str = Field(default="", description="run id (default: <date>-<time>-<random>)")
+    steps: int = Field(default=4000, ge=1, description="environment steps per actor, then stop")
+    devices: list[str] = Field(default=["nano", "xavier", "orin"], description="one actor per entry: nano, xavier, orin, host")
+    tasks: str = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list; split over the actors")
+    policy: str = Field(default="static", description="policy the actors run and the learner trains")
+    sac_preset: str = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
+    resample: Literal["step", "episode"] = Field(default="step", description="new constraint every step or every episode")
+    budget_presets: dict[str, str] = Field(default_factory=dict, description="budget preset per device or actor id")
+    realtime: bool = Field(default=False, description="pace actors to their emulated clock")
+    flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
+    transition_batch: int = Field(default=64, ge=1, description="transitions per message")
+    host: str = Field(default="127.0.0.1", description="loopback address the peers listen on")
+    drain_timeout_s: float = Field(default=60.0, gt=0, description="how long the learner may take to receive the last transitions")
+
+    @field_validator("run_id")
+    @classmethod
+    def _run_id(cls, value: str) -> str:
+        return check_chunk(value, "run_id") if value else value
+
+    @field_validator("devices")
+    @classmethod
+    def _devices(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ConfigError("--devices needs at least one device, e.g. nano,xavier,orin")
+        for device in value:
+            if device not in PROFILES:
+                raise ConfigError(f"unknown device {device!r} in --devices; choose from {', '.join(PROFILES)}")
+        return value
+
+    @field_validator("budget_presets")
+    @classmethod
+    def _presets(cls, value: dict[str, str]) -> dict[str, str]:
+        for name in value.values():
+            get_preset(name)
+        return value
+
+
+def free_ports(host: str, n: int) -> list[int]:
+    """``n`` distinct TCP ports free on ``host`` right now."""
+    sockets = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind((host, 0))
+            sockets.append(s)
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def _die_with_parent() -> None:  # runs in the child before exec: no orphans if `modec up` dies
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+@dataclass
+class Child:
+    name: str
+    role: str
+    process: subprocess.Popen
+    log_path: Path
+    log_file: IO[str]
+
+    def tail(self, lines: int = 20) -> str:
+        self.log_file.flush()
+        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def _flag(name: str, value: object) -> list[str]:
+    import json
+
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool):
+        return [flag if value else "--no-" + name.replace("_", "-")]
+    if isinstance(value, (dict, list)):
+        return [flag, json.dumps(value)]
+    return [flag, str(value)]
+
+
+class Fleet:
+    """Starts, watches and stops the child processes of one run."""
+
+    def __init__(self, s: UpSettings) -> None:
+        self.s = s
+        self.run_id = s.run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+        self.folder = s.out if s.out is not None else Path("runs") / self.run_id
+        self.children: list[Child] = []
+        self.stop = threading.Event()
+        self.actor_ids = self._actor_ids()
+
+    def _actor_ids(self) -> list[str]:
+        seen: Counter[str] = Counter()
+        ids = []
+        for device in self.s.devices:
+            ids.append(f"{device}-{seen[device]}")
+            seen[device] += 1
+        return ids
+
+    def _common(self) -> list[str]:
+        s = self.s
+        args = _flag("run_id", self.run_id) + _flag("out", str(self.folder)) + _flag("seed", s.seed)
+        args += _flag("log_level", s.log_level) + _flag("rerun", s.rerun)
+        if s.rerun_url:
+            args += _flag("rerun_url", s.rerun_url)
+        return args
+
+    def _spawn(self, name: str, role: str, args: list[str]) -> None:
+        log_path = self.folder / "logs" / f"{name}.log"
+        log_file = log_path.open("w")
+        command = [sys.executable, "-m", "modec_services.cli", role, *args]
+        process = subprocess.Popen(
+            command, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True, preexec_fn=_die_with_parent,
+        )
+        self.children.append(Child(name, role, process, log_path, log_file))
+
+    def start(self, endpoints: list[str]) -> None:
+        s = self.s
+        (self.folder / "logs").mkdir(parents=True, exist_ok=True)
+        common = self._common()
+
+        def zenoh(index: int) -> list[str]:
+            return _flag("zenoh", {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]})
+
+        self._spawn("budget", "budget", common + zenoh(1) + _flag("resample", s.resample)
+                    + _flag("presets", s.budget_presets))
+        self._spawn("learner", "learner", common + zenoh(2) + _flag("tasks", s.tasks) + _flag("policy", s.policy)
+                    + _flag("sac_preset", s.sac_preset))
+        for i, (actor_id, device) in enumerate(zip(self.actor_ids, s.devices, strict=True)):
+            self._spawn(actor_id, "actor", common + zenoh(3 + i) + _flag("actor_id", actor_id) + _flag("device", device)
+                        + _flag("tasks", s.tasks) + _flag("policy", s.policy) + _flag("actor_index", i)
+                        + _flag("n_actors", len(s.devices)) + _flag("steps", s.steps)
+                        + _flag("realtime", s.realtime) + _flag("flow_control", s.flow_control)
+                        + _flag("transition_batch", s.transition_batch))
+
+    def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
+        targets = [c for c in self.children if c.role in roles and c.process.poll() is None]
+        for child in targets:
+            child.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for child in targets:
+            try:
+                child.process.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s; killing it", child.name, timeout)
+                child.process.kill()
+                child.process.wait()
+
+    def close(self) -> None:
+        self.terminate({"actor", "learner", "budget"})
+        for child in self.children:
+            child.log_file.close()
+
+
+class Progress:
+    """Latest stats of every actor and of the learner, as one line."""
+
+    def __init__(self, actor_ids: list[str]) -> None:
+        self.actors: dict[str, ActorStats] = {}
+        self.learner: LearnerStats | None = None
+        self.actor_ids = actor_ids
+
+    def take(self, samples_actor, samples_learner) -> None:
+        for sample in samples_actor:
+            try:
+                st = decode(sample.payload, ActorStats)
+                self.actors[st.actor_id] = st
+            except WireError as exc:
+                log.warning("dropped an actor stats message: %s", exc)
+        for sample in samples_learner:
+            try:
+                self.learner = decode(sample.payload, LearnerStats)
+            except WireError as exc:
+                log.warning("dropped a learner stats message: %s", exc)
+
+    def line(self, elapsed: float) -> str:
+        parts = [f"[{elapsed:6.0f}s]"]
+        for actor_id in self.actor_ids:
+            st = self.actors.get(actor_id)
+            if st is None:
+                parts.append(f"{actor_id} starting")
+            else:
+                miss = st.deadline_misses / st.env_step if st.env_step else 0.0
+                parts.append(f"{actor_id} {st.env_step}/{st.target_env_steps} miss {miss:.0%}")
+        if self.learner:
+            ln = self.learner
+            parts.append(f"learner {ln.updates} upd ({ln.updates_per_s:.0f}/s) v{ln.policy_version}")
+        return " | ".join(parts)
+
+    def sent_total(self) -> int | None:
+        """Transitions all actors sent, once every actor has reported done."""
+        if len(self.actors) < len(self.actor_ids) or not all(a.done for a in self.actors.values()):
+            return None
+        return sum(a.transitions_sent for a in self.actors.values())
+
+
+def run_up(s: UpSettings) -> int:
+    """Run the whole system; return the exit code."""
+    configure_logging(s.log_level)
+    fleet = Fleet(s)
+    fleet.folder.mkdir(parents=True, exist_ok=True)
+    ports = free_ports(s.host, 3 + len(s.devices))
+    endpoints = [f"tcp/{s.host}:{p}" for p in ports]
+    signal.signal(signal.SIGINT, lambda *_: fleet.stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: fleet.stop.set())
+    keys = Keys(fleet.run_id)
+    settings_for_telemetry = s.model_copy(update={"run_id": fleet.run_id, "out": fleet.folder})
+    telemetry = open_telemetry(settings_for_telemetry, "up", "main")
+    if isinstance(telemetry, RerunTelemetry):
+        telemetry.send_blueprint(fleet.actor_ids)
+    print(f"modec up: run {fleet.run_id} -> {fleet.folder} ({len(s.devices)} actors x {s.steps} steps)", flush=True)
+    started = time.monotonic()
+    code, reason = 0, "finished"
+    progress = Progress(fleet.actor_ids)
+    interactive = sys.stdout.isatty()
+    with ZenohTransport(zenoh_config("peer", listen=[endpoints[0]])) as transport:
+        actor_sub = transport.subscribe(keys.actor_stats_all())
+        learner_sub = transport.subscribe(keys.learner_stats())
+        fleet.start(endpoints)
+        last_print = 0.0
+        drain_started: float | None = None
+        try:
+            while not fleet.stop.wait(0.25):
+                progress.take(actor_sub.drain(), learner_sub.drain())
+                now = time.monotonic()
+                if now - last_print >= (1.0 if interactive else 10.0):
+                    line = progress.line(now - started)
+                    print(("\r" + line + "\033[K") if interactive else line, end="" if interactive else "\n", flush=True)
+                    last_print = now
+                failed = [c for c in fleet.children if c.process.poll() not in (None, 0)]
+                if failed:
+                    child = failed[0]
+                    code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
+                    print(f"\nmodec up: {reason}; last lines of {child.log_path}:\n{child.tail()}", file=sys.stderr)
+                    break
+                actors = [c for c in fleet.children if c.role == "actor"]
+                if all(c.process.poll() == 0 for c in actors):
+                    drain_started = drain_started or now
+                    sent = progress.sent_total()
+                    received = progress.learner.transitions_received if progress.learner else -1
+                    if (sent is not None and received >= sent) or now - drain_started > s.drain_timeout_s:
+                        break
+            else:
+                code, reason = 130, "interrupted"
+        finally:
+            if interactive:
+                print()
+            fleet.close()
+            actor_sub.close()
+            learner_sub.close()
+            telemetry.close()
+    summary = run_summary.collect(
+        fleet.folder, fleet.run_id,
+        {"status": reason, "wall_s": round(time.monotonic() - started, 2),
+         "exit_codes": {c.name: c.process.returncode for c in fleet.children}},
+    )
+    run_summary.write(fleet.folder, summary)
+    print(run_summary.markdown(summary))
+    print(f"results: {fleet.folder / 'summary.json'}, {fleet.folder / 'summary.md'}; "
+          f"Rerun: rerun {fleet.folder / 'rerun'}/*.rrd")
+    return code

@@ -1,0 +1,66 @@
+"""The run's results as files a person can read: summary.json and summary.md (DESIGN decision 10)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from modec.runtime import write_json_atomic
+
+
+def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Merge the per-process parts under ``folder/parts`` into one summary."""
+    parts = folder / "parts"
+    actors = [json.loads(p.read_text()) for p in sorted(parts.glob("actor-*.json"))]
+    learner_path, budget_path = parts / "learner-main.json", parts / "budget-main.json"
+    learner = json.loads(learner_path.read_text()) if learner_path.exists() else None
+    budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
+    summary: dict[str, Any] = {"run_id": run_id, "actors": actors, "learner": learner, "budget": budget}
+    if learner is not None:
+        sent = sum(a["transitions_sent"] for a in actors)
+        summary["transitions_lost"] = sent - learner["transitions_received"]
+    summary.update(extra or {})
+    return summary
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    """The summary's figures as Markdown tables."""
+    lines = [f"# Run {summary['run_id']}", "", "## Actors", "",
+             "| actor | device | env steps | sent | misses | miss rate | episodes | success | "
+             "latency p50 / p95 / p99 (ms) | full net (ms) | weights applied | budget defaults |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a in summary["actors"]:
+        lat = a["latency_ms"]
+        lines.append(
+            f"| {a['actor_id']} | {a['device']} | {a['env_steps']} | {a['transitions_sent']} | "
+            f"{a['deadline_misses']} | {a['deadline_miss_rate']:.1%} | {a['episodes']} | {a['success_rate']:.1%} | "
+            f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} | {a['full_network_latency_ms']:.2f} | "
+            f"{a['weight_versions_applied']} | {a['budget_default_steps']} |"
+        )
+    learner = summary.get("learner")
+    if learner:
+        lines += ["", "## Learner", "", "| figure | value |", "|---|---|"]
+        lag, ratio, tl = learner["policy_lag"], learner["replay_ratio"], learner["transport_latency_ms"]
+        rows = [
+            ("transitions received", learner["transitions_received"]),
+            ("transitions rejected", learner["transitions_rejected"]),
+            ("transitions lost", summary.get("transitions_lost", "n/a")),
+            ("updates", learner["updates"]),
+            ("updates/s (update time only)", learner["updates_per_s"]),
+            ("replay ratio configured / achieved", f"{ratio['configured']:.4g} / {ratio['achieved']:.4g}"),
+            ("weight versions published", learner["weight_versions_published"]),
+            ("policy lag mean / max (versions)", f"{lag['mean']:.2f} / {lag['max']}"),
+            ("transition publish-to-receive p50 / p99 (ms)", f"{tl['p50']:.2f} / {tl['p99']:.2f}"),
+        ]
+        lines += [f"| {k} | {v} |" for k, v in rows]
+    budget = summary.get("budget")
+    if budget:
+        lines += ["", "## Budget", "", f"samples sent: {budget['samples_sent']} ({budget['resample']} resampling); "
+                  f"presets: " + ", ".join(f"{a}={p}" for a, p in sorted(budget["presets"].items()))]
+    return "\n".join(lines) + "\n"
+
+
+def write(folder: Path, summary: dict[str, Any]) -> None:
+    write_json_atomic(folder / "summary.json", summary)
+    (folder / "summary.md").write_text(markdown(summary))
