@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
@@ -33,7 +34,7 @@ from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
 from modec.settings import RunSettings
 from modec.telemetry import RerunTelemetry
-from modec.transport import ZenohTransport, zenoh_config
+from modec.transport import Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode
 from modec.wire.models import ActorStats, LearnerStats
 
@@ -242,6 +243,22 @@ class Progress:
         return sum(a.transitions_sent for a in self.actors.values())
 
 
+def wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return predicate()
+
+
+def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscription) -> bool:
+    """True once the learner reports every transition the finished actors sent."""
+    progress.take(actor_sub.drain(), learner_sub.drain())
+    sent = progress.sent_total()
+    return sent is not None and progress.learner is not None and progress.learner.transitions_received >= sent
+
+
 def run_up(s: UpSettings) -> int:
     """Run the whole system; return the exit code."""
     configure_logging(s.log_level)
@@ -266,7 +283,6 @@ def run_up(s: UpSettings) -> int:
         learner_sub = transport.subscribe(keys.learner_stats())
         fleet.start(endpoints)
         last_print = 0.0
-        drain_started: float | None = None
         try:
             while not fleet.stop.wait(0.25):
                 progress.take(actor_sub.drain(), learner_sub.drain())
@@ -281,15 +297,13 @@ def run_up(s: UpSettings) -> int:
                     code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
                     print(f"\nmodec up: {reason}; last lines of {child.log_path}:\n{child.tail()}", file=sys.stderr)
                     break
-                actors = [c for c in fleet.children if c.role == "actor"]
-                if all(c.process.poll() == 0 for c in actors):
-                    drain_started = drain_started or now
-                    sent = progress.sent_total()
-                    received = progress.learner.transitions_received if progress.learner else -1
-                    if (sent is not None and received >= sent) or now - drain_started > s.drain_timeout_s:
-                        break
+                if all(c.process.poll() == 0 for c in fleet.children if c.role == "actor"):
+                    break
             else:
                 code, reason = 130, "interrupted"
+            # actors first (each flushes its last batch), then let the learner receive everything
+            fleet.terminate({"actor"})
+            wait_until(lambda: _drained(progress, actor_sub, learner_sub), s.drain_timeout_s)
         finally:
             if interactive:
                 print()

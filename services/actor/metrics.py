@@ -17,7 +17,7 @@ class ActorMetrics:
         self.telemetry, self.actor_id = telemetry, actor_id
         self._columns: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
         self.total_latency_ms: list[float] = []
-        self.weight_apply_ms: list[float] = []
+        self.weight_apply_ms: dict[int, float] = {}  # version -> publish-to-apply delay
 
     def _add(self, group: str, metric: str, step: int, value: float) -> None:
         steps, values = self._columns[entity("actor", self.actor_id, group, metric)]
@@ -38,7 +38,8 @@ class ActorMetrics:
 
     def weights_applied(self, env_step: int, version: int, delay_ms: float) -> None:
         self._add("weights", "policy_version", env_step, version)
-        self.weight_apply_ms.append(delay_ms)
+        self._add("weights", "apply_delay_ms", env_step, delay_ms)
+        self.weight_apply_ms[version] = delay_ms
 
     def flush(self) -> None:
         for path, (steps, values) in self._columns.items():

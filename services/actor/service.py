@@ -69,6 +69,7 @@ class ActorService:
         self.weight_versions_applied = 0
         self.rejected = 0
         self.credit_wait_s = 0.0
+        self.stepping_s = 0.0  # from the first step to the last, credit waits included
 
     # ---------------------------------------------------------------- learner messages
     def _apply_weights(self, weights_sub) -> None:
@@ -200,6 +201,7 @@ class ActorService:
                     self._publish_stats(done=False)
                     self.metrics.flush()
                     last_stats = time.monotonic()
+            self.stepping_s = time.monotonic() - wall_start
             self._publish()
             self._publish_stats(done=True)
         finally:
@@ -211,7 +213,8 @@ class ActorService:
         return self.summary(time.monotonic() - started)
 
     def summary(self, elapsed_s: float) -> dict:
-        apply = np.asarray(self.metrics.weight_apply_ms or [0.0])
+        delays = self.metrics.weight_apply_ms
+        apply = np.asarray(list(delays.values()) or [0.0])
         return {
             "actor_id": self.s.actor_id,
             "device": self.s.device,
@@ -229,11 +232,13 @@ class ActorService:
             "final_policy_version": self.policy_version,
             "weight_apply_delay_ms": {"p50": round(float(np.percentile(apply, 50)), 3),
                                       "max": round(float(apply.max()), 3)},
+            "weight_apply_delay_by_version": {str(v): round(d, 3) for v, d in delays.items()},
             "budget_samples_received": self.budget.received,
             "budget_default_steps": self.budget.default_steps,
             "budget_preset": self.budget.preset,
             "messages_rejected": self.rejected + self.budget.rejected,
             "credit_wait_s": round(self.credit_wait_s, 3),
             "elapsed_s": round(elapsed_s, 3),
-            "env_steps_per_s": round(self.rollout.env_step / max(elapsed_s, 1e-9), 2),
+            "stepping_s": round(self.stepping_s, 3),
+            "env_steps_per_s": round(self.rollout.env_step / max(self.stepping_s, 1e-9), 2),
         }

@@ -31,6 +31,8 @@ class Ingest:
         self.lag_sum = 0
         self.lag_max = 0
         self.lag_count = 0
+        self.first_at: float | None = None  # arrival of the first and the last batch
+        self.last_at = 0.0
 
     def accept(self, sample: Sample, policy_version: int) -> TransitionBatch | None:
         try:
@@ -56,7 +58,10 @@ class Ingest:
         self._next_seq[batch.actor_id] = batch.seq + 1
         self.received[batch.actor_id] += batch.size
         self.batches[batch.actor_id] += 1
-        self.transport_ms.append(((sample.received_at or time.time()) - batch.sent_at) * 1e3)
+        arrived = sample.received_at or time.time()
+        self.transport_ms.append((arrived - batch.sent_at) * 1e3)
+        self.first_at = arrived if self.first_at is None else self.first_at
+        self.last_at = arrived
         lag = policy_version - batch.policy_version
         self.lag_sum += int(lag.sum())
         self.lag_max = max(self.lag_max, int(lag.max()))
@@ -75,3 +80,10 @@ class Ingest:
             return {"p50": 0.0, "p99": 0.0}
         p50, p99 = np.percentile(np.asarray(self.transport_ms), [50, 99])
         return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+    def msgs_per_s(self) -> float:
+        """Transition messages per second between the first and the last arrival."""
+        n = sum(self.batches.values())
+        if self.first_at is None or n < 2 or self.last_at <= self.first_at:
+            return 0.0
+        return (n - 1) / (self.last_at - self.first_at)

@@ -223,6 +223,7 @@ class LearnerService:
             "final_policy_version": self.version,
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
             "transport_latency_ms": self.ingest.transport_percentiles(),
+            "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),
             "replay_size": len(self.replay),
             "sac_preset": self.s.sac_preset,
             "resumed_from_updates": self.resumed_from,

@@ -1,6 +1,10 @@
 """How many SAC updates a second this machine does, on random data (sizes the presets' ratios).
 
-    python -m modec.sac.bench --threads 1 2 --batch 60 128 256 --seconds 5
+    python -m modec.sac.bench --threads 1 --batch 60 128 256 --seconds 5
+
+Measured on the 2-core CPU: with 2 torch threads, any other busy process (an actor) makes OpenMP's
+spin-waiting collapse the update rate (4 updates/s instead of 90 at batch 256); beside actors use
+1 thread, or set OMP_WAIT_POLICY=PASSIVE before torch starts.
 """
 
 from __future__ import annotations
@@ -89,22 +93,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small", help="SAC preset to start from")
     parser.add_argument("--batch", type=int, nargs="+", default=[60, 128, 256])
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (one per process)")
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--obs-dim", type=int, default=49)
     parser.add_argument("--action-dim", type=int, default=4)
     args = parser.parse_args(argv)
-    for threads in args.threads:
-        torch.set_num_threads(threads)
-        for batch_size in args.batch:
-            config = SACConfig.preset(args.preset).replace(batch_size=batch_size)
-            result = measure_updates_per_s(
-                config=config,
-                obs_dim=args.obs_dim,
-                action_dim=args.action_dim,
-                seconds=args.seconds,
-            )
-            sys.stdout.write(json.dumps({"threads": threads, **result}) + "\n")
+    torch.set_num_threads(args.threads)
+    for batch_size in args.batch:
+        config = SACConfig.preset(args.preset).replace(batch_size=batch_size)
+        result = measure_updates_per_s(
+            config=config, obs_dim=args.obs_dim, action_dim=args.action_dim, seconds=args.seconds
+        )
+        sys.stdout.write(json.dumps({"threads": args.threads, **result}) + "\n")
 
 
 if __name__ == "__main__":

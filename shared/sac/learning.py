@@ -1,4 +1,4 @@
-"""Soft actor-critic with twin Q, soft target updates and a learned temperature, one update at a time.
+"""Soft actor-critic: twin Q, soft target updates and a learned temperature, one update at a time.
 
 Follows CleanRL's ``sac_continuous_action.py``. On this CPU an update is bound by how many ops it
 dispatches, not by arithmetic, so the two Q-networks are one batched network, the optimisers are
@@ -109,14 +109,18 @@ class SAC:
 
         ``minibatch``: obs (B, obs_dim), action (B, action_dim), reward (B,), next_obs, and
         terminated (B,) bool. Only ``terminated`` cuts bootstrapping; truncation must not.
+        Returns critic_loss, actor_loss, alpha_loss, alpha (the value this update used),
+        entropy (-mean log pi of the fresh actions) and q_mean.
         """
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
         if reward.dim() != 1 or terminated.shape != reward.shape:
-            raise ValueError(f"reward {reward.shape} and terminated {terminated.shape} must be (B,)")
+            raise ValueError(
+                f"reward {reward.shape} and terminated {terminated.shape} must be (B,)"
+            )
         alpha = self.log_alpha.detach().exp()
 
-        # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh next action.
+        # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
         with torch.no_grad():
             next_action, next_log_prob = sample_action(*self.actor(next_obs), self.generator)
             next_q = torch.amin(self.critic_target(next_obs, next_action), dim=0)
@@ -189,7 +193,9 @@ class SAC:
 
 def policy_state_bytes(actor: nn.Module) -> bytes:
     """The actor's weights as safetensors bytes: what the learner publishes to actors."""
-    return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
+    return safetensors.torch.save(
+        {k: v.detach().contiguous() for k, v in actor.state_dict().items()}
+    )
 
 
 def load_policy_state(actor: nn.Module, data: bytes) -> None:

@@ -91,7 +91,7 @@ class ReplayBuffer:
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the filled rows, the write position and the sampler state to one .npz, atomically."""
+        """Write the filled rows, write position and sampler state to one .npz file, atomically."""
         header = {
             "format": FORMAT_VERSION,
             "capacity": self.capacity,

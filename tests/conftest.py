@@ -1,0 +1,60 @@
+"""Shared fixtures: free loopback ports, Zenoh peers, and Rerun/Mesa state kept out of $HOME."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from modec.transport import ZenohTransport, zenoh_config
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_dirs(tmp_path_factory: pytest.TempPathFactory) -> None:
+    home = tmp_path_factory.mktemp("xdg")
+    for var in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
+        os.environ[var] = str(home)
+    os.environ["MESA_SHADER_CACHE_DIR"] = str(home / "mesa")
+
+
+def free_ports(n: int) -> list[int]:
+    sockets = [socket.socket() for _ in range(n)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+@pytest.fixture
+def zenoh_mesh() -> Iterator[Callable[[int], list[ZenohTransport]]]:
+    """``mesh(n)``: n Zenoh peers on loopback, multicast off, each connected to the earlier ones."""
+    opened: list[ZenohTransport] = []
+
+    def mesh(n: int) -> list[ZenohTransport]:
+        endpoints = [f"tcp/127.0.0.1:{p}" for p in free_ports(n)]
+        for i in range(n):
+            opened.append(ZenohTransport(zenoh_config("peer", listen=[endpoints[i]], connect=endpoints[:i])))
+        return opened[-n:]
+
+    try:
+        yield mesh
+    finally:
+        for transport in reversed(opened):
+            transport.close()
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 0.02) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` seconds pass; return its last value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()

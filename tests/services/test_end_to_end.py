@@ -1,0 +1,119 @@
+"""Budget + learner + two actors in one pytest process, over real Zenoh peers and real Meta-World."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import wait_until
+
+from modec.budget import ConstraintStream, get_preset
+from modec.policies.networks import ModularNetConfig
+from modec.telemetry import RecordingTelemetry
+from modec_services.actor.service import ActorService
+from modec_services.actor.settings import ActorSettings
+from modec_services.budget.service import BudgetService
+from modec_services.budget.settings import BudgetSettings
+from modec_services.learner.service import LearnerService
+from modec_services.learner.settings import LearnerSettings
+
+TASKS = "reach-v3,button-press-v3"
+NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))
+STEPS = 300
+
+
+class Running:
+    """A service's ``run(stop)`` on a thread, its result or exception kept."""
+
+    def __init__(self, service) -> None:
+        self.stop = threading.Event()
+        self.result: dict | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(service,), daemon=True)
+        self.thread.start()
+
+    def _run(self, service) -> None:
+        try:
+            self.result = service.run(self.stop)
+        except BaseException as exc:  # handed to the test thread
+            self.error = exc
+
+    def finish(self, timeout: float = 60.0) -> dict:
+        self.stop.set()
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "service did not stop"
+        if self.error is not None:
+            raise self.error
+        assert self.result is not None
+        return self.result
+
+
+@pytest.fixture
+def fleet(zenoh_mesh, tmp_path: Path):
+    budget_t, learner_t, actor_a_t, actor_b_t = zenoh_mesh(4)
+    common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False}
+    budget = BudgetService(BudgetSettings(**common), budget_t, RecordingTelemetry())
+    learner_settings = LearnerSettings(**common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64)
+    learner = LearnerService(learner_settings, learner_t, RecordingTelemetry())
+    actors, telemetry = [], {}
+    for index, (device, transport) in enumerate([("orin", actor_a_t), ("nano", actor_b_t)]):
+        actor_id = f"{device}-{index}"
+        telemetry[actor_id] = RecordingTelemetry()
+        settings = ActorSettings(
+            **common, actor_id=actor_id, device=device, tasks=TASKS, actor_index=index, n_actors=2,
+            steps=STEPS, max_episode_steps=100, transition_batch=16, net=NET, weights_timeout_s=30,
+        )
+        actors.append(ActorService(settings, transport, telemetry[actor_id]))
+    return budget, learner, actors, telemetry
+
+
+def test_fleet_trains_end_to_end(fleet) -> None:
+    budget, learner, actors, telemetry = fleet
+    running_budget, running_learner = Running(budget), Running(learner)
+    running_actors = [Running(a) for a in actors]
+    for r in running_actors:
+        r.thread.join(180)
+        assert not r.thread.is_alive(), "actor did not finish its steps"
+    summaries = [r.finish() for r in running_actors]
+    sent = sum(s["transitions_sent"] for s in summaries)
+    assert wait_until(lambda: learner.ingest.total >= sent, timeout=30)
+    learner_summary = running_learner.finish()
+    budget_summary = running_budget.finish()
+
+    # the learner received exactly the transitions sent, actor by actor, none rejected or missing
+    assert sent == 2 * STEPS
+    assert learner_summary["transitions_received"] == sent
+    assert learner_summary["transitions_received_by_actor"] == {s["actor_id"]: s["transitions_sent"] for s in summaries}
+    assert learner_summary["transitions_rejected"] == 0
+    assert learner_summary["batches_missing"] == 0
+    # flow control held the replay ratio (tiny preset: 0.5 updates per step)
+    assert learner_summary["updates"] == pytest.approx(0.5 * sent, abs=2)
+
+    for s in summaries:
+        assert s["env_steps"] == STEPS
+        # actors applied new weight versions published by the learner
+        assert s["weight_versions_applied"] >= 3
+        assert s["final_policy_version"] > 0
+        assert s["final_policy_version"] <= learner_summary["final_policy_version"]
+
+    # constraints reached the actors: the constraints they logged are the budget service's stream
+    for actor_id, s in zip(["orin-0", "nano-1"], summaries, strict=True):
+        assert s["budget_default_steps"] == 0
+        preset = budget_summary["presets"][actor_id]
+        expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(0, STEPS, 1.0)
+        logged = [v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]]
+        np.testing.assert_allclose(logged, expected, rtol=1e-6)
+    assert budget_summary["samples_sent"] >= 2 * STEPS
+    assert budget_summary["presets"] == {"orin-0": "orin-12-2", "nano-1": "nano-36-8"}
+
+    # every component of the latency breakdown and the episode curves were logged per step
+    for actor_id in ("orin-0", "nano-1"):
+        series = telemetry[actor_id].series
+        for component in ("encoder", "selection", "adapter", "base", "total"):
+            assert len(series[f"actor/{actor_id}/latency/{component}_ms"]) == STEPS
+        assert len(series[f"actor/{actor_id}/episode/return"]) == STEPS // 100
+    # the learner's transitions carry lag information and it was measured
+    assert learner_summary["policy_lag"]["max"] >= 0
+    assert (Path(learner.checkpoint_dir) / "checkpoint.json").exists()

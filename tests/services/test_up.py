@@ -1,0 +1,97 @@
+"""``modec up`` as a user runs it: separate OS processes, Zenoh peers on loopback, files out."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from conftest import wait_until
+
+MODEC = [sys.executable, "-m", "modec_services.cli"]
+SMALL = ["--tasks", "reach-v3,button-press-v3", "--sac-preset", "tiny", "--transition-batch", "16"]
+
+
+def processes_of(run_id: str) -> list[int]:
+    """Live processes whose command line names ``run_id``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if run_id.encode() in cmdline and int(entry.name) != os.getpid():
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [*MODEC, "up", "--steps", "150", "--devices", "orin,host", "--run-id", "up-test", "--out", str(out), *SMALL],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run_id"] == "up-test"
+    assert summary["status"] == "finished"
+    assert [a["actor_id"] for a in summary["actors"]] == ["host-0", "orin-0"]
+    for actor in summary["actors"]:
+        assert actor["env_steps"] == 150
+        assert actor["transitions_sent"] == 150
+        assert set(actor["latency_ms"]) == {"p50", "p95", "p99"}
+        assert actor["weight_versions_applied"] >= 1
+        for key in ("device", "deadline_misses", "episodes", "success_rate"):
+            assert key in actor
+    host = next(a for a in summary["actors"] if a["device"] == "host")
+    assert 0 < host["latency_ms"]["p50"] < 50  # real wall time of a small network on this CPU
+    learner = summary["learner"]
+    assert learner["transitions_received"] == 300
+    assert learner["transitions_rejected"] == 0
+    assert learner["weight_versions_published"] >= 2
+    assert set(learner["policy_lag"]) == {"mean", "max"}
+    assert summary["budget"]["samples_sent"] >= 300
+    assert summary["transitions_lost"] == 0
+    assert "| orin-0 | orin | 150 |" in (out / "summary.md").read_text()
+    assert "| orin-0 | orin | 150 |" in result.stdout  # the summary table is printed too
+    rrds = sorted(p.name for p in (out / "rerun").glob("*.rrd"))
+    assert rrds == ["actor-host-0.rrd", "actor-orin-0.rrd", "budget-main.rrd", "learner-main.rrd", "up-main.rrd"]
+    rerun = Path(sys.executable).parent / "rerun"
+    verify = subprocess.run([str(rerun), "rrd", "verify", *map(str, (out / "rerun").glob("*.rrd"))],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    assert processes_of("up-test") == []  # every child reaped
+
+
+def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [*MODEC, "up", "--steps", "1000000", "--devices", "orin", "--run-id", "up-sigterm", "--out", str(out), *SMALL],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        # wait until the learner has received transitions, i.e. the whole system is running
+        log = out / "logs" / "learner.log"
+        assert wait_until(lambda: processes_of("up-sigterm") and log.exists(), timeout=60)
+        rrd = out / "rerun" / "actor-orin-0.rrd"
+        assert wait_until(lambda: rrd.exists() and rrd.stat().st_size > 2000, timeout=120)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert summary["exit_codes"] == {"budget": 0, "learner": 0, "orin-0": 0}
+    actor = summary["actors"][0]
+    assert 0 < actor["env_steps"] < 1000000
+    # what the actor sent before stopping reached the learner
+    assert summary["learner"]["transitions_received"] == actor["transitions_sent"]
+    time.sleep(0)  # nothing left running
+    assert processes_of("up-sigterm") == []
