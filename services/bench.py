@@ -69,8 +69,16 @@ def fleet(s: BenchSettings) -> dict:
 
     folder = s.out / "fleet"
     up = UpSettings(
-        run_id=f"bench-{int(time.time())}", out=folder, steps=s.fleet_steps, devices=["orin"] * s.actors,
-        tasks=s.tasks, policy=s.policy, sac_preset=s.sac_preset, flow_control=False, rerun=False, seed=s.seed,
+        run_id=f"bench-{int(time.time())}",
+        out=folder,
+        steps=s.fleet_steps,
+        devices=["orin"] * s.actors,
+        tasks=s.tasks,
+        policy=s.policy,
+        sac_preset=s.sac_preset,
+        flow_control=False,
+        rerun=False,
+        seed=s.seed,
     )
     code = run_up(up)
     summary = json.loads((folder / "summary.json").read_text())
@@ -136,13 +144,23 @@ def table(r: dict) -> str:
         (f"fleet env steps/s, {f['actors']} actors + learner, total", f["steps_per_s_total"]),
         ("fleet env steps/s per actor", f["steps_per_s_per_actor"]),
         ("fleet per actor / raw", r["fleet_to_raw_per_process"]),
-        ("transition publish-to-receive p50 / p99 (ms)", f"{f['transport_latency_ms']['p50']} / {f['transport_latency_ms']['p99']}"),
+        (
+            "transition publish-to-receive p50 / p99 (ms)",
+            f"{f['transport_latency_ms']['p50']} / {f['transport_latency_ms']['p99']}",
+        ),
         ("transition messages/s at the learner", f["transition_msgs_per_s"]),
         ("transitions lost", f["transitions_lost"]),
-        ("weight version reaches every actor p50 / p99 (ms)", f"{w['p50']} / {w['p99']} ({w['versions']} versions)"),
+        (
+            "weight version reaches every actor p50 / p99 (ms)",
+            f"{w['p50']} / {w['p99']} ({w['versions']} versions)",
+        ),
     ]
     for threads, figures in ((k, v) for k, v in r["sac"].items() if k.startswith("threads_")):
-        rows.append((f"SAC updates/s, batch {r['sac']['batch_size']}, {threads.split('_')[1]} thread(s)",
-                     round(figures["updates_per_s"], 1)))
+        rows.append(
+            (
+                f"SAC updates/s, batch {r['sac']['batch_size']}, {threads.split('_')[1]} thread(s)",
+                round(figures["updates_per_s"], 1),
+            )
+        )
     width = max(len(k) for k, _ in rows)
     return "\n".join(["| figure | value |", "|---|---|"] + [f"| {k:<{width}} | {v} |" for k, v in rows])

@@ -69,7 +69,10 @@ class Modec(BaseSettings):
     """modec: deadline-aware robot-control policies, trained by a fleet of emulated embedded devices."""
 
     model_config = SettingsConfigDict(
-        cli_prog_name="modec", cli_kebab_case=True, cli_implicit_flags=True, cli_use_class_docs_for_groups=True
+        cli_prog_name="modec",
+        cli_kebab_case=True,
+        cli_implicit_flags=True,
+        cli_use_class_docs_for_groups=True,
     )
 
     up: CliSubCommand[UpCommand] = Field(description="run everything on this machine (the main job)")
@@ -83,8 +86,13 @@ class Modec(BaseSettings):
 
 
 COMMANDS = ("up", "actor", "learner", "budget", "bench")
-SETTINGS = {"up": UpSettings, "actor": ActorSettings, "learner": LearnerSettings,
-            "budget": BudgetSettings, "bench": BenchSettings}
+SETTINGS = {
+    "up": UpSettings,
+    "actor": ActorSettings,
+    "learner": LearnerSettings,
+    "budget": BudgetSettings,
+    "bench": BenchSettings,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -97,7 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValidationError as exc:
         for error in exc.errors():
             where = ".".join(str(p) for p in error["loc"][1:]) or str(error["loc"][0])
-            print(f"modec: bad setting {where!r}: {error['msg']} (got {error.get('input')!r})", file=sys.stderr)
+            print(
+                f"modec: bad setting {where!r}: {error['msg']} (got {error.get('input')!r})",
+                file=sys.stderr,
+            )
         return 2
     except ConfigError as exc:
         print(f"modec: {exc}", file=sys.stderr)

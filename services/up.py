@@ -32,7 +32,7 @@ from modec.devices import PROFILES
 from modec.errors import ConfigError, WireError
 from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
-from modec.settings import RunSettings
+from modec.settings import RunSettings, check_policy, check_sac_preset, check_tasks
 from modec.telemetry import RerunTelemetry
 from modec.transport import Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode
@@ -47,18 +47,30 @@ class UpSettings(RunSettings):
     model_config = SettingsConfigDict(env_prefix="MODEC_UP_")
 
     run_id: str = Field(default="", description="run id (default: <date>-<time>-<random>)")
-    steps: int = Field(default=4000, ge=1, description="environment steps per actor, then stop")
-    devices: list[str] = Field(default=["nano", "xavier", "orin"], description="one actor per entry: nano, xavier, orin, host")
-    tasks: str = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list; split over the actors")
+    steps: int = Field(default=10000, ge=1, description="environment steps per actor, then stop")
+    devices: list[str] = Field(
+        default=["nano", "xavier", "orin"],
+        description="one actor per entry: nano, xavier, orin, host",
+    )
+    tasks: str = Field(
+        default="seed10",
+        description="task set: seed10, mt10, mt50 or a comma list; split over the actors",
+    )
     policy: str = Field(default="static", description="policy the actors run and the learner trains")
     sac_preset: str = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
-    resample: Literal["step", "episode"] = Field(default="step", description="new constraint every step or every episode")
+    resample: Literal["step", "episode"] = Field(
+        default="step", description="new constraint every step or every episode"
+    )
     budget_presets: dict[str, str] = Field(default_factory=dict, description="budget preset per device or actor id")
     realtime: bool = Field(default=False, description="pace actors to their emulated clock")
     flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
     transition_batch: int = Field(default=64, ge=1, description="transitions per message")
     host: str = Field(default="127.0.0.1", description="loopback address the peers listen on")
-    drain_timeout_s: float = Field(default=60.0, gt=0, description="how long the learner may take to receive the last transitions")
+    drain_timeout_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="how long the learner may take to receive the last transitions",
+    )
 
     @field_validator("run_id")
     @classmethod
@@ -74,6 +86,21 @@ class UpSettings(RunSettings):
             if device not in PROFILES:
                 raise ConfigError(f"unknown device {device!r} in --devices; choose from {', '.join(PROFILES)}")
         return value
+
+    @field_validator("tasks")
+    @classmethod
+    def _tasks(cls, value: str) -> str:
+        return check_tasks(value)
+
+    @field_validator("policy")
+    @classmethod
+    def _policy(cls, value: str) -> str:
+        return check_policy(value)
+
+    @field_validator("sac_preset")
+    @classmethod
+    def _sac_preset(cls, value: str) -> str:
+        return check_sac_preset(value)
 
     @field_validator("budget_presets")
     @classmethod
@@ -158,8 +185,12 @@ class Fleet:
         log_file = log_path.open("w")
         command = [sys.executable, "-m", "modec_services.cli", role, *args]
         process = subprocess.Popen(
-            command, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, preexec_fn=_die_with_parent,
+            command,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
         )
         self.children.append(Child(name, role, process, log_path, log_file))
 
@@ -169,18 +200,38 @@ class Fleet:
         common = self._common()
 
         def zenoh(index: int) -> list[str]:
-            return _flag("zenoh", {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]})
+            return _flag(
+                "zenoh",
+                {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]},
+            )
 
-        self._spawn("budget", "budget", common + zenoh(1) + _flag("resample", s.resample)
-                    + _flag("presets", s.budget_presets))
-        self._spawn("learner", "learner", common + zenoh(2) + _flag("tasks", s.tasks) + _flag("policy", s.policy)
-                    + _flag("sac_preset", s.sac_preset))
+        self._spawn(
+            "budget",
+            "budget",
+            common + zenoh(1) + _flag("resample", s.resample) + _flag("presets", s.budget_presets),
+        )
+        self._spawn(
+            "learner",
+            "learner",
+            common + zenoh(2) + _flag("tasks", s.tasks) + _flag("policy", s.policy) + _flag("sac_preset", s.sac_preset),
+        )
         for i, (actor_id, device) in enumerate(zip(self.actor_ids, s.devices, strict=True)):
-            self._spawn(actor_id, "actor", common + zenoh(3 + i) + _flag("actor_id", actor_id) + _flag("device", device)
-                        + _flag("tasks", s.tasks) + _flag("policy", s.policy) + _flag("actor_index", i)
-                        + _flag("n_actors", len(s.devices)) + _flag("steps", s.steps)
-                        + _flag("realtime", s.realtime) + _flag("flow_control", s.flow_control)
-                        + _flag("transition_batch", s.transition_batch))
+            self._spawn(
+                actor_id,
+                "actor",
+                common
+                + zenoh(3 + i)
+                + _flag("actor_id", actor_id)
+                + _flag("device", device)
+                + _flag("tasks", s.tasks)
+                + _flag("policy", s.policy)
+                + _flag("actor_index", i)
+                + _flag("n_actors", len(s.devices))
+                + _flag("steps", s.steps)
+                + _flag("realtime", s.realtime)
+                + _flag("flow_control", s.flow_control)
+                + _flag("transition_batch", s.transition_batch),
+            )
 
     def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
         targets = [c for c in self.children if c.role in roles and c.process.poll() is None]
@@ -253,10 +304,15 @@ def wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
 
 
 def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscription) -> bool:
-    """True once the learner reports every transition the finished actors sent."""
+    """True once the learner reports every transition the finished actors sent, and its due updates."""
     progress.take(actor_sub.drain(), learner_sub.drain())
-    sent = progress.sent_total()
-    return sent is not None and progress.learner is not None and progress.learner.transitions_received >= sent
+    sent, learner = progress.sent_total(), progress.learner
+    return (
+        sent is not None
+        and learner is not None
+        and learner.transitions_received >= sent
+        and learner.updates >= learner.updates_due
+    )
 
 
 def run_up(s: UpSettings) -> int:
@@ -273,7 +329,10 @@ def run_up(s: UpSettings) -> int:
     telemetry = open_telemetry(settings_for_telemetry, "up", "main")
     if isinstance(telemetry, RerunTelemetry):
         telemetry.send_blueprint(fleet.actor_ids)
-    print(f"modec up: run {fleet.run_id} -> {fleet.folder} ({len(s.devices)} actors x {s.steps} steps)", flush=True)
+    print(
+        f"modec up: run {fleet.run_id} -> {fleet.folder} ({len(s.devices)} actors x {s.steps} steps)",
+        flush=True,
+    )
     started = time.monotonic()
     code, reason = 0, "finished"
     progress = Progress(fleet.actor_ids)
@@ -289,13 +348,20 @@ def run_up(s: UpSettings) -> int:
                 now = time.monotonic()
                 if now - last_print >= (1.0 if interactive else 10.0):
                     line = progress.line(now - started)
-                    print(("\r" + line + "\033[K") if interactive else line, end="" if interactive else "\n", flush=True)
+                    print(
+                        ("\r" + line + "\033[K") if interactive else line,
+                        end="" if interactive else "\n",
+                        flush=True,
+                    )
                     last_print = now
                 failed = [c for c in fleet.children if c.process.poll() not in (None, 0)]
                 if failed:
                     child = failed[0]
                     code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
-                    print(f"\nmodec up: {reason}; last lines of {child.log_path}:\n{child.tail()}", file=sys.stderr)
+                    print(
+                        f"\nmodec up: {reason}; last lines of {child.log_path}:\n{child.tail()}",
+                        file=sys.stderr,
+                    )
                     break
                 if all(c.process.poll() == 0 for c in fleet.children if c.role == "actor"):
                     break
@@ -312,12 +378,18 @@ def run_up(s: UpSettings) -> int:
             learner_sub.close()
             telemetry.close()
     summary = run_summary.collect(
-        fleet.folder, fleet.run_id,
-        {"status": reason, "wall_s": round(time.monotonic() - started, 2),
-         "exit_codes": {c.name: c.process.returncode for c in fleet.children}},
+        fleet.folder,
+        fleet.run_id,
+        {
+            "status": reason,
+            "wall_s": round(time.monotonic() - started, 2),
+            "exit_codes": {c.name: c.process.returncode for c in fleet.children},
+        },
     )
     run_summary.write(fleet.folder, summary)
     print(run_summary.markdown(summary))
-    print(f"results: {fleet.folder / 'summary.json'}, {fleet.folder / 'summary.md'}; "
-          f"Rerun: rerun {fleet.folder / 'rerun'}/*.rrd")
+    print(
+        f"results: {fleet.folder / 'summary.json'}, {fleet.folder / 'summary.md'}; "
+        f"Rerun: rerun {fleet.folder / 'rerun'}/*.rrd"
+    )
     return code

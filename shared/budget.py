@@ -7,6 +7,7 @@ measured full-network latency. Samples are clipped to mean +/- 2 std (Table A.13
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Literal
@@ -94,7 +95,8 @@ class ConstraintStream:
 
     def __init__(self, distribution: ConstraintDistribution, seed: int, actor_id: str) -> None:
         self.distribution = distribution
-        self._key = [seed, *actor_id.encode()]
+        # fixed-length entropy: a digest of the id, so no two ids (e.g. "1" and "10") share blocks
+        self._key = [seed, int.from_bytes(hashlib.sha256(actor_id.encode()).digest()[:8], "little")]
 
     def _block(self, index: int, full_latency_ms: float) -> np.ndarray:
         rng = np.random.default_rng([*self._key, index])

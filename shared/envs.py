@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from modec.errors import ConfigError, ModecError
 
 __all__ = [
@@ -196,8 +197,7 @@ class MultiTaskEnv:
             or not 0 < max_episode_steps <= META_WORLD_MAX_STEPS
         ):
             raise ConfigError(
-                f"max_episode_steps must be an int in [1, {META_WORLD_MAX_STEPS}], "
-                f"got {max_episode_steps!r}"
+                f"max_episode_steps must be an int in [1, {META_WORLD_MAX_STEPS}], got {max_episode_steps!r}"
             )
         self.task_names: tuple[str, ...] = names
         self.task_ids: tuple[int, ...] = ids
@@ -274,9 +274,7 @@ class MultiTaskEnv:
         act = np.asarray(action, dtype=np.float32)
         if act.shape != (ACTION_DIM,) or not np.isfinite(act).all():
             raise ModecError(f"action must be finite with shape ({ACTION_DIM},), got {action!r}")
-        state, reward, terminated, truncated, info = self._envs[self.task_id].step(
-            np.clip(act, -1.0, 1.0)
-        )
+        state, reward, terminated, truncated, info = self._envs[self.task_id].step(np.clip(act, -1.0, 1.0))
         self._steps += 1
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
         terminated = bool(terminated)

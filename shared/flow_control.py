@@ -9,6 +9,7 @@ the buffer, and neither side waits on the other (updates are due only once steps
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 
@@ -25,7 +26,9 @@ class CreditController:
 
     def allowed_total(self, updates: int, n_active: int) -> float:
         """Env steps the fleet may have collected, given ``updates`` done so far."""
-        return max(float(self.learning_starts), updates / self.replay_ratio) + self.chunk * n_active
+        # headroom: a chunk per actor, plus the steps one update needs (else a tiny chunk deadlocks)
+        headroom = self.chunk * n_active + math.ceil(1 / self.replay_ratio)
+        return max(float(self.learning_starts), updates / self.replay_ratio) + headroom
 
     def updates_due(self, received_total: int, buffer_size: int) -> int:
         """Total updates that should have been done once ``received_total`` steps arrived."""
@@ -39,14 +42,15 @@ class CreditController:
         outstanding = sum(max(0, self.granted.get(a, 0) - received.get(a, 0)) for a in active)
         budget = allowed - sum(received.values()) - outstanding
         changed: dict[str, int] = {}
-        # the actor with the least credit left goes first, so no actor starves
-        for actor in sorted(active, key=lambda a: self.granted.get(a, 0) - received.get(a, 0)):
+        # the actor granted least so far goes first, so every actor progresses at the same pace
+        for actor in sorted(active, key=lambda a: (self.granted.get(a, 0), a)):
             left = max(0, self.granted.get(actor, 0) - received.get(actor, 0))
-            if left >= self.chunk // 2:
+            if left >= max(1, self.chunk // 2):
                 continue
-            give = min(self.chunk - left, int(budget))
-            if give <= 0:
-                break
+            want = self.chunk - left
+            give = min(want, int(budget))
+            if give < min(want, max(1, self.chunk // 4)):
+                break  # too little to be worth a message: wait until the learner catches up
             self.granted[actor] = max(self.granted.get(actor, 0), received.get(actor, 0)) + give
             budget -= give
             changed[actor] = self.granted[actor]

@@ -9,15 +9,13 @@ import re
 from dataclasses import dataclass
 
 ROOT = "modec"
-_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+_CHUNK = re.compile(r"[A-Za-z0-9_\-.]+")
 
 
 def check_chunk(value: str, what: str) -> str:
     """Return ``value`` if it is a single safe key chunk, else raise ValueError naming ``what``."""
-    if not _CHUNK.match(value):
-        raise ValueError(
-            f"{what} {value!r} must be non-empty and use only letters, digits, '_', '-' or '.'"
-        )
+    if not _CHUNK.fullmatch(value):
+        raise ValueError(f"{what} {value!r} must be non-empty and use only letters, digits, '_', '-' or '.'")
     return value
 
 

@@ -66,9 +66,7 @@ class Rollout:
         self.episode_started = False
         decision = self.policy.act(self.obs, constraint_ms)
         latency = self.device.charge(decision.trace, self.rng)
-        action, missed = apply_deadline(
-            decision.action, self.previous_action, latency.total_ms, constraint_ms
-        )
+        action, missed = apply_deadline(decision.action, self.previous_action, latency.total_ms, constraint_ms)
         task_id = self.env.task_id
         result = self.env.step(action)
         record = StepRecord(

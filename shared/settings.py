@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -32,7 +31,8 @@ class RunSettings(BaseSettings):
     out: Path | None = Field(default=None, description="run folder (default runs/<run_id>)")
     seed: int = Field(default=0, ge=0, description="master seed")
     rerun_url: str | None = Field(
-        default=None, description="stream to a Rerun viewer (rerun+http://host:9876/proxy) instead of .rrd files"
+        default=None,
+        description="stream to a Rerun viewer (rerun+http://host:9876/proxy) instead of .rrd files",
     )
     rerun: bool = Field(default=True, description="log to Rerun at all")
 
@@ -52,3 +52,28 @@ class ServiceSettings(RunSettings):
     """A service's run identity plus how it joins the Zenoh network (each service extends it)."""
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
+
+
+def check_tasks(value: str) -> str:
+    """A task-set setting that names real tasks (ConfigError listing the choices otherwise)."""
+    from modec.envs import resolve_tasks
+
+    resolve_tasks(value)
+    return value
+
+
+def check_policy(value: str) -> str:
+    from modec.errors import ConfigError
+    from modec.policies import AVAILABLE, PLANNED
+
+    if value not in AVAILABLE:
+        state = "is not built yet" if value in PLANNED else "is unknown"
+        raise ConfigError(f"policy {value!r} {state}; available: {', '.join(AVAILABLE)}")
+    return value
+
+
+def check_sac_preset(value: str) -> str:
+    from modec.sac.config import SACConfig
+
+    SACConfig.preset(value)
+    return value

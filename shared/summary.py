@@ -16,7 +16,12 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     learner_path, budget_path = parts / "learner-main.json", parts / "budget-main.json"
     learner = json.loads(learner_path.read_text()) if learner_path.exists() else None
     budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
-    summary: dict[str, Any] = {"run_id": run_id, "actors": actors, "learner": learner, "budget": budget}
+    summary: dict[str, Any] = {
+        "run_id": run_id,
+        "actors": actors,
+        "learner": learner,
+        "budget": budget,
+    }
     if learner is not None:
         sent = sum(a["transitions_sent"] for a in actors)
         summary["transitions_lost"] = sent - learner["transitions_received"]
@@ -26,10 +31,15 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
 
 def markdown(summary: dict[str, Any]) -> str:
     """The summary's figures as Markdown tables."""
-    lines = [f"# Run {summary['run_id']}", "", "## Actors", "",
-             "| actor | device | env steps | sent | misses | miss rate | episodes | success | "
-             "latency p50 / p95 / p99 (ms) | full net (ms) | weights applied | budget defaults |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Run {summary['run_id']}",
+        "",
+        "## Actors",
+        "",
+        "| actor | device | env steps | sent | misses | miss rate | episodes | success | "
+        "latency p50 / p95 / p99 (ms) | full net (ms) | weights applied | budget defaults |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for a in summary["actors"]:
         lat = a["latency_ms"]
         lines.append(
@@ -41,14 +51,21 @@ def markdown(summary: dict[str, Any]) -> str:
     learner = summary.get("learner")
     if learner:
         lines += ["", "## Learner", "", "| figure | value |", "|---|---|"]
-        lag, ratio, tl = learner["policy_lag"], learner["replay_ratio"], learner["transport_latency_ms"]
+        lag, ratio, tl = (
+            learner["policy_lag"],
+            learner["replay_ratio"],
+            learner["transport_latency_ms"],
+        )
         rows = [
             ("transitions received", learner["transitions_received"]),
             ("transitions rejected", learner["transitions_rejected"]),
             ("transitions lost", summary.get("transitions_lost", "n/a")),
             ("updates", learner["updates"]),
             ("updates/s (update time only)", learner["updates_per_s"]),
-            ("replay ratio configured / achieved", f"{ratio['configured']:.4g} / {ratio['achieved']:.4g}"),
+            (
+                "replay ratio configured / achieved",
+                f"{ratio['configured']:.4g} / {ratio['achieved']:.4g}",
+            ),
             ("weight versions published", learner["weight_versions_published"]),
             ("policy lag mean / max (versions)", f"{lag['mean']:.2f} / {lag['max']}"),
             ("transition publish-to-receive p50 / p99 (ms)", f"{tl['p50']:.2f} / {tl['p99']:.2f}"),
@@ -56,8 +73,13 @@ def markdown(summary: dict[str, Any]) -> str:
         lines += [f"| {k} | {v} |" for k, v in rows]
     budget = summary.get("budget")
     if budget:
-        lines += ["", "## Budget", "", f"samples sent: {budget['samples_sent']} ({budget['resample']} resampling); "
-                  f"presets: " + ", ".join(f"{a}={p}" for a, p in sorted(budget["presets"].items()))]
+        lines += [
+            "",
+            "## Budget",
+            "",
+            f"samples sent: {budget['samples_sent']} ({budget['resample']} resampling); "
+            f"presets: " + ", ".join(f"{a}={p}" for a, p in sorted(budget["presets"].items())),
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -50,4 +50,8 @@ class ActorMetrics:
         if not self.total_latency_ms:
             return {"p50": 0.0, "p95": 0.0, "p99": 0.0}
         p50, p95, p99 = np.percentile(np.asarray(self.total_latency_ms), [50, 95, 99])
-        return {"p50": round(float(p50), 4), "p95": round(float(p95), 4), "p99": round(float(p99), 4)}
+        return {
+            "p50": round(float(p50), 4),
+            "p95": round(float(p95), 4),
+            "p99": round(float(p99), 4),
+        }

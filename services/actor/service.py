@@ -9,8 +9,8 @@ import time
 import numpy as np
 import torch
 
-from modec.budget_client import BudgetClient
 from modec.batching import TransitionBatcher
+from modec.budget_client import BudgetClient
 from modec.devices import COMPONENTS, get_profile
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
 from modec.errors import TransportError, WireError
@@ -48,18 +48,29 @@ class ActorService:
         torch.manual_seed(settings.seed * 7919 + settings.actor_index)
         task_names = resolve_tasks(settings.tasks)
         task_ids = assign_tasks(task_names, settings.n_actors, settings.actor_index)
-        self.env = MultiTaskEnv(task_names, task_ids, seed=settings.seed * 1000 + settings.actor_index,
-                                max_episode_steps=settings.max_episode_steps)
+        self.env = MultiTaskEnv(
+            task_names,
+            task_ids,
+            seed=settings.seed * 1000 + settings.actor_index,
+            max_episode_steps=settings.max_episode_steps,
+        )
         self.device = get_profile(settings.device)
         self.policy = make_policy(settings.policy, self.env.obs_dim, self.env.action_dim, self.device, settings.net)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=settings.seed * 1000 + settings.actor_index)
         self.full_latency_ms = full_latency_ms(self.policy, self.rollout.obs, np.random.default_rng(0))
         self.budget = BudgetClient(
-            transport, self.keys, settings.actor_id, settings.device, self.full_latency_ms,
+            transport,
+            self.keys,
+            settings.actor_id,
+            settings.device,
+            self.full_latency_ms,
             default_ms=settings.default_constraint_ms or self.full_latency_ms,
         )
         self.batcher = TransitionBatcher(
-            settings.actor_id, settings.device, settings.transition_batch, settings.transition_max_delay_ms / 1e3
+            settings.actor_id,
+            settings.device,
+            settings.transition_batch,
+            settings.transition_max_delay_ms / 1e3,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
         self.policy_version = -1
@@ -164,8 +175,13 @@ class ActorService:
         try:
             self._initial_weights(stop)
             self.budget.prefetch(wait_s=2.0)
-            log.info("actor %s on %s starts: full latency %.2f ms, policy version %d",
-                     s.actor_id, s.device, self.full_latency_ms, self.policy_version)
+            log.info(
+                "actor %s on %s starts: full latency %.2f ms, policy version %d",
+                s.actor_id,
+                s.device,
+                self.full_latency_ms,
+                self.policy_version,
+            )
             emulated_s, wall_start = 0.0, time.monotonic()
             last_stats = time.monotonic()
             while self.rollout.env_step < s.steps and not stop.is_set():
@@ -187,8 +203,11 @@ class ActorService:
                 self.deadline_misses += int(record.deadline_miss)
                 self.metrics.record(record)
                 if self.rollout.stats.episodes > episodes_before:
-                    self.metrics.episode_end(record.env_step, self.rollout.stats.last_return,
-                                             self.rollout.stats.last_success)
+                    self.metrics.episode_end(
+                        record.env_step,
+                        self.rollout.stats.last_return,
+                        self.rollout.stats.last_success,
+                    )
                 self.batcher.add(record)
                 if self.batcher.due():
                     self._publish()
@@ -230,8 +249,10 @@ class ActorService:
             "latency_components": list(COMPONENTS),
             "weight_versions_applied": self.weight_versions_applied,
             "final_policy_version": self.policy_version,
-            "weight_apply_delay_ms": {"p50": round(float(np.percentile(apply, 50)), 3),
-                                      "max": round(float(apply.max()), 3)},
+            "weight_apply_delay_ms": {
+                "p50": round(float(np.percentile(apply, 50)), 3),
+                "max": round(float(apply.max()), 3),
+            },
             "weight_apply_delay_by_version": {str(v): round(d, 3) for v, d in delays.items()},
             "budget_samples_received": self.budget.received,
             "budget_default_steps": self.budget.default_steps,

@@ -9,7 +9,7 @@ from modec.devices import PROFILES
 from modec.errors import ConfigError
 from modec.keys import check_chunk
 from modec.policies.networks import ModularNetConfig
-from modec.settings import ServiceSettings
+from modec.settings import ServiceSettings, check_policy, check_tasks
 
 
 class ActorSettings(ServiceSettings):
@@ -28,14 +28,22 @@ class ActorSettings(ServiceSettings):
     transition_batch: int = Field(default=64, ge=1, description="transitions per message")
     transition_max_delay_ms: float = Field(default=50.0, gt=0, description="longest a transition waits to be sent")
     default_constraint_ms: float | None = Field(
-        default=None, gt=0, description="constraint used until the budget service answers (default: device's full latency)"
+        default=None,
+        gt=0,
+        description="constraint used until the budget service answers (default: device's full latency)",
     )
     flow_control: bool = Field(default=True, description="wait for the learner's credits before stepping")
-    realtime: bool = Field(default=False, description="pace steps to the emulated clock (one control period = the constraint)")
+    realtime: bool = Field(
+        default=False,
+        description="pace steps to the emulated clock (one control period = the constraint)",
+    )
     weights_timeout_s: float = Field(default=120.0, gt=0, description="how long to wait for the first weights")
     stats_every_s: float = Field(default=1.0, gt=0, description="how often to publish stats and flush metrics")
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
-    net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes (must match the learner)")
+    net: ModularNetConfig = Field(
+        default_factory=ModularNetConfig,
+        description="policy network sizes (must match the learner)",
+    )
 
     @field_validator("actor_id")
     @classmethod
@@ -48,3 +56,13 @@ class ActorSettings(ServiceSettings):
         if value not in PROFILES:
             raise ConfigError(f"unknown device {value!r}; choose one of {', '.join(PROFILES)}")
         return value
+
+    @field_validator("tasks")
+    @classmethod
+    def _check_tasks(cls, value: str) -> str:
+        return check_tasks(value)
+
+    @field_validator("policy")
+    @classmethod
+    def _check_policy(cls, value: str) -> str:
+        return check_policy(value)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections import Counter
 
 from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, get_preset

@@ -16,10 +16,12 @@ class BudgetSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="MODEC_BUDGET_")
 
-    resample: Literal["step", "episode"] = Field(default="step", description="draw a new constraint every step or every episode")
+    resample: Literal["step", "episode"] = Field(
+        default="step", description="draw a new constraint every step or every episode"
+    )
     presets: dict[str, str] = Field(
         default_factory=dict,
-        description="preset per actor id or device name, e.g. {\"orin\": \"orin-10-2\"}; others use the device default",
+        description='preset per actor id or device name, e.g. {"orin": "orin-10-2"}; others use the device default',
     )
     stats_every_s: float = Field(default=2.0, gt=0, description="how often to log counts")
 

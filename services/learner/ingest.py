@@ -54,7 +54,12 @@ class Ingest:
             return None
         if batch.seq > expected:
             self.gaps += batch.seq - expected
-            log.warning("actor %s: %d batches missing before %d", batch.actor_id, batch.seq - expected, batch.seq)
+            log.warning(
+                "actor %s: %d batches missing before %d",
+                batch.actor_id,
+                batch.seq - expected,
+                batch.seq,
+            )
         self._next_seq[batch.actor_id] = batch.seq + 1
         self.received[batch.actor_id] += batch.size
         self.batches[batch.actor_id] += 1

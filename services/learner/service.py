@@ -91,6 +91,7 @@ class LearnerService:
             "sac_preset": self.s.sac_preset,
             "policy": self.s.policy,
             "obs_dim": self.obs_dim,
+            "replay_total_added": self.replay.total_added,
         }
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self.replay.save(self.checkpoint_dir / "replay.npz")
@@ -103,13 +104,25 @@ class LearnerService:
         tensors, meta = loaded
         self.sac.load_state_dict(unflatten_state(tensors, meta["sac"]))
         self.replay.load(self.checkpoint_dir / "replay.npz")
+        if self.replay.total_added != meta.get("replay_total_added"):
+            log.warning(
+                "the replay buffer (%d added) is not the one of the checkpoint (%s added): "
+                "a save was interrupted; resuming with the buffer as it is",
+                self.replay.total_added,
+                meta.get("replay_total_added"),
+            )
         self.version, self.updates = int(meta["version"]), int(meta["updates"])
         self.ingest.received.update(meta["received"])
         self.ingest._next_seq.update(meta["next_seq"])
         self.credits.granted.update(meta["granted"])
         self.resumed_from = self.updates
-        log.info("resumed from %s: %d updates, version %d, %d transitions in replay",
-                 self.checkpoint_dir, self.updates, self.version, len(self.replay))
+        log.info(
+            "resumed from %s: %d updates, version %d, %d transitions in replay",
+            self.checkpoint_dir,
+            self.updates,
+            self.version,
+            len(self.replay),
+        )
 
     # ---------------------------------------------------------------- the loop
     def _take(self, sample: Sample) -> None:
@@ -136,7 +149,10 @@ class LearnerService:
     def _grant(self) -> None:
         active = {a for a, st in self.actors.items() if not st.done}
         for actor_id, granted in self.credits.grant(dict(self.ingest.received), self.updates, active).items():
-            self.transport.put(self.keys.credits(actor_id), encode(Credits(actor_id=actor_id, granted_env_steps=granted)))
+            self.transport.put(
+                self.keys.credits(actor_id),
+                encode(Credits(actor_id=actor_id, granted_env_steps=granted)),
+            )
 
     def _update(self, log_every: int) -> None:
         started = time.perf_counter()
@@ -181,7 +197,11 @@ class LearnerService:
                         self._take(sample)
             self._take_stats(actor_stats)
             self._take_transitions(transitions)
-            log.info("stopping: %d updates, %d transitions; writing the checkpoint", self.updates, self.ingest.total)
+            log.info(
+                "stopping: %d updates, %d transitions; writing the checkpoint",
+                self.updates,
+                self.ingest.total,
+            )
             self._checkpoint()
             log.info("checkpoint written to %s", self.checkpoint_dir)
         finally:
@@ -203,6 +223,7 @@ class LearnerService:
             transitions_received=self.ingest.total,
             transitions_rejected=self.ingest.rejected,
             updates=self.updates,
+            updates_due=self.credits.updates_due(self.ingest.total, len(self.replay)),
             policy_version=self.version,
             updates_per_s=rate,
         )
@@ -217,8 +238,10 @@ class LearnerService:
             "batches_missing": self.ingest.gaps,
             "updates": self.updates,
             "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,
-            "replay_ratio": {"configured": self.config.replay_ratio,
-                             "achieved": round(self.updates / received, 4) if received else 0.0},
+            "replay_ratio": {
+                "configured": self.config.replay_ratio,
+                "achieved": round(self.updates / received, 4) if received else 0.0,
+            },
             "weight_versions_published": self.versions_published,
             "final_policy_version": self.version,
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from modec.policies.networks import ModularNetConfig
-from modec.settings import ServiceSettings
+from modec.settings import ServiceSettings, check_policy, check_sac_preset, check_tasks
 
 
 class LearnerSettings(ServiceSettings):
@@ -22,4 +22,21 @@ class LearnerSettings(ServiceSettings):
     resume: bool = Field(default=True, description="resume from the run folder's checkpoint when there is one")
     stats_every_s: float = Field(default=1.0, gt=0, description="how often to publish stats and log system metrics")
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
-    net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes (must match the actors)")
+    net: ModularNetConfig = Field(
+        default_factory=ModularNetConfig, description="policy network sizes (must match the actors)"
+    )
+
+    @field_validator("tasks")
+    @classmethod
+    def _check_tasks(cls, value: str) -> str:
+        return check_tasks(value)
+
+    @field_validator("policy")
+    @classmethod
+    def _check_policy(cls, value: str) -> str:
+        return check_policy(value)
+
+    @field_validator("sac_preset")
+    @classmethod
+    def _check_sac_preset(cls, value: str) -> str:
+        return check_sac_preset(value)

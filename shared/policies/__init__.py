@@ -12,7 +12,11 @@ PLANNED = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
 
 
 def make_policy(
-    name: str, obs_dim: int, action_dim: int, device: DeviceProfile, net: ModularNetConfig | None = None
+    name: str,
+    obs_dim: int,
+    action_dim: int,
+    device: DeviceProfile,
+    net: ModularNetConfig | None = None,
 ) -> Policy:
     """Build the policy called ``name`` for ``device``."""
     if name == "static":

@@ -30,5 +30,4 @@ class Policy(Protocol):
     network: nn.Module
     device: DeviceProfile
 
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
-        ...
+    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...

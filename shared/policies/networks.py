@@ -51,14 +51,14 @@ class SoftModularActor(nn.Module):
         self.state_encoder = nn.Linear(STATE_DIM, h)
         self.task_encoder = nn.Linear(n_tasks, h)
         self.routing = nn.Sequential(
-            nn.Linear(h, config.routing_hidden), nn.SiLU(),
-            nn.Linear(config.routing_hidden, config.routing_hidden), nn.SiLU(),
+            nn.Linear(h, config.routing_hidden),
+            nn.SiLU(),
+            nn.Linear(config.routing_hidden, config.routing_hidden),
+            nn.SiLU(),
             nn.Linear(config.routing_hidden, config.routing_outputs),
         )
         # Module weights of a layer stacked on a leading module axis: (M, in, out).
-        self.module_weight = nn.ParameterList(
-            [nn.Parameter(torch.empty(m, h, h)) for _ in range(n_layers)]
-        )
+        self.module_weight = nn.ParameterList([nn.Parameter(torch.empty(m, h, h)) for _ in range(n_layers)])
         self.module_bias = nn.ParameterList([nn.Parameter(torch.zeros(m, h)) for _ in range(n_layers)])
         for weight in self.module_weight:
             for i in range(m):
@@ -85,7 +85,7 @@ class SoftModularActor(nn.Module):
             # the full network skips the gathers: a slice selects every module
             return slice(None) if mask is None else mask[layer].nonzero().squeeze(1)
 
-        between = logits[:, : -cfg.modules].reshape(-1, cfg.layers - 1, cfg.modules, cfg.modules)
+        between = logits[:, : -cfg.modules].reshape(obs.shape[0], cfg.layers - 1, cfg.modules, cfg.modules)
         final = logits[:, -cfg.modules :]
 
         active = selected(0)

@@ -27,7 +27,11 @@ class StaticPolicy:
     name = "static"
 
     def __init__(
-        self, obs_dim: int, action_dim: int, device: DeviceProfile, config: ModularNetConfig | None = None
+        self,
+        obs_dim: int,
+        action_dim: int,
+        device: DeviceProfile,
+        config: ModularNetConfig | None = None,
     ) -> None:
         self.network = SoftModularActor(obs_dim, action_dim, config)
         self.device = device

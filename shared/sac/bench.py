@@ -43,9 +43,7 @@ class MLPActor(nn.Module):
         return self.mean(features), log_std
 
 
-def random_minibatch(
-    batch_size: int, obs_dim: int, action_dim: int, generator: torch.Generator
-) -> dict[str, Tensor]:
+def random_minibatch(batch_size: int, obs_dim: int, action_dim: int, generator: torch.Generator) -> dict[str, Tensor]:
     """A minibatch shaped like ``ReplayBuffer.sample``'s, filled with noise."""
     return {
         "obs": torch.randn(batch_size, obs_dim, generator=generator),
@@ -72,9 +70,7 @@ def measure_updates_per_s(
     """
     sac = SAC(actor_factory(obs_dim, action_dim), obs_dim, action_dim, config, seed)
     generator = torch.Generator().manual_seed(seed)
-    minibatches = [
-        random_minibatch(config.batch_size, obs_dim, action_dim, generator) for _ in range(16)
-    ]
+    minibatches = [random_minibatch(config.batch_size, obs_dim, action_dim, generator) for _ in range(16)]
     for i in range(warmup_updates):
         sac.update(minibatches[i % len(minibatches)])
     updates = 0

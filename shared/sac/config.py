@@ -24,14 +24,10 @@ class SACConfig(BaseModel):
     batch_size: int = Field(256, description="transitions per gradient update (the minibatch)")
     buffer_size: int = Field(1_000_000, description="replay buffer capacity in transitions")
     learning_starts: int = Field(5_000, description="env steps in the buffer before updates start")
-    replay_ratio: float = Field(
-        1.0, description="gradient updates per collected env step (> 0; 1/12 in the seed)"
-    )
+    replay_ratio: float = Field(1.0, description="gradient updates per collected env step (> 0; 1/12 in the seed)")
     critic_hidden: tuple[int, ...] = Field((256, 256), description="hidden widths of each critic")
     weights_every: int = Field(1, description="publish actor weights every K updates")
-    checkpoint_every: int = Field(
-        10_000, description="write a checkpoint every K updates; 0 = only at the end"
-    )
+    checkpoint_every: int = Field(10_000, description="write a checkpoint every K updates; 0 = only at the end")
 
     @model_validator(mode="after")
     def _check(self) -> SACConfig:
@@ -89,6 +85,7 @@ PRESETS: dict[str, SACConfig] = {
         learning_starts=5_000,
         replay_ratio=1 / 12,
         critic_hidden=(256, 256),
+        weights_every=100,
     ),
     # Sized for a 2-core CPU: one update costs several actor steps, so update less than once a step.
     "small": SACConfig(
@@ -100,6 +97,8 @@ PRESETS: dict[str, SACConfig] = {
         learning_starts=1_000,
         replay_ratio=0.25,
         critic_hidden=(256, 256),
+        weights_every=25,  # ~2 versions/s at this CPU's update rate; each is ~1.7 MB
+        checkpoint_every=5_000,
     ),
     # For tests: everything small and frequent.
     "tiny": SACConfig(

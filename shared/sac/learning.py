@@ -23,9 +23,7 @@ LOG_2 = math.log(2.0)
 HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def sample_action(
-    mean: Tensor, log_std: Tensor, generator: torch.Generator | None = None
-) -> tuple[Tensor, Tensor]:
+def sample_action(mean: Tensor, log_std: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
     """Draw ``tanh(mean + std * noise)`` and its log-probability, summed over the last dim.
 
     ``mean`` and ``log_std`` are the actor's raw (pre-tanh) outputs, shape (..., action_dim);
@@ -80,9 +78,7 @@ class SAC:
     SAC only optimises it.
     """
 
-    def __init__(
-        self, actor: nn.Module, obs_dim: int, action_dim: int, config: SACConfig, seed: int
-    ) -> None:
+    def __init__(self, actor: nn.Module, obs_dim: int, action_dim: int, config: SACConfig, seed: int) -> None:
         self.actor = actor
         self.config = config
         self.target_entropy = config.entropy_target(action_dim)
@@ -92,9 +88,7 @@ class SAC:
         self.log_alpha = torch.tensor(math.log(config.init_alpha), requires_grad=True)
         # fused=True is valid on CPU and measured ~2.5x faster than foreach for these tensors.
         self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=config.critic_lr, fused=True
-        )
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
@@ -115,9 +109,7 @@ class SAC:
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
         if reward.dim() != 1 or terminated.shape != reward.shape:
-            raise ValueError(
-                f"reward {reward.shape} and terminated {terminated.shape} must be (B,)"
-            )
+            raise ValueError(f"reward {reward.shape} and terminated {terminated.shape} must be (B,)")
         alpha = self.log_alpha.detach().exp()
 
         # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
@@ -157,9 +149,7 @@ class SAC:
         self.num_updates += 1
 
         with torch.no_grad():  # one stack and one tolist instead of six .item() calls
-            stats = torch.stack(
-                [critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]
-            ).tolist()
+            stats = torch.stack([critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]).tolist()
         names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
         return dict(zip(names, stats, strict=True))
 
@@ -193,9 +183,7 @@ class SAC:
 
 def policy_state_bytes(actor: nn.Module) -> bytes:
     """The actor's weights as safetensors bytes: what the learner publishes to actors."""
-    return safetensors.torch.save(
-        {k: v.detach().contiguous() for k, v in actor.state_dict().items()}
-    )
+    return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
 
 
 def load_policy_state(actor: nn.Module, data: bytes) -> None:

@@ -117,9 +117,7 @@ class ReplayBuffer:
                 raise ConfigError(f"{path} is not a replay buffer file: it lacks {missing}")
             header = json.loads(data["header"].tobytes())
             if header.get("format") != FORMAT_VERSION:
-                raise ConfigError(
-                    f"{path}: replay format {header.get('format')}, need {FORMAT_VERSION}"
-                )
+                raise ConfigError(f"{path}: replay format {header.get('format')}, need {FORMAT_VERSION}")
             for name in ("capacity", "obs_dim", "action_dim"):
                 if header[name] != getattr(self, name):
                     raise ConfigError(

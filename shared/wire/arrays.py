@@ -9,8 +9,20 @@ from pydantic import PlainSerializer, PlainValidator, WithJsonSchema
 
 # Only plain numeric and bool dtypes travel; object / void / string dtypes are refused.
 ALLOWED_DTYPES = frozenset(
-    ["bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "uint64",
-     "float16", "float32", "float64"]
+    [
+        "bool",
+        "uint8",
+        "int8",
+        "uint16",
+        "int16",
+        "uint32",
+        "int32",
+        "int64",
+        "uint64",
+        "float16",
+        "float32",
+        "float64",
+    ]
 )
 
 

@@ -95,8 +95,10 @@ class TransitionBatch(Message):
         n = self.reward.shape[0] if self.reward.ndim == 1 else -1
         if n < 1:
             raise ValueError("reward must be a non-empty 1-d array")
-        widths = {"obs": self.obs.shape[-1] if self.obs.ndim == 2 else -1,
-                  "action": self.action.shape[-1] if self.action.ndim == 2 else -1}
+        widths = {
+            "obs": self.obs.shape[-1] if self.obs.ndim == 2 else -1,
+            "action": self.action.shape[-1] if self.action.ndim == 2 else -1,
+        }
         for name, dtype, trailing in _TRANSITION_FIELDS:
             array: np.ndarray = getattr(self, name)
             if array.dtype.name != dtype:
@@ -203,5 +205,6 @@ class LearnerStats(Message):
     transitions_received: int = Field(ge=0)
     transitions_rejected: int = Field(ge=0)
     updates: int = Field(ge=0)
+    updates_due: int = Field(ge=0, description="updates the replay ratio asks for, given what was received")
     policy_version: int = Field(ge=0)
     updates_per_s: float

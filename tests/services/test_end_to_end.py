@@ -55,15 +55,26 @@ def fleet(zenoh_mesh, tmp_path: Path):
     budget_t, learner_t, actor_a_t, actor_b_t = zenoh_mesh(4)
     common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False}
     budget = BudgetService(BudgetSettings(**common), budget_t, RecordingTelemetry())
-    learner_settings = LearnerSettings(**common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64)
+    learner_settings = LearnerSettings(
+        **common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64
+    )
     learner = LearnerService(learner_settings, learner_t, RecordingTelemetry())
     actors, telemetry = [], {}
     for index, (device, transport) in enumerate([("orin", actor_a_t), ("nano", actor_b_t)]):
         actor_id = f"{device}-{index}"
         telemetry[actor_id] = RecordingTelemetry()
         settings = ActorSettings(
-            **common, actor_id=actor_id, device=device, tasks=TASKS, actor_index=index, n_actors=2,
-            steps=STEPS, max_episode_steps=100, transition_batch=16, net=NET, weights_timeout_s=30,
+            **common,
+            actor_id=actor_id,
+            device=device,
+            tasks=TASKS,
+            actor_index=index,
+            n_actors=2,
+            steps=STEPS,
+            max_episode_steps=100,
+            transition_batch=16,
+            net=NET,
+            weights_timeout_s=30,
         )
         actors.append(ActorService(settings, transport, telemetry[actor_id]))
     return budget, learner, actors, telemetry
@@ -79,13 +90,17 @@ def test_fleet_trains_end_to_end(fleet) -> None:
     summaries = [r.finish() for r in running_actors]
     sent = sum(s["transitions_sent"] for s in summaries)
     assert wait_until(lambda: learner.ingest.total >= sent, timeout=30)
+    # the learner finishes the updates the replay ratio asks for on what it received
+    assert wait_until(lambda: learner.updates >= 0.5 * sent, timeout=60)
     learner_summary = running_learner.finish()
     budget_summary = running_budget.finish()
 
     # the learner received exactly the transitions sent, actor by actor, none rejected or missing
     assert sent == 2 * STEPS
     assert learner_summary["transitions_received"] == sent
-    assert learner_summary["transitions_received_by_actor"] == {s["actor_id"]: s["transitions_sent"] for s in summaries}
+    assert learner_summary["transitions_received_by_actor"] == {
+        s["actor_id"]: s["transitions_sent"] for s in summaries
+    }
     assert learner_summary["transitions_rejected"] == 0
     assert learner_summary["batches_missing"] == 0
     # flow control held the replay ratio (tiny preset: 0.5 updates per step)
@@ -102,8 +117,12 @@ def test_fleet_trains_end_to_end(fleet) -> None:
     for actor_id, s in zip(["orin-0", "nano-1"], summaries, strict=True):
         assert s["budget_default_steps"] == 0
         preset = budget_summary["presets"][actor_id]
-        expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(0, STEPS, 1.0)
-        logged = [v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]]
+        expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(
+            0, STEPS, 1.0
+        )
+        logged = [
+            v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]
+        ]
         np.testing.assert_allclose(logged, expected, rtol=1e-6)
     assert budget_summary["samples_sent"] >= 2 * STEPS
     assert budget_summary["presets"] == {"orin-0": "orin-12-2", "nano-1": "nano-36-8"}

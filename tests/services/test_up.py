@@ -33,8 +33,22 @@ def processes_of(run_id: str) -> list[int]:
 def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = subprocess.run(
-        [*MODEC, "up", "--steps", "150", "--devices", "orin,host", "--run-id", "up-test", "--out", str(out), *SMALL],
-        capture_output=True, text=True, timeout=300,
+        [
+            *MODEC,
+            "up",
+            "--steps",
+            "150",
+            "--devices",
+            "orin,host",
+            "--run-id",
+            "up-test",
+            "--out",
+            str(out),
+            *SMALL,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -60,10 +74,20 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert "| orin-0 | orin | 150 |" in (out / "summary.md").read_text()
     assert "| orin-0 | orin | 150 |" in result.stdout  # the summary table is printed too
     rrds = sorted(p.name for p in (out / "rerun").glob("*.rrd"))
-    assert rrds == ["actor-host-0.rrd", "actor-orin-0.rrd", "budget-main.rrd", "learner-main.rrd", "up-main.rrd"]
+    assert rrds == [
+        "actor-host-0.rrd",
+        "actor-orin-0.rrd",
+        "budget-main.rrd",
+        "learner-main.rrd",
+        "up-main.rrd",
+    ]
     rerun = Path(sys.executable).parent / "rerun"
-    verify = subprocess.run([str(rerun), "rrd", "verify", *map(str, (out / "rerun").glob("*.rrd"))],
-                            capture_output=True, text=True, timeout=120)
+    verify = subprocess.run(
+        [str(rerun), "rrd", "verify", *map(str, (out / "rerun").glob("*.rrd"))],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert verify.returncode == 0, verify.stderr
     assert processes_of("up-test") == []  # every child reaped
 
@@ -71,8 +95,22 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
 def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     out = tmp_path / "run"
     process = subprocess.Popen(
-        [*MODEC, "up", "--steps", "1000000", "--devices", "orin", "--run-id", "up-sigterm", "--out", str(out), *SMALL],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            *MODEC,
+            "up",
+            "--steps",
+            "1000000",
+            "--devices",
+            "orin",
+            "--run-id",
+            "up-sigterm",
+            "--out",
+            str(out),
+            *SMALL,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         # wait until the learner has received transitions, i.e. the whole system is running

@@ -22,6 +22,16 @@ from modec.sac.learning import (
 OBS_DIM, ACTION_DIM = 5, 2
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    # Tiny networks gain nothing from a second thread, and with two threads OpenMP's spin-waits
+    # slow updates tens of times over whenever another process holds one of the two cores.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 class TinyActor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden: int = 32) -> None:
         super().__init__()

@@ -1,0 +1,57 @@
+"""The ``modec`` command line: help everywhere, bad settings stop the start with a clear message."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from modec_services.cli import COMMANDS, main
+
+MODEC = [sys.executable, "-m", "modec_services.cli"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help(command: str) -> None:
+    result = subprocess.run(
+        [*MODEC, command, "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert f"usage: modec {command}" in result.stdout
+
+
+def test_top_level_help_lists_every_command() -> None:
+    result = subprocess.run([*MODEC, "--help"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0
+    for command in COMMANDS:
+        assert command in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["up", "--devices", "foo"], "unknown device 'foo'"),
+        (["up", "--steps", "0"], "bad setting 'steps'"),
+        (["up", "--sac-preset", "huge"], "unknown SAC preset 'huge'"),
+        (["up", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
+        (["up", "--policy", "dsnet"], "policy 'dsnet' is not built yet"),
+        (["up", "--budget-presets", '{"orin": "orin-99"}'], "unknown budget preset 'orin-99'"),
+        (["up", "--run-id", "a/b"], "run_id 'a/b'"),
+        (["actor", "--device", "tpu"], "unknown device 'tpu'"),
+        (["actor", "--actor-id", "x y"], "actor_id 'x y'"),
+        (["learner", "--zenoh.mode", "bogus"], "bad setting 'zenoh.mode'"),
+        (["budget", "--presets", '{"orin": "nope"}'], "unknown budget preset 'nope'"),
+    ],
+)
+def test_bad_settings_stop_the_start_with_a_message(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_environment_variables_are_settings(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    monkeypatch.setenv("MODEC_UP_DEVICES", '["gpu"]')
+    assert main(["up"]) == 2
+    assert "unknown device 'gpu'" in capsys.readouterr().err
