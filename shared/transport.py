@@ -39,7 +39,9 @@ class Subscription:
     """Samples received on a key expression, in arrival order."""
 
     def __init__(self, on_close: Callable[[], None] = lambda: None) -> None:
-        self._queue: queue.SimpleQueue[Sample] = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: in CPython 3.11 a signal arriving during a timed
+        # SimpleQueue.get can turn it into a wait forever (seen on SIGTERM at shutdown).
+        self._queue: queue.Queue[Sample] = queue.Queue()
         self._on_close = on_close
 
     def push(self, sample: Sample) -> None:

@@ -40,14 +40,16 @@ def unpack_array(value: Any) -> np.ndarray:
         return value
     if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
         raise ValueError("an array must be a map with exactly 'dtype', 'shape' and 'data'")
+    if not isinstance(value["dtype"], str):
+        raise ValueError("an array's dtype must be a string such as '<f4'")
     try:
         dtype = np.dtype(value["dtype"])
-    except TypeError as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueError(f"unknown dtype {value['dtype']!r}") from exc
     if dtype.name not in ALLOWED_DTYPES:
         raise ValueError(f"dtype {dtype.name} is not allowed on the wire")
     shape = value["shape"]
-    if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
+    if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
         raise ValueError("shape must be a list of non-negative integers")
     data = value["data"]
     if not isinstance(data, bytes):

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from modec.envs import (
     MT10,
     MT50,

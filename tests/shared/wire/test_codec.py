@@ -7,6 +7,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+
 from modec.errors import (
     InvalidMessage,
     MalformedPayload,
@@ -71,11 +72,21 @@ def decode_raw(raw: Any, model: type[Message] = TransitionBatch) -> Message:
 def test_transition_batch_round_trip_is_bit_exact() -> None:
     fields = transition_fields()
     # values whose bits would change under any float conversion
-    fields["obs"][0, :4] = [np.float32(1e-45), np.float32(-0.0), np.float32(3.4e38), np.nextafter(1, 2, dtype=np.float32)]
+    fields["obs"][0, :4] = [
+        np.float32(1e-45),
+        np.float32(-0.0),
+        np.float32(3.4e38),
+        np.nextafter(1, 2, dtype=np.float32),
+    ]
     batch = TransitionBatch(**fields)
     out = decode(encode(batch), TransitionBatch)
     assert out.size == N
-    assert (out.actor_id, out.device, out.seq, out.sent_at) == ("orin-0", "orin", 7, 1_700_000_000.123456)
+    assert (out.actor_id, out.device, out.seq, out.sent_at) == (
+        "orin-0",
+        "orin",
+        7,
+        1_700_000_000.123456,
+    )
     for name, expected in fields.items():
         if isinstance(expected, np.ndarray):
             got = getattr(out, name)
@@ -118,6 +129,7 @@ def test_weights_round_trip() -> None:
             transitions_received=2000,
             transitions_rejected=1,
             updates=166,
+            updates_due=170,
             policy_version=4,
             updates_per_s=97.5,
         ),
@@ -130,9 +142,20 @@ def test_scalar_messages_round_trip(message: Message) -> None:
 
 def test_budget_chunk_round_trip_is_bit_exact() -> None:
     constraints = np.random.default_rng(1).uniform(8, 16, 4096).astype(np.float32)
-    chunk = BudgetChunk(actor_id="orin-0", preset="orin-12-2", resample="step", start_seq=256, constraints_ms=constraints)
+    chunk = BudgetChunk(
+        actor_id="orin-0",
+        preset="orin-12-2",
+        resample="step",
+        start_seq=256,
+        constraints_ms=constraints,
+    )
     out = decode(encode(chunk), BudgetChunk)
-    assert (out.actor_id, out.preset, out.resample, out.start_seq) == ("orin-0", "orin-12-2", "step", 256)
+    assert (out.actor_id, out.preset, out.resample, out.start_seq) == (
+        "orin-0",
+        "orin-12-2",
+        "step",
+        256,
+    )
     assert out.constraints_ms.dtype == np.float32 and out.constraints_ms.tobytes() == constraints.tobytes()
 
 
@@ -152,6 +175,7 @@ def test_numpy_scalars_are_converted_to_python_values() -> None:
         transitions_received=np.uint64(2),
         transitions_rejected=np.int8(0),
         updates=np.int16(1),
+        updates_due=np.uint32(2),
         policy_version=np.int64(0),
         updates_per_s=np.float32(1.5),
     )
@@ -234,7 +258,9 @@ def test_wrong_schema_version_is_a_mismatch() -> None:
 
 
 def test_every_rejection_is_a_wire_error() -> None:
-    assert all(issubclass(e, WireError) for e in (PayloadTooLarge, MalformedPayload, SchemaVersionMismatch, InvalidMessage))
+    assert all(
+        issubclass(e, WireError) for e in (PayloadTooLarge, MalformedPayload, SchemaVersionMismatch, InvalidMessage)
+    )
 
 
 # --- rejections: validation of the decoded map ------------------------------------------------
@@ -257,8 +283,15 @@ def test_nan_and_infinity_are_invalid(name: str, bad: float) -> None:
 
 @pytest.mark.parametrize(
     ("name", "shape"),
-    [("obs", (N - 1, OBS_DIM)), ("next_obs", (N, OBS_DIM - 1)), ("action", (N + 1, ACTION_DIM)),
-     ("terminated", (N - 1,)), ("env_step", (N, 1)), ("reward", (N, 1)), ("obs", (N * OBS_DIM,))],
+    [
+        ("obs", (N - 1, OBS_DIM)),
+        ("next_obs", (N, OBS_DIM - 1)),
+        ("action", (N + 1, ACTION_DIM)),
+        ("terminated", (N - 1,)),
+        ("env_step", (N, 1)),
+        ("reward", (N, 1)),
+        ("obs", (N * OBS_DIM,)),
+    ],
 )
 def test_inconsistent_lengths_are_invalid(name: str, shape: tuple[int, ...]) -> None:
     dtype = transition_fields()[name].dtype
@@ -274,8 +307,14 @@ def test_empty_batch_is_invalid() -> None:
 
 @pytest.mark.parametrize(
     ("name", "dtype"),
-    [("obs", np.float64), ("action", np.float16), ("env_step", np.int32), ("task_id", np.int64),
-     ("terminated", np.uint8), ("reward", np.float64)],
+    [
+        ("obs", np.float64),
+        ("action", np.float16),
+        ("env_step", np.int32),
+        ("task_id", np.int64),
+        ("terminated", np.uint8),
+        ("reward", np.float64),
+    ],
 )
 def test_wrong_dtype_is_invalid(name: str, dtype: type) -> None:
     array = transition_fields()[name].astype(dtype)
@@ -382,10 +421,26 @@ def test_missing_field_is_invalid() -> None:
         (Weights, {"tensors": b"short"}, "tensors"),
         (Weights, {"version": -1}, "version"),
         (BudgetChunk, {"resample": "hourly"}, "resample"),
-        (BudgetChunk, {"constraints_ms": pack_array(np.array([10.0, -1.0], dtype=np.float32))}, "constraints_ms"),
-        (BudgetChunk, {"constraints_ms": pack_array(np.array([10.0, np.nan], dtype=np.float32))}, "constraints_ms"),
-        (BudgetChunk, {"constraints_ms": pack_array(np.array([10.0], dtype=np.float64))}, "constraints_ms"),
-        (BudgetChunk, {"constraints_ms": pack_array(np.zeros(0, dtype=np.float32))}, "constraints_ms"),
+        (
+            BudgetChunk,
+            {"constraints_ms": pack_array(np.array([10.0, -1.0], dtype=np.float32))},
+            "constraints_ms",
+        ),
+        (
+            BudgetChunk,
+            {"constraints_ms": pack_array(np.array([10.0, np.nan], dtype=np.float32))},
+            "constraints_ms",
+        ),
+        (
+            BudgetChunk,
+            {"constraints_ms": pack_array(np.array([10.0], dtype=np.float64))},
+            "constraints_ms",
+        ),
+        (
+            BudgetChunk,
+            {"constraints_ms": pack_array(np.zeros(0, dtype=np.float32))},
+            "constraints_ms",
+        ),
     ],
 )
 def test_field_validation_rejects_bad_values(model: type[Message], overrides: dict[str, Any], field: str) -> None:
@@ -394,7 +449,10 @@ def test_field_validation_rejects_bad_values(model: type[Message], overrides: di
         BudgetRequest: BudgetRequest(actor_id="a", device="orin", start_seq=0, count=1, full_latency_ms=12.0),
         Weights: Weights(version=1, learner_step=1, policy="static", published_at=0.0, tensors=b"12345678"),
         BudgetChunk: BudgetChunk(
-            actor_id="a", preset="orin-12-2", resample="episode", start_seq=0,
+            actor_id="a",
+            preset="orin-12-2",
+            resample="episode",
+            start_seq=0,
             constraints_ms=np.ones(3, dtype=np.float32),
         ),
     }

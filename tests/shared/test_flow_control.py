@@ -1,0 +1,168 @@
+"""Tests for modec.flow_control.CreditController: bounded collection, no starvation, no deadlock."""
+
+from __future__ import annotations
+
+import pytest
+
+from modec.flow_control import CreditController
+
+
+def simulate(
+    controller: CreditController,
+    speeds: dict[str, int],
+    target: int,
+    learner_rate: int,
+    delay: int = 1,
+    max_ticks: int = 20_000,
+) -> tuple[dict[str, int], int, int]:
+    """Actors step up to their grant at ``speeds`` steps a tick; batches reach the learner
+    ``delay`` ticks later; the learner does at most ``learner_rate`` of its due updates a tick.
+
+    Asserts the controller's promises on every tick; returns (steps, updates, the tick at which
+    the last actor reached its target).
+    """
+    steps = dict.fromkeys(speeds, 0)
+    received = dict.fromkeys(speeds, 0)
+    in_flight: list[tuple[int, str, int]] = []  # (arrival tick, actor, steps)
+    last_grant = dict.fromkeys(speeds, 0)
+    updates, done_tick = 0, -1
+    for tick in range(max_ticks):
+        # the learner receives what has arrived and does the due updates it has time for
+        for item in [x for x in in_flight if x[0] <= tick]:
+            in_flight.remove(item)
+            received[item[1]] += item[2]
+        total = sum(received.values())
+        due = controller.updates_due(total, buffer_size=total)
+        updates += min(learner_rate, max(0, due - updates))
+        active = {a for a in speeds if steps[a] < target}
+        if not active and done_tick < 0:
+            done_tick = tick
+        if not active and not in_flight and updates >= due:
+            return steps, updates, done_tick
+        changed = controller.grant(received, updates, active)
+        assert set(changed) <= active
+        for actor, grant in controller.granted.items():
+            assert grant >= last_grant[actor], "a grant decreased"
+            last_grant[actor] = grant
+        if changed:
+            committed = sum(received.values()) + sum(max(0, controller.granted.get(a, 0) - received[a]) for a in active)
+            assert committed <= controller.allowed_total(updates, len(active))
+        # actors step up to their grant (and their target)
+        for actor in active:
+            n = min(
+                speeds[actor],
+                controller.granted.get(actor, 0) - steps[actor],
+                target - steps[actor],
+            )
+            if n > 0:
+                steps[actor] += n
+                in_flight.append((tick + delay, actor, n))
+        # collected never exceeds what the updates so far justify (plus the headroom)
+        assert sum(steps.values()) <= controller.allowed_total(updates, len(speeds))
+    raise AssertionError(f"deadlock: steps {steps}, updates {updates} after {max_ticks} ticks")
+
+
+@pytest.mark.parametrize(
+    ("replay_ratio", "learning_starts", "chunk"),
+    [
+        (0.25, 100, 64),
+        (1 / 12, 500, 128),
+        (1.0, 0, 32),
+        (0.5, 3000, 16),
+        (2.0, 50, 8),
+        # the sac presets' ratios and learning starts with the learner's default chunk of 128
+        (1 / 12, 5000, 128),
+        (0.25, 1000, 128),
+        (0.5, 64, 128),
+    ],
+)
+def test_every_actor_reaches_its_target_at_the_replay_ratio(
+    replay_ratio: float, learning_starts: int, chunk: int
+) -> None:
+    controller = CreditController(replay_ratio=replay_ratio, learning_starts=learning_starts, chunk=chunk)
+    speeds = {"orin-0": 50, "xavier-0": 20, "nano-0": 7, "host-0": 100}
+    steps, updates, _ = simulate(controller, speeds, target=2000, learner_rate=15, delay=2)
+    assert steps == dict.fromkeys(speeds, 2000)
+    assert updates / sum(steps.values()) == pytest.approx(replay_ratio, rel=0.01)
+
+
+def test_a_slow_learner_holds_actors_back() -> None:
+    controller = CreditController(replay_ratio=0.5, learning_starts=100, chunk=32)
+    speeds = {"a": 1000, "b": 1000}
+    # without flow control both would finish on the first tick
+    _, _, done_tick = simulate(controller, speeds, target=2000, learner_rate=5)
+    # 2000 updates at 5 a tick take 400 ticks; the actors are paced by them
+    assert done_tick > 350
+
+
+def test_chunk_of_one_does_not_deadlock() -> None:
+    # the learner settings allow credit_chunk >= 1; with chunk 1, ``left >= chunk // 2`` is
+    # ``left >= 0``, true for every actor, so nothing is ever granted
+    controller = CreditController(replay_ratio=0.25, learning_starts=10, chunk=1)
+    steps, _, _ = simulate(controller, {"a": 5, "b": 3}, target=200, learner_rate=10, max_ticks=5000)
+    assert steps == {"a": 200, "b": 200}
+
+
+@pytest.mark.parametrize(("replay_ratio", "chunk"), [(0.25, 3), (0.1, 4), (1 / 12, 8)])
+def test_no_deadlock_when_a_chunk_is_less_than_one_update_worth_of_steps(replay_ratio: float, chunk: int) -> None:
+    # Once the learner has done its int(received * ratio) due updates, allowed_total is
+    # updates / ratio + chunk, which can be <= received when chunk < 1 / ratio: no update is due
+    # until more steps arrive, and no step may be taken until another update is done.
+    controller = CreditController(replay_ratio=replay_ratio, learning_starts=10, chunk=chunk)
+    steps, _, _ = simulate(controller, {"a": 5}, target=300, learner_rate=10, max_ticks=5000)
+    assert steps == {"a": 300}
+
+
+def test_inactive_actor_gets_nothing() -> None:
+    controller = CreditController(replay_ratio=0.25, learning_starts=1000, chunk=64)
+    changed = controller.grant({"a": 0, "b": 0}, updates=0, active={"a"})
+    assert changed == {"a": 64}
+    assert "b" not in controller.granted
+
+
+def test_first_grants_and_headroom() -> None:
+    controller = CreditController(replay_ratio=0.25, learning_starts=100, chunk=64)
+    # 100 before learning starts plus a chunk per actor (and at most one update's worth of steps)
+    allowed = controller.allowed_total(updates=0, n_active=2)
+    assert 100 + 128 <= allowed <= 100 + 128 + 4
+    assert controller.grant({}, updates=0, active={"a", "b"}) == {"a": 64, "b": 64}
+    # nothing arrived yet and both still hold a full chunk: no new credit
+    assert controller.grant({}, updates=0, active={"a", "b"}) == {}
+    # "a" used its chunk: 64 received and 64 outstanding on "b" leave room for a chunk
+    assert controller.grant({"a": 64}, updates=0, active={"a", "b"}) == {"a": 128}
+    # "b" used its chunk too: only what is left of ``allowed`` goes to it, not a whole chunk
+    left = int(allowed) - 128 - 64
+    assert left < 64
+    assert controller.grant({"a": 64, "b": 64}, updates=0, active={"a", "b"}) == {"b": 64 + left}
+
+
+def test_no_credit_beyond_what_updates_justify() -> None:
+    controller = CreditController(replay_ratio=0.25, learning_starts=0, chunk=100)
+    assert controller.grant({}, updates=0, active={"a"}) == {"a": 100}
+    controller.grant({"a": 100}, updates=0, active={"a"})
+    assert controller.granted["a"] <= controller.allowed_total(updates=0, n_active=1) < 200
+    assert controller.grant({"a": 100}, updates=25, active={"a"}) == {"a": 200}
+
+
+def test_allowed_total_and_updates_due() -> None:
+    controller = CreditController(replay_ratio=0.25, learning_starts=1000, chunk=64)
+    assert 1000 + 128 <= controller.allowed_total(updates=0, n_active=2) <= 1000 + 128 + 4
+    # updates / ratio plus a chunk per active actor (at most one more update's worth on top)
+    assert 2000 + 64 <= controller.allowed_total(updates=500, n_active=1) <= 2000 + 64 + 4
+    assert controller.allowed_total(updates=500, n_active=3) - controller.allowed_total(500, 1) == 128
+    assert controller.updates_due(received_total=999, buffer_size=999) == 0
+    assert controller.updates_due(received_total=1000, buffer_size=1000) == 250
+    assert controller.updates_due(received_total=1003, buffer_size=1003) == 250
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"replay_ratio": 0, "learning_starts": 0, "chunk": 8},
+        {"replay_ratio": -0.5, "learning_starts": 0, "chunk": 8},
+        {"replay_ratio": 0.25, "learning_starts": 0, "chunk": 0},
+    ],
+)
+def test_bad_arguments_raise(kwargs: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        CreditController(**kwargs)
