@@ -3,8 +3,8 @@
 * raw env steps/s of one process (env + policy forward + latency charge, no transport);
 * fleet steps/s with N actor processes and the learner running (``modec up`` without flow
   control: collection capacity), and the ratio fleet-per-process / raw;
-* transition publish-to-receive latency p50/p99 and messages/s, as the learner measured them in
-  the fleet run;
+* transition publish-to-receive latency p50/p99 and messages/s: as the learner measured them in
+  the fleet run, and between two bare processes (flat out for messages/s, paced for latency);
 * the time for a weight version to reach every actor;
 * learner SAC updates/s at the configured batch size (update only, random minibatches).
 """
@@ -43,6 +43,9 @@ class BenchSettings(BaseSettings):
     sac_preset: str = Field(default="small", description="SAC preset (batch size) for the learner figures")
     sac_seconds: float = Field(default=5.0, gt=0, description="how long to time SAC updates")
     seed: int = Field(default=0, ge=0, description="seed")
+    transition_batch: int = Field(default=64, ge=1, description="transitions per message in the transport benchmark")
+    transport_messages: int = Field(default=5000, ge=100, description="messages in the flat-out transport run")
+    transport_rate_hz: float = Field(default=500.0, gt=0, description="message rate of the paced transport run")
 
 
 def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
@@ -52,8 +55,7 @@ def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
     device = get_profile("orin")
     policy = make_policy(s.policy, env.obs_dim, env.action_dim, device)
     rollout = Rollout(env, policy, device, seed=s.seed)
-    for _ in range(len(names) * 3):  # build every task's env before timing
-        rollout._end_episode()
+    env.build_all()  # build every task's simulator before timing
     for _ in range(200):
         rollout.step(12.0, 0)
     start = time.perf_counter()
@@ -123,10 +125,21 @@ def run_bench(s: BenchSettings) -> int:
         sac[f"threads_{threads}"] = measure_updates_per_s(
             config=config, actor_factory=actor, obs_dim=obs_dim, seconds=s.sac_seconds
         )
+    from modec_services.bench_transport import run_pair
+    from modec_services.up import free_ports
+
+    ports = free_ports("127.0.0.1", 2)
+    transport = {
+        "flat_out": run_pair(f"tcp/127.0.0.1:{ports[0]}", s.transport_messages, None, s.transition_batch),
+        "paced": run_pair(
+            f"tcp/127.0.0.1:{ports[1]}", s.transport_messages // 2, s.transport_rate_hz, s.transition_batch
+        ),
+    }
     fleet_figures = fleet(s)
     result = {
         "raw": raw,
         "fleet": fleet_figures,
+        "transport": transport,
         "fleet_to_raw_per_process": round(fleet_figures["steps_per_s_per_actor"] / raw["steps_per_s"], 3),
         "sac": {"preset": s.sac_preset, "batch_size": config.batch_size, **sac},
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -135,6 +148,10 @@ def run_bench(s: BenchSettings) -> int:
     print(table(result))
     print(f"written: {s.out / 'bench.json'}")
     return 0
+
+
+def s_rate(r: dict) -> str:
+    return f"{r['transport']['paced']['msgs_per_s']:.0f}"
 
 
 def table(r: dict) -> str:
@@ -148,8 +165,17 @@ def table(r: dict) -> str:
             "transition publish-to-receive p50 / p99 (ms)",
             f"{f['transport_latency_ms']['p50']} / {f['transport_latency_ms']['p99']}",
         ),
-        ("transition messages/s at the learner", f["transition_msgs_per_s"]),
+        ("fleet transition messages/s at the learner", f["transition_msgs_per_s"]),
         ("transitions lost", f["transitions_lost"]),
+        (
+            f"2-process transport, {r['transport']['flat_out']['bytes_per_msg']} B messages, flat out (msgs/s)",
+            f"{r['transport']['flat_out']['msgs_per_s']} ({r['transport']['flat_out']['received']}/"
+            f"{r['transport']['flat_out']['sent']} received)",
+        ),
+        (
+            f"2-process transport at {s_rate(r)} msgs/s: latency p50 / p99 (ms)",
+            f"{r['transport']['paced']['latency_ms']['p50']} / {r['transport']['paced']['latency_ms']['p99']}",
+        ),
         (
             "weight version reaches every actor p50 / p99 (ms)",
             f"{w['p50']} / {w['p99']} ({w['versions']} versions)",

@@ -225,6 +225,11 @@ class MultiTaskEnv:
         """Name of the current episode's task; needs a prior :meth:`reset`."""
         return self.task_names[self.task_id]
 
+    def build_all(self) -> None:
+        """Build every task's simulator now (about 0.7 s each) instead of on its first episode."""
+        for task_id in self.task_ids:
+            self._env(task_id)
+
     def _env(self, task_id: int) -> Any:
         env = self._envs.get(task_id)
         if env is None:

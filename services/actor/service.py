@@ -54,6 +54,7 @@ class ActorService:
             seed=settings.seed * 1000 + settings.actor_index,
             max_episode_steps=settings.max_episode_steps,
         )
+        self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
         self.device = get_profile(settings.device)
         self.policy = make_policy(settings.policy, self.env.obs_dim, self.env.action_dim, self.device, settings.net)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=settings.seed * 1000 + settings.actor_index)
