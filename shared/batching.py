@@ -13,10 +13,10 @@ from modec.wire.models import TransitionBatch
 class TransitionBatcher:
     """Accumulates StepRecords and turns them into numbered TransitionBatch messages."""
 
-    def __init__(self, actor_id: str, device: str, size: int, max_delay_s: float) -> None:
+    def __init__(self, actor_id: str, device: str, size: int, max_delay_s: float, incarnation: str = "0") -> None:
         if size < 1 or max_delay_s <= 0:
             raise ValueError("batch size must be >= 1 and max delay > 0")
-        self.actor_id, self.device = actor_id, device
+        self.actor_id, self.device, self.incarnation = actor_id, device, incarnation
         self.size, self.max_delay_s = size, max_delay_s
         self._records: list[StepRecord] = []
         self._first_at = 0.0
@@ -43,6 +43,7 @@ class TransitionBatcher:
         r = self._records
         batch = TransitionBatch(
             actor_id=self.actor_id,
+            incarnation=self.incarnation,
             device=self.device,
             seq=self.seq,
             sent_at=time.time(),

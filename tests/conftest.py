@@ -38,9 +38,7 @@ def zenoh_mesh() -> Iterator[Callable[[int], list[ZenohTransport]]]:
     def mesh(n: int) -> list[ZenohTransport]:
         endpoints = [f"tcp/127.0.0.1:{p}" for p in free_ports(n)]
         for i in range(n):
-            opened.append(
-                ZenohTransport(zenoh_config("peer", listen=[endpoints[i]], connect=endpoints[:i]))
-            )
+            opened.append(ZenohTransport(zenoh_config("peer", listen=[endpoints[i]], connect=endpoints[:i])))
         return opened[-n:]
 
     try:

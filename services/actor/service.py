@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 
@@ -67,11 +68,13 @@ class ActorService:
             self.full_latency_ms,
             default_ms=settings.default_constraint_ms or self.full_latency_ms,
         )
+        self.incarnation = secrets.token_hex(4)  # a restarted actor is a new stream to the learner
         self.batcher = TransitionBatcher(
             settings.actor_id,
             settings.device,
             settings.transition_batch,
             settings.transition_max_delay_ms / 1e3,
+            incarnation=self.incarnation,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
         self.policy_version = -1
@@ -122,7 +125,7 @@ class ActorService:
                 self.rejected += 1
                 log.warning("dropped a credits message: %s", exc)
                 continue
-            if c.actor_id == self.s.actor_id:
+            if c.actor_id == self.s.actor_id and c.incarnation == self.incarnation:
                 self.granted = max(self.granted, c.granted_env_steps)
 
     def _initial_weights(self, stop: threading.Event) -> None:
@@ -153,6 +156,7 @@ class ActorService:
     def _publish_stats(self, done: bool) -> None:
         stats = ActorStats(
             actor_id=self.s.actor_id,
+            incarnation=self.incarnation,
             device=self.s.device,
             env_step=self.rollout.env_step,
             target_env_steps=self.s.steps,

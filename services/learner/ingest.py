@@ -17,16 +17,22 @@ from modec.wire.models import TransitionBatch
 log = logging.getLogger(__name__)
 
 
+def stream_of(actor_id: str, incarnation: str) -> str:
+    """One actor process's stream of batches: a restarted actor numbers its batches from 0 again."""
+    return f"{actor_id}/{incarnation}"
+
+
 class Ingest:
     """Accepts TransitionBatch payloads; a bad one is counted in ``rejected`` and dropped."""
 
     def __init__(self, obs_dim: int, action_dim: int) -> None:
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.received: Counter[str] = Counter()  # transitions per actor
+        self.received: Counter[str] = Counter()  # transitions per actor, every incarnation
+        self.received_by_stream: Counter[str] = Counter()  # per "actor_id/incarnation"
         self.batches: Counter[str] = Counter()
         self.rejected = 0  # transitions (or messages, when undecodable) refused
         self.gaps = 0  # batches missing in an actor's sequence
-        self._next_seq: dict[str, int] = {}
+        self.next_seq: dict[str, int] = {}  # per stream
         self.transport_ms: deque[float] = deque(maxlen=100_000)
         self.lag_sum = 0
         self.lag_max = 0
@@ -45,9 +51,10 @@ class Ingest:
                     f"{batch.action.shape[1]} dims; the learner expects {self.obs_dim} / {self.action_dim} "
                     "(do the actors and the learner use the same task set?)"
                 )
-            expected = self._next_seq.get(batch.actor_id, 0)
+            stream = stream_of(batch.actor_id, batch.incarnation)
+            expected = self.next_seq.get(stream, 0)
             if batch.seq < expected:
-                raise WireError(f"duplicate batch {batch.seq} from {batch.actor_id} (expected {expected})")
+                raise WireError(f"duplicate batch {batch.seq} from {stream} (expected {expected})")
         except WireError as exc:
             self.rejected += 1
             log.warning("dropped a transition message on %s: %s", sample.key, exc)
@@ -60,8 +67,9 @@ class Ingest:
                 batch.seq - expected,
                 batch.seq,
             )
-        self._next_seq[batch.actor_id] = batch.seq + 1
+        self.next_seq[stream] = batch.seq + 1
         self.received[batch.actor_id] += batch.size
+        self.received_by_stream[stream] += batch.size
         self.batches[batch.actor_id] += 1
         arrived = sample.received_at or time.time()
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)

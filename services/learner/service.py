@@ -23,7 +23,7 @@ from modec.telemetry import Telemetry, entity
 from modec.transport import Sample, Subscription, Transport
 from modec.wire.codec import decode, encode
 from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
-from modec_services.learner.ingest import Ingest
+from modec_services.learner.ingest import Ingest, stream_of
 from modec_services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
@@ -86,7 +86,8 @@ class LearnerService:
             "version": self.version,
             "updates": self.updates,
             "received": dict(self.ingest.received),
-            "next_seq": dict(self.ingest._next_seq),
+            "received_by_stream": dict(self.ingest.received_by_stream),
+            "next_seq": dict(self.ingest.next_seq),
             "granted": dict(self.credits.granted),
             "sac_preset": self.s.sac_preset,
             "policy": self.s.policy,
@@ -113,7 +114,8 @@ class LearnerService:
             )
         self.version, self.updates = int(meta["version"]), int(meta["updates"])
         self.ingest.received.update(meta["received"])
-        self.ingest._next_seq.update(meta["next_seq"])
+        self.ingest.received_by_stream.update(meta["received_by_stream"])
+        self.ingest.next_seq.update(meta["next_seq"])
         self.credits.granted.update(meta["granted"])
         self.resumed_from = self.updates
         log.info(
@@ -147,12 +149,13 @@ class LearnerService:
             self.actors[stats.actor_id] = stats
 
     def _grant(self) -> None:
-        active = {a for a, st in self.actors.items() if not st.done}
-        for actor_id, granted in self.credits.grant(dict(self.ingest.received), self.updates, active).items():
-            self.transport.put(
-                self.keys.credits(actor_id),
-                encode(Credits(actor_id=actor_id, granted_env_steps=granted)),
-            )
+        # credits go to the current incarnation of each running actor, counted on its own stream
+        active = {stream_of(a, st.incarnation): st for a, st in self.actors.items() if not st.done}
+        received = {stream: self.ingest.received_by_stream[stream] for stream in active}
+        for stream, granted in self.credits.grant(received, self.updates, set(active)).items():
+            st = active[stream]
+            credits = Credits(actor_id=st.actor_id, incarnation=st.incarnation, granted_env_steps=granted)
+            self.transport.put(self.keys.credits(st.actor_id), encode(credits))
 
     def _update(self, log_every: int) -> None:
         started = time.perf_counter()

@@ -69,8 +69,9 @@ class TransitionBatch(Message):
 
     kind: Literal["transition_batch"] = "transition_batch"
     actor_id: str
+    incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
-    seq: int = Field(ge=0, description="batch sequence number per actor, from 0, no gaps")
+    seq: int = Field(ge=0, description="batch sequence number per actor incarnation, from 0, no gaps")
     sent_at: float = Field(description="unix time (s) at publication, for transport latency")
     env_step: Array
     task_id: Array
@@ -132,6 +133,7 @@ class Credits(Message):
 
     kind: Literal["credits"] = "credits"
     actor_id: str
+    incarnation: str = Field(min_length=1, max_length=64, description="the actor incarnation granted to")
     granted_env_steps: int = Field(ge=0)
 
 
@@ -183,6 +185,7 @@ class ActorStats(Message):
 
     kind: Literal["actor_stats"] = "actor_stats"
     actor_id: str
+    incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
     env_step: int = Field(ge=0)
     target_env_steps: int = Field(ge=0)

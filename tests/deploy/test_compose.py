@@ -33,11 +33,7 @@ def setting_exists(model: type[BaseModel], path: list[str]) -> bool:
     if len(path) == 1:
         return True
     nested = field.annotation
-    return (
-        isinstance(nested, type)
-        and issubclass(nested, BaseModel)
-        and setting_exists(nested, path[1:])
-    )
+    return isinstance(nested, type) and issubclass(nested, BaseModel) and setting_exists(nested, path[1:])
 
 
 def test_compose_has_router_budget_learner_and_three_actors() -> None:
@@ -46,9 +42,7 @@ def test_compose_has_router_budget_learner_and_three_actors() -> None:
     commands = [svc["command"][1] for svc in MODEC_SERVICES.values()]
     assert sorted(commands) == ["actor", "actor", "actor", "budget", "learner"]
     devices = sorted(
-        svc["environment"]["MODEC_ACTOR_DEVICE"]
-        for svc in MODEC_SERVICES.values()
-        if svc["command"][1] == "actor"
+        svc["environment"]["MODEC_ACTOR_DEVICE"] for svc in MODEC_SERVICES.values() if svc["command"][1] == "actor"
     )
     assert devices == ["nano", "orin", "xavier"]
     for svc in services.values():
@@ -56,9 +50,7 @@ def test_compose_has_router_budget_learner_and_three_actors() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(MODEC_SERVICES))
-def test_service_runs_a_real_modec_command_with_real_settings(
-    name: str, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_service_runs_a_real_modec_command_with_real_settings(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
     svc = MODEC_SERVICES[name]
     command = svc["command"]
     assert command[0] == "modec" and command[1] in COMMANDS
@@ -70,9 +62,7 @@ def test_service_runs_a_real_modec_command_with_real_settings(
     for var, value in svc["environment"].items():
         assert var.startswith(prefix), f"{name}: {var} does not start with {prefix}"
         path = var[len(prefix) :].lower().split("__")
-        assert setting_exists(settings_cls, path), (
-            f"{name}: {var} names no setting of {settings_cls.__name__}"
-        )
+        assert setting_exists(settings_cls, path), f"{name}: {var} names no setting of {settings_cls.__name__}"
         monkeypatch.setenv(var, resolve(value))
     settings = settings_cls()  # validates every value
     assert settings.zenoh.mode == "client"

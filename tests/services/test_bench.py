@@ -11,9 +11,26 @@ from pathlib import Path
 def test_bench_writes_every_figure(tmp_path: Path) -> None:
     out = tmp_path / "bench"
     args = [
-        sys.executable, "-m", "modec_services.cli", "bench", "--out", str(out),
-        "--tasks", "reach-v3,button-press-v3", "--raw-steps", "200", "--actors", "1", "--fleet-steps", "300",
-        "--sac-preset", "tiny", "--sac-seconds", "0.3", "--transport-messages", "400",
+        sys.executable,
+        "-m",
+        "modec_services.cli",
+        "bench",
+        "--out",
+        str(out),
+        "--tasks",
+        "reach-v3,button-press-v3",
+        "--raw-steps",
+        "200",
+        "--actors",
+        "1",
+        "--fleet-steps",
+        "300",
+        "--sac-preset",
+        "tiny",
+        "--sac-seconds",
+        "0.3",
+        "--transport-messages",
+        "400",
     ]
     result = subprocess.run(args, capture_output=True, text=True, timeout=400)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

@@ -14,9 +14,7 @@ MODEC = [sys.executable, "-m", "modec_services.cli"]
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_every_command_has_help(command: str) -> None:
-    result = subprocess.run(
-        [*MODEC, command, "--help"], capture_output=True, text=True, timeout=120
-    )
+    result = subprocess.run([*MODEC, command, "--help"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert f"usage: modec {command}" in result.stdout
 

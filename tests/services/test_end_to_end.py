@@ -55,9 +55,7 @@ def fleet(zenoh_mesh, tmp_path: Path):
     budget_t, learner_t, actor_a_t, actor_b_t = zenoh_mesh(4)
     common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False}
     budget = BudgetService(BudgetSettings(**common), budget_t, RecordingTelemetry())
-    learner_settings = LearnerSettings(
-        **common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64
-    )
+    learner_settings = LearnerSettings(**common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64)
     learner = LearnerService(learner_settings, learner_t, RecordingTelemetry())
     actors, telemetry = [], {}
     for index, (device, transport) in enumerate([("orin", actor_a_t), ("nano", actor_b_t)]):
@@ -98,9 +96,7 @@ def test_fleet_trains_end_to_end(fleet) -> None:
     # the learner received exactly the transitions sent, actor by actor, none rejected or missing
     assert sent == 2 * STEPS
     assert learner_summary["transitions_received"] == sent
-    assert learner_summary["transitions_received_by_actor"] == {
-        s["actor_id"]: s["transitions_sent"] for s in summaries
-    }
+    assert learner_summary["transitions_received_by_actor"] == {s["actor_id"]: s["transitions_sent"] for s in summaries}
     assert learner_summary["transitions_rejected"] == 0
     assert learner_summary["batches_missing"] == 0
     # flow control held the replay ratio (tiny preset: 0.5 updates per step)
@@ -117,12 +113,8 @@ def test_fleet_trains_end_to_end(fleet) -> None:
     for actor_id, s in zip(["orin-0", "nano-1"], summaries, strict=True):
         assert s["budget_default_steps"] == 0
         preset = budget_summary["presets"][actor_id]
-        expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(
-            0, STEPS, 1.0
-        )
-        logged = [
-            v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]
-        ]
+        expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(0, STEPS, 1.0)
+        logged = [v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]]
         np.testing.assert_allclose(logged, expected, rtol=1e-6)
     assert budget_summary["samples_sent"] >= 2 * STEPS
     assert budget_summary["presets"] == {"orin-0": "orin-12-2", "nano-1": "nano-36-8"}

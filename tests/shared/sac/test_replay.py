@@ -148,9 +148,7 @@ def test_save_load_of_partly_filled_buffer(tmp_path):
     ("capacity", "obs_dim", "action_dim", "what"),
     [(8, OBS_DIM + 1, ACTION_DIM, "obs_dim"), (8, OBS_DIM, 1, "action_dim"), (9, 3, 2, "capacity")],
 )
-def test_load_into_differently_shaped_buffer_raises_config_error(
-    tmp_path, capacity, obs_dim, action_dim, what
-):
+def test_load_into_differently_shaped_buffer_raises_config_error(tmp_path, capacity, obs_dim, action_dim, what):
     buffer = ReplayBuffer(capacity=8, obs_dim=OBS_DIM, action_dim=ACTION_DIM, seed=0)
     buffer.add_batch(**transitions(0, 4))
     buffer.save(tmp_path / "replay.npz")

@@ -36,6 +36,7 @@ def transition_fields(n: int = N, seed: int = 0) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     return {
         "actor_id": "orin-0",
+        "incarnation": "c0ffee",
         "device": "orin",
         "seq": 7,
         "sent_at": 1_700_000_000.123456,
@@ -109,10 +110,11 @@ def test_weights_round_trip() -> None:
 @pytest.mark.parametrize(
     "message",
     [
-        Credits(actor_id="xavier-3", granted_env_steps=4096),
+        Credits(actor_id="xavier-3", incarnation="c0ffee", granted_env_steps=4096),
         BudgetRequest(actor_id="nano-0", device="nano", start_seq=512, count=256, full_latency_ms=36.0),
         ActorStats(
             actor_id="orin-0",
+            incarnation="c0ffee",
             device="orin",
             env_step=2000,
             target_env_steps=5000,
@@ -167,7 +169,7 @@ def test_encoded_arrays_are_plain_msgpack_not_pickles() -> None:
 
 
 def test_numpy_scalars_are_converted_to_python_values() -> None:
-    credits = Credits(actor_id="a", granted_env_steps=np.int64(5))
+    credits = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=np.int64(5))
     assert type(credits.granted_env_steps) is int
     assert decode(encode(credits), Credits).granted_env_steps == 5
     stats = LearnerStats(
@@ -185,7 +187,7 @@ def test_numpy_scalars_are_converted_to_python_values() -> None:
 
 def test_numpy_scalar_with_a_fraction_is_rejected() -> None:
     with pytest.raises(ValueError, match="fractional"):
-        Credits(actor_id="a", granted_env_steps=np.float64(5.5))
+        Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=np.float64(5.5))
 
 
 # --- rejections: before and while unpacking --------------------------------------------------
@@ -202,7 +204,7 @@ def test_oversized_payload_is_refused_before_unpacking() -> None:
     # garbage that is also too large: a size check after unpacking would say MalformedPayload
     with pytest.raises(PayloadTooLarge):
         decode(b"\xc1" * (Credits.max_bytes() + 1), Credits)
-    payload = encode(Credits(actor_id="a", granted_env_steps=1))
+    payload = encode(Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1))
     with pytest.raises(PayloadTooLarge):
         decode(payload, Credits, max_bytes=len(payload) - 1)
     assert decode(payload, Credits, max_bytes=len(payload)).granted_env_steps == 1
@@ -224,7 +226,7 @@ def test_garbage_bytes_are_malformed(garbage: bytes) -> None:
 
 def test_trailing_bytes_are_malformed() -> None:
     with pytest.raises(MalformedPayload):
-        decode(encode(Credits(actor_id="a", granted_env_steps=1)) + b"\x00", Credits)
+        decode(encode(Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1)) + b"\x00", Credits)
 
 
 @pytest.mark.parametrize("top", [[1, 2, 3], "credits", 5, None, b"bytes"])
@@ -239,7 +241,7 @@ def test_non_string_map_key_is_malformed() -> None:
 
 
 def test_wrong_kind_is_invalid() -> None:
-    payload = encode(Credits(actor_id="a", granted_env_steps=1))
+    payload = encode(Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1))
     with pytest.raises(InvalidMessage, match="transition_batch"):
         decode(payload, TransitionBatch)
     with pytest.raises(InvalidMessage):
@@ -247,7 +249,7 @@ def test_wrong_kind_is_invalid() -> None:
 
 
 def test_wrong_schema_version_is_a_mismatch() -> None:
-    raw = Credits(actor_id="a", granted_env_steps=1).model_dump(mode="python")
+    raw = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1).model_dump(mode="python")
     for version in (2, 0, None, "1"):
         raw["schema_version"] = version
         with pytest.raises(SchemaVersionMismatch):
@@ -396,7 +398,7 @@ def test_negative_seq_is_invalid(seq: int) -> None:
 def test_extra_unknown_field_is_invalid() -> None:
     with pytest.raises(InvalidMessage, match="surprise"):
         decode_raw(transition_dict(surprise=1))
-    raw = Credits(actor_id="a", granted_env_steps=1).model_dump(mode="python") | {"surprise": 1}
+    raw = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1).model_dump(mode="python") | {"surprise": 1}
     with pytest.raises(InvalidMessage, match="surprise"):
         decode_raw(raw, Credits)
 
@@ -445,7 +447,7 @@ def test_missing_field_is_invalid() -> None:
 )
 def test_field_validation_rejects_bad_values(model: type[Message], overrides: dict[str, Any], field: str) -> None:
     valid: dict[type[Message], Message] = {
-        Credits: Credits(actor_id="a", granted_env_steps=1),
+        Credits: Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1),
         BudgetRequest: BudgetRequest(actor_id="a", device="orin", start_seq=0, count=1, full_latency_ms=12.0),
         Weights: Weights(version=1, learner_step=1, policy="static", published_at=0.0, tensors=b"12345678"),
         BudgetChunk: BudgetChunk(
@@ -465,6 +467,6 @@ def test_field_validation_rejects_bad_values(model: type[Message], overrides: di
 
 
 def test_messages_are_frozen() -> None:
-    credits = Credits(actor_id="a", granted_env_steps=1)
+    credits = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1)
     with pytest.raises(ValueError):
         credits.granted_env_steps = 2  # type: ignore[misc]

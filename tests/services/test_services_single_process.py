@@ -1,0 +1,131 @@
+"""The services over the in-memory transport (single-process mode): budget fallback, realtime
+pacing, and a learner that resumes from its checkpoint while an actor restarts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from conftest import wait_until
+from test_end_to_end import NET, Running
+
+from modec.telemetry import RecordingTelemetry
+from modec.transport import MemoryBus, MemoryTransport
+from modec_services.actor.service import ActorService
+from modec_services.actor.settings import ActorSettings
+from modec_services.budget.service import BudgetService
+from modec_services.budget.settings import BudgetSettings
+from modec_services.learner.service import LearnerService
+from modec_services.learner.settings import LearnerSettings
+
+TASKS = "reach-v3,button-press-v3"
+
+
+def settings(tmp_path: Path) -> dict:
+    return {"run_id": "mem", "out": tmp_path, "seed": 1, "rerun": False}
+
+
+def learner(tmp_path: Path, bus: MemoryBus) -> LearnerService:
+    s = LearnerSettings(**settings(tmp_path), tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=32)
+    return LearnerService(s, MemoryTransport(bus), RecordingTelemetry())
+
+
+def actor(tmp_path: Path, bus: MemoryBus, steps: int, **extra) -> tuple[ActorService, RecordingTelemetry]:
+    telemetry = RecordingTelemetry()
+    s = ActorSettings(
+        **settings(tmp_path),
+        actor_id="orin-0",
+        device="orin",
+        tasks=TASKS,
+        steps=steps,
+        max_episode_steps=50,
+        transition_batch=8,
+        net=NET,
+        **extra,
+    )
+    return ActorService(s, MemoryTransport(bus), telemetry), telemetry
+
+
+def run_actor(service: ActorService) -> dict:
+    running = Running(service)
+    running.thread.join(120)
+    assert not running.thread.is_alive()
+    return running.finish()
+
+
+def test_actor_without_budget_service_uses_its_default_and_counts_the_steps(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    running_learner = Running(learner(tmp_path, bus))
+    service, telemetry = actor(tmp_path, bus, steps=40, default_constraint_ms=11.0)
+    summary = run_actor(service)
+    running_learner.finish()
+    assert summary["budget_default_steps"] == 40
+    assert summary["budget_samples_received"] == 0
+    assert {v for _, v in telemetry.series["actor/orin-0/budget/constraint_ms"]} == {11.0}
+    # Orin's full network is 12 ms: with an 11 ms constraint nearly every step misses
+    assert summary["deadline_misses"] >= 35
+
+
+def test_realtime_paces_the_actor_to_its_emulated_clock(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    running_budget = Running(
+        BudgetService(BudgetSettings(**settings(tmp_path)), MemoryTransport(bus), RecordingTelemetry())
+    )
+    running_learner = Running(learner(tmp_path, bus))
+    service, telemetry = actor(tmp_path, bus, steps=60, realtime=True)
+    summary = run_actor(service)
+    running_learner.finish()
+    running_budget.finish()
+    constraints = [v for _, v in telemetry.series["actor/orin-0/budget/constraint_ms"]]
+    assert summary["budget_default_steps"] == 0
+    # one control period (the step's constraint) per step: at least their sum of wall time
+    assert summary["stepping_s"] >= 0.98 * sum(constraints) / 1e3
+
+
+def test_learner_resumes_and_a_restarted_actor_is_a_new_stream(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    first = learner(tmp_path, bus)
+    running = Running(first)
+    summary_1 = run_actor(actor(tmp_path, bus, steps=120)[0])
+    assert wait_until(lambda: first.ingest.total == 120 and first.updates >= 60, timeout=60)
+    learner_1 = running.finish()
+    assert learner_1["transitions_received"] == 120
+
+    bus = MemoryBus()  # a fresh network: both processes restart
+    second = learner(tmp_path, bus)
+    assert second.resumed_from == learner_1["updates"]
+    assert len(second.replay) == 120
+    assert second.version == learner_1["final_policy_version"]
+    running = Running(second)
+    summary_2 = run_actor(actor(tmp_path, bus, steps=80)[0])
+    assert wait_until(lambda: second.ingest.total == 200, timeout=60)
+    learner_2 = running.finish()
+    # the restarted actor numbers its batches from 0 again: nothing is taken for a duplicate
+    assert learner_2["transitions_rejected"] == 0
+    assert learner_2["transitions_received_by_actor"] == {"orin-0": 200}
+    assert summary_2["final_policy_version"] > learner_1["final_policy_version"]
+    assert learner_2["resumed_from_updates"] == learner_1["updates"]
+    assert len(second.replay) == 200
+    assert summary_1["transitions_sent"] + summary_2["transitions_sent"] == 200
+
+
+def test_bad_transition_message_is_counted_and_dropped(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    service = learner(tmp_path, bus)
+    running = Running(service)
+    transport = MemoryTransport(bus)
+    transport.put("modec/mem/actor/orin-0/transitions", b"\x93garbage")
+    transport.put("modec/mem/actor/orin-0/transitions", b"\xff" * (17 * 1024 * 1024))
+    assert wait_until(lambda: service.ingest.rejected == 2, timeout=10)
+    summary = run_actor(actor(tmp_path, bus, steps=30)[0])
+    assert wait_until(lambda: service.ingest.total == 30, timeout=30)
+    result = running.finish()
+    assert result["transitions_rejected"] == 2
+    assert result["transitions_received"] == summary["transitions_sent"] == 30
+
+
+def test_single_step_actor_still_reports(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    running = Running(learner(tmp_path, bus))
+    summary = run_actor(actor(tmp_path, bus, steps=1)[0])
+    running.finish()
+    assert summary["env_steps"] == summary["transitions_sent"] == 1
