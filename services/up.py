@@ -9,6 +9,7 @@ Ctrl-C / SIGTERM; every child is reaped and the run folder gets summary.json and
 from __future__ import annotations
 
 import ctypes
+import json
 import logging
 import secrets
 import signal
@@ -27,12 +28,10 @@ from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from modec import summary as run_summary
-from modec.budget import get_preset
-from modec.devices import PROFILES
 from modec.errors import ConfigError, WireError
 from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
-from modec.settings import RunSettings, check_policy, check_sac_preset, check_tasks
+from modec.settings import BudgetPresetName, DeviceName, PolicyName, RunSettings, SacPreset, TaskSet
 from modec.telemetry import RerunTelemetry
 from modec.transport import Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode
@@ -47,21 +46,23 @@ class UpSettings(RunSettings):
     model_config = SettingsConfigDict(env_prefix="MODEC_UP_")
 
     run_id: str = Field(default="", description="run id (default: <date>-<time>-<random>)")
-    steps: int = Field(default=10000, ge=1, description="environment steps per actor, then stop")
-    devices: list[str] = Field(
+    steps: int = Field(default=20000, ge=1, description="environment steps per actor, then stop")
+    devices: list[DeviceName] = Field(
         default=["nano", "xavier", "orin"],
         description="one actor per entry: nano, xavier, orin, host",
     )
-    tasks: str = Field(
+    tasks: TaskSet = Field(
         default="seed10",
         description="task set: seed10, mt10, mt50 or a comma list; split over the actors",
     )
-    policy: str = Field(default="static", description="policy the actors run and the learner trains")
-    sac_preset: str = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
+    policy: PolicyName = Field(default="static", description="policy the actors run and the learner trains")
+    sac_preset: SacPreset = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
     resample: Literal["step", "episode"] = Field(
         default="step", description="new constraint every step or every episode"
     )
-    budget_presets: dict[str, str] = Field(default_factory=dict, description="budget preset per device or actor id")
+    budget_presets: dict[str, BudgetPresetName] = Field(
+        default_factory=dict, description="budget preset per device or actor id"
+    )
     realtime: bool = Field(default=False, description="pace actors to their emulated clock")
     flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
     transition_batch: int = Field(default=64, ge=1, description="transitions per message")
@@ -82,31 +83,6 @@ class UpSettings(RunSettings):
     def _devices(cls, value: list[str]) -> list[str]:
         if not value:
             raise ConfigError("--devices needs at least one device, e.g. nano,xavier,orin")
-        for device in value:
-            if device not in PROFILES:
-                raise ConfigError(f"unknown device {device!r} in --devices; choose from {', '.join(PROFILES)}")
-        return value
-
-    @field_validator("tasks")
-    @classmethod
-    def _tasks(cls, value: str) -> str:
-        return check_tasks(value)
-
-    @field_validator("policy")
-    @classmethod
-    def _policy(cls, value: str) -> str:
-        return check_policy(value)
-
-    @field_validator("sac_preset")
-    @classmethod
-    def _sac_preset(cls, value: str) -> str:
-        return check_sac_preset(value)
-
-    @field_validator("budget_presets")
-    @classmethod
-    def _presets(cls, value: dict[str, str]) -> dict[str, str]:
-        for name in value.values():
-            get_preset(name)
         return value
 
 
@@ -143,8 +119,6 @@ class Child:
 
 
 def _flag(name: str, value: object) -> list[str]:
-    import json
-
     flag = "--" + name.replace("_", "-")
     if isinstance(value, bool):
         return [flag if value else "--no-" + name.replace("_", "-")]

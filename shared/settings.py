@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec.keys import check_chunk
@@ -77,3 +77,25 @@ def check_sac_preset(value: str) -> str:
 
     SACConfig.preset(value)
     return value
+
+
+def check_device(value: str) -> str:
+    from modec.devices import get_profile
+
+    get_profile(value)
+    return value
+
+
+def check_budget_preset(value: str) -> str:
+    from modec.budget import get_preset
+
+    get_preset(value)
+    return value
+
+
+# Setting types that check their value when the settings are built (fail fast, say what to change).
+TaskSet = Annotated[str, AfterValidator(check_tasks)]
+PolicyName = Annotated[str, AfterValidator(check_policy)]
+SacPreset = Annotated[str, AfterValidator(check_sac_preset)]
+DeviceName = Annotated[str, AfterValidator(check_device)]
+BudgetPresetName = Annotated[str, AfterValidator(check_budget_preset)]

@@ -5,11 +5,9 @@ from __future__ import annotations
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from modec.devices import PROFILES
-from modec.errors import ConfigError
 from modec.keys import check_chunk
 from modec.policies.networks import ModularNetConfig
-from modec.settings import ServiceSettings, check_policy, check_tasks
+from modec.settings import DeviceName, PolicyName, ServiceSettings, TaskSet
 
 
 class ActorSettings(ServiceSettings):
@@ -18,9 +16,9 @@ class ActorSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="MODEC_ACTOR_")
 
     actor_id: str = Field(default="orin-0", description="unique actor id (key chunk: letters, digits, - _ .)")
-    device: str = Field(default="orin", description="device profile: nano, xavier, orin or host")
-    policy: str = Field(default="static", description="policy name (static; the others plug in later)")
-    tasks: str = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
+    device: DeviceName = Field(default="orin", description="device profile: nano, xavier, orin or host")
+    policy: PolicyName = Field(default="static", description="policy name (static; the others plug in later)")
+    tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
     actor_index: int = Field(default=0, ge=0, description="this actor's index, for splitting the tasks")
     n_actors: int = Field(default=1, ge=1, description="number of actors sharing the task set")
     steps: int = Field(default=2000, ge=1, description="environment steps to take, then stop")
@@ -49,20 +47,3 @@ class ActorSettings(ServiceSettings):
     @classmethod
     def _actor_id(cls, value: str) -> str:
         return check_chunk(value, "actor_id")
-
-    @field_validator("device")
-    @classmethod
-    def _device(cls, value: str) -> str:
-        if value not in PROFILES:
-            raise ConfigError(f"unknown device {value!r}; choose one of {', '.join(PROFILES)}")
-        return value
-
-    @field_validator("tasks")
-    @classmethod
-    def _check_tasks(cls, value: str) -> str:
-        return check_tasks(value)
-
-    @field_validator("policy")
-    @classmethod
-    def _check_policy(cls, value: str) -> str:
-        return check_policy(value)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from modec.policies.networks import ModularNetConfig
-from modec.settings import ServiceSettings, check_policy, check_sac_preset, check_tasks
+from modec.settings import PolicyName, SacPreset, ServiceSettings, TaskSet
 
 
 class LearnerSettings(ServiceSettings):
@@ -14,9 +14,9 @@ class LearnerSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="MODEC_LEARNER_")
 
-    policy: str = Field(default="static", description="policy the actors run (static; the others plug in later)")
-    tasks: str = Field(default="seed10", description="task set (fixes the observation's one-hot width)")
-    sac_preset: str = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
+    policy: PolicyName = Field(default="static", description="policy the actors run (static; the others plug in later)")
+    tasks: TaskSet = Field(default="seed10", description="task set (fixes the observation's one-hot width)")
+    sac_preset: SacPreset = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
     credit_chunk: int = Field(default=128, ge=1, description="env steps granted to an actor at a time")
     max_updates_per_loop: int = Field(default=8, ge=1, description="updates between two looks at the network")
     resume: bool = Field(default=True, description="resume from the run folder's checkpoint when there is one")
@@ -25,18 +25,3 @@ class LearnerSettings(ServiceSettings):
     net: ModularNetConfig = Field(
         default_factory=ModularNetConfig, description="policy network sizes (must match the actors)"
     )
-
-    @field_validator("tasks")
-    @classmethod
-    def _check_tasks(cls, value: str) -> str:
-        return check_tasks(value)
-
-    @field_validator("policy")
-    @classmethod
-    def _check_policy(cls, value: str) -> str:
-        return check_policy(value)
-
-    @field_validator("sac_preset")
-    @classmethod
-    def _check_sac_preset(cls, value: str) -> str:
-        return check_sac_preset(value)
