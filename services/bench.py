@@ -21,12 +21,14 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec.devices import get_profile
-from modec.envs import MultiTaskEnv, resolve_tasks
+from modec.envs import STATE_DIM, MultiTaskEnv, resolve_tasks
+from modec.errors import ModecError
 from modec.policies import make_policy
 from modec.rollout import Rollout
 from modec.runtime import write_json_atomic
 from modec.sac.bench import measure_updates_per_s
 from modec.sac.config import SACConfig
+from modec.settings import PolicyName, SacPreset, TaskSet
 
 
 class BenchSettings(BaseSettings):
@@ -35,12 +37,12 @@ class BenchSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MODEC_BENCH_", extra="forbid", frozen=True)
 
     out: Path = Field(default=Path("runs/bench"), description="folder for bench.json and the fleet run")
-    tasks: str = Field(default="seed10", description="task set")
-    policy: str = Field(default="static", description="policy to run")
+    tasks: TaskSet = Field(default="seed10", description="task set")
+    policy: PolicyName = Field(default="static", description="policy to run")
     raw_steps: int = Field(default=3000, ge=100, description="steps of the single-process measurement")
     actors: int = Field(default=2, ge=1, description="actor processes in the fleet measurement")
     fleet_steps: int = Field(default=3000, ge=100, description="env steps per actor in the fleet measurement")
-    sac_preset: str = Field(default="small", description="SAC preset (batch size) for the learner figures")
+    sac_preset: SacPreset = Field(default="small", description="SAC preset (batch size) for the learner figures")
     sac_seconds: float = Field(default=5.0, gt=0, description="how long to time SAC updates")
     seed: int = Field(default=0, ge=0, description="seed")
     transition_batch: int = Field(default=64, ge=1, description="transitions per message in the transport benchmark")
@@ -85,7 +87,7 @@ def fleet(s: BenchSettings) -> dict:
     code = run_up(up)
     summary = json.loads((folder / "summary.json").read_text())
     if code != 0:
-        raise RuntimeError(f"the fleet run failed ({summary.get('status')}); see {folder / 'logs'}")
+        raise ModecError(f"the fleet run failed ({summary.get('status')}); see {folder / 'logs'}")
     actors, learner = summary["actors"], summary["learner"]
     rates = [a["env_steps_per_s"] for a in actors]
     by_version: dict[str, list[float]] = {}
@@ -114,7 +116,7 @@ def run_bench(s: BenchSettings) -> int:
     raw = raw_steps_per_s(s)
     config = SACConfig.preset(s.sac_preset)
     names = resolve_tasks(s.tasks)
-    obs_dim = 39 + len(names)
+    obs_dim = STATE_DIM + len(names)
 
     def actor(o: int, a: int) -> torch.nn.Module:
         return make_policy(s.policy, o, a, get_profile("host")).network

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from modec.errors import ModecError
 from modec.keys import Keys
 from modec.transport import ZenohTransport, zenoh_config
 from modec.wire.codec import decode, encode
@@ -27,6 +28,7 @@ def make_batch(n: int, seq: int, obs_dim: int = 49) -> TransitionBatch:
     f32 = np.float32
     return TransitionBatch(
         actor_id="bench",
+        incarnation="bench",
         device="orin",
         seq=seq,
         sent_at=time.time(),
@@ -82,12 +84,13 @@ def run_pair(endpoint: str, count: int, rate_hz: float | None, batch: int) -> di
         text=True,
     )
     try:
-        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+        if child.stdout is None or child.stdout.readline().strip() != "ready":
+            raise ModecError("the transport benchmark's receiver did not start")
         with ZenohTransport(zenoh_config("peer", listen=[], connect=[endpoint])) as transport:
             deadline = time.monotonic() + 30
             while not transport.alive(KEYS.alive("bench", "receiver"), timeout=0.5):
                 if time.monotonic() > deadline:
-                    raise RuntimeError("the transport benchmark's receiver never appeared")
+                    raise ModecError("the transport benchmark's receiver never appeared")
             payloads = [encode(make_batch(batch, i)) for i in range(min(count, 64))]
             start = time.monotonic()
             for i in range(count):

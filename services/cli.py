@@ -103,6 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         CliApp.run(Modec, cli_args=args)
     except ValidationError as exc:
+        if exc.title != Modec.__name__:
+            raise  # not a setting: a bug, keep its traceback
         for error in exc.errors():
             where = ".".join(str(p) for p in error["loc"][1:]) or str(error["loc"][0])
             print(

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from modec import summary as run_summary
@@ -65,7 +65,14 @@ class UpSettings(RunSettings):
     )
     realtime: bool = Field(default=False, description="pace actors to their emulated clock")
     flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
+    resample_by: dict[str, Literal["step", "episode"]] = Field(
+        default_factory=dict, description='resampling per device or actor id, e.g. {"nano": "episode"}'
+    )
     transition_batch: int = Field(default=64, ge=1, description="transitions per message")
+    transition_max_delay_ms: float = Field(default=50.0, gt=0, description="longest a transition waits to be sent")
+    resume: bool = Field(
+        default=False, description="continue the run in --out (the learner resumes from its checkpoint)"
+    )
     host: str = Field(default="127.0.0.1", description="loopback address the peers listen on")
     drain_timeout_s: float = Field(
         default=60.0,
@@ -78,12 +85,42 @@ class UpSettings(RunSettings):
     def _run_id(cls, value: str) -> str:
         return check_chunk(value, "run_id") if value else value
 
+    @field_validator("host")
+    @classmethod
+    def _host(cls, value: str) -> str:
+        try:
+            socket.inet_aton(value)
+        except OSError:
+            raise ConfigError(f"--host {value!r} must be an IPv4 address, e.g. 127.0.0.1") from None
+        return value
+
+    @model_validator(mode="after")
+    def _keys_name_actors(self) -> UpSettings:
+        known = set(self.devices) | set(actor_ids(self.devices))
+        for option, mapping in (("--budget-presets", self.budget_presets), ("--resample-by", self.resample_by)):
+            for key in mapping:
+                if key not in known:
+                    raise ConfigError(
+                        f"{option} key {key!r} is neither a device nor an actor id of this run: {sorted(known)}"
+                    )
+        return self
+
     @field_validator("devices")
     @classmethod
     def _devices(cls, value: list[str]) -> list[str]:
         if not value:
             raise ConfigError("--devices needs at least one device, e.g. nano,xavier,orin")
         return value
+
+
+def actor_ids(devices: list[str]) -> list[str]:
+    """One id per device entry: ``<device>-<n>``, n counting per device."""
+    seen: Counter[str] = Counter()
+    ids = []
+    for device in devices:
+        ids.append(f"{device}-{seen[device]}")
+        seen[device] += 1
+    return ids
 
 
 def free_ports(host: str, n: int) -> list[int]:
@@ -100,9 +137,11 @@ def free_ports(host: str, n: int) -> list[int]:
             s.close()
 
 
+_PRCTL = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it
+
+
 def _die_with_parent() -> None:  # runs in the child before exec: no orphans if `modec up` dies
-    libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 @dataclass
@@ -136,15 +175,7 @@ class Fleet:
         self.folder = s.out if s.out is not None else Path("runs") / self.run_id
         self.children: list[Child] = []
         self.stop = threading.Event()
-        self.actor_ids = self._actor_ids()
-
-    def _actor_ids(self) -> list[str]:
-        seen: Counter[str] = Counter()
-        ids = []
-        for device in self.s.devices:
-            ids.append(f"{device}-{seen[device]}")
-            seen[device] += 1
-        return ids
+        self.actor_ids = actor_ids(s.devices)
 
     def _common(self) -> list[str]:
         s = self.s
@@ -182,12 +213,21 @@ class Fleet:
         self._spawn(
             "budget",
             "budget",
-            common + zenoh(1) + _flag("resample", s.resample) + _flag("presets", s.budget_presets),
+            common
+            + zenoh(1)
+            + _flag("resample", s.resample)
+            + _flag("resample_by", s.resample_by)
+            + _flag("presets", s.budget_presets),
         )
         self._spawn(
             "learner",
             "learner",
-            common + zenoh(2) + _flag("tasks", s.tasks) + _flag("policy", s.policy) + _flag("sac_preset", s.sac_preset),
+            common
+            + zenoh(2)
+            + _flag("tasks", s.tasks)
+            + _flag("policy", s.policy)
+            + _flag("sac_preset", s.sac_preset)
+            + _flag("resume", s.resume),
         )
         for i, (actor_id, device) in enumerate(zip(self.actor_ids, s.devices, strict=True)):
             self._spawn(
@@ -204,7 +244,8 @@ class Fleet:
                 + _flag("steps", s.steps)
                 + _flag("realtime", s.realtime)
                 + _flag("flow_control", s.flow_control)
-                + _flag("transition_batch", s.transition_batch),
+                + _flag("transition_batch", s.transition_batch)
+                + _flag("transition_max_delay_ms", s.transition_max_delay_ms),
             )
 
     def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
@@ -293,6 +334,10 @@ def run_up(s: UpSettings) -> int:
     """Run the whole system; return the exit code."""
     configure_logging(s.log_level)
     fleet = Fleet(s)
+    if (fleet.folder / "parts").exists() and not s.resume:
+        raise ConfigError(
+            f"{fleet.folder} already holds a run; choose another --out / --run-id, or pass --resume to continue it"
+        )
     fleet.folder.mkdir(parents=True, exist_ok=True)
     ports = free_ports(s.host, 3 + len(s.devices))
     endpoints = [f"tcp/{s.host}:{p}" for p in ports]
@@ -343,7 +388,8 @@ def run_up(s: UpSettings) -> int:
                 code, reason = 130, "interrupted"
             # actors first (each flushes its last batch), then let the learner receive everything
             fleet.terminate({"actor"})
-            wait_until(lambda: _drained(progress, actor_sub, learner_sub), s.drain_timeout_s)
+            if code != 1:  # after a failure nobody may be left to drain
+                wait_until(lambda: _drained(progress, actor_sub, learner_sub), s.drain_timeout_s)
         finally:
             if interactive:
                 print()

@@ -36,22 +36,31 @@ class CreditController:
             return 0
         return int(received_total * self.replay_ratio)
 
-    def grant(self, received: dict[str, int], updates: int, active: set[str]) -> dict[str, int]:
-        """New cumulative grants (only the actors whose grant grew)."""
+    def grant(
+        self, progress: dict[str, int], updates: int, active: set[str], received_total: int | None = None
+    ) -> dict[str, int]:
+        """New cumulative grants (only the streams whose grant grew).
+
+        ``progress[s]``: env steps stream ``s`` is known to have taken (received, or reported by
+        the actor if more: a lost batch must not stall it). ``received_total``: transitions the
+        learner holds from every stream, finished ones included (default: the sum of progress).
+        """
+        collected = sum(progress.values()) if received_total is None else received_total
         allowed = self.allowed_total(updates, len(active))
-        outstanding = sum(max(0, self.granted.get(a, 0) - received.get(a, 0)) for a in active)
-        budget = allowed - sum(received.values()) - outstanding
+        outstanding = sum(max(0, self.granted.get(a, 0) - progress.get(a, 0)) for a in active)
+        budget = allowed - collected - outstanding
         changed: dict[str, int] = {}
-        # the actor granted least so far goes first, so every actor progresses at the same pace
+        # the stream granted least so far goes first, so every actor progresses at the same pace
         for actor in sorted(active, key=lambda a: (self.granted.get(a, 0), a)):
-            left = max(0, self.granted.get(actor, 0) - received.get(actor, 0))
-            if left >= max(1, self.chunk // 2):
+            done = progress.get(actor, 0)
+            left = max(0, self.granted.get(actor, 0) - done)
+            if left > self.chunk // 2:
                 continue
             want = self.chunk - left
             give = min(want, int(budget))
             if give < min(want, max(1, self.chunk // 4)):
                 break  # too little to be worth a message: wait until the learner catches up
-            self.granted[actor] = max(self.granted.get(actor, 0), received.get(actor, 0)) + give
+            self.granted[actor] = max(self.granted.get(actor, 0), done) + give
             budget -= give
             changed[actor] = self.granted[actor]
         return changed

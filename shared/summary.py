@@ -73,13 +73,8 @@ def markdown(summary: dict[str, Any]) -> str:
         lines += [f"| {k} | {v} |" for k, v in rows]
     budget = summary.get("budget")
     if budget:
-        lines += [
-            "",
-            "## Budget",
-            "",
-            f"samples sent: {budget['samples_sent']} ({budget['resample']} resampling); "
-            f"presets: " + ", ".join(f"{a}={p}" for a, p in sorted(budget["presets"].items())),
-        ]
+        presets = ", ".join(f"{a}={p} (per {budget['resample'][a]})" for a, p in sorted(budget["presets"].items()))
+        lines += ["", "## Budget", "", f"samples sent: {budget['samples_sent']}; presets: {presets}"]
     return "\n".join(lines) + "\n"
 
 

@@ -14,7 +14,7 @@ from modec.batching import TransitionBatcher
 from modec.budget_client import BudgetClient
 from modec.devices import COMPONENTS, get_profile
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
-from modec.errors import TransportError, WireError
+from modec.errors import ConfigError, TransportError, WireError
 from modec.keys import Keys
 from modec.policies import Policy, make_policy
 from modec.rollout import Rollout
@@ -78,6 +78,7 @@ class ActorService:
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
         self.policy_version = -1
+        self.learner_incarnation = ""
         self.granted = 0
         self.transitions_sent = 0
         self.deadline_misses = 0
@@ -96,19 +97,31 @@ class ActorService:
                 self.rejected += 1
                 log.warning("dropped a weights message: %s", exc)
                 continue
-            if w.version > self.policy_version and (newest is None or w.version > newest.version):
+            if self._newer(w) and (
+                newest is None or w.version > newest.version or w.learner_incarnation != newest.learner_incarnation
+            ):
                 newest = w
         if newest is not None:
             self._load(newest)
 
-    def _load(self, weights: Weights) -> None:
+    def _newer(self, weights: Weights) -> bool:
+        """Versions increase within a learner incarnation; a restarted learner starts a new order."""
+        return weights.learner_incarnation != self.learner_incarnation or weights.version > self.policy_version
+
+    def _load(self, weights: Weights, first: bool = False) -> None:
         try:
             load_policy_state(self.policy.network, weights.tensors)
         except ValueError as exc:
+            if first:  # the learner trains another network: no weight will ever fit
+                raise ConfigError(
+                    f"the learner's weights do not fit this actor's network ({exc}); the actor and the "
+                    "learner must use the same --tasks, --policy and --net"
+                ) from exc
             self.rejected += 1
             log.warning("dropped weights version %d: %s", weights.version, exc)
             return
         self.policy_version = weights.version
+        self.learner_incarnation = weights.learner_incarnation
         self.weight_versions_applied += 1
         delay_ms = max(0.0, (time.time() - weights.published_at) * 1e3)
         self.metrics.weights_applied(self.rollout.env_step, weights.version, delay_ms)
@@ -133,7 +146,7 @@ class ActorService:
         while not stop.is_set() and self.policy_version < 0:
             for payload in self.transport.request_sync(self.keys.weights(), b"", timeout=1.0):
                 try:
-                    self._load(decode(payload, Weights))
+                    self._load(decode(payload, Weights), first=True)
                 except WireError as exc:
                     self.rejected += 1
                     log.warning("dropped a weights reply: %s", exc)

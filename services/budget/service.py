@@ -6,7 +6,7 @@ import logging
 import threading
 from collections import Counter
 
-from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, get_preset
+from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, get_preset
 from modec.errors import WireError
 from modec.keys import Keys
 from modec.telemetry import Telemetry, entity
@@ -24,7 +24,7 @@ class BudgetService:
     def __init__(self, settings: BudgetSettings, transport: Transport, telemetry: Telemetry) -> None:
         self.settings, self.transport, self.telemetry = settings, transport, telemetry
         self.keys = Keys(settings.run_id)
-        self._streams: dict[str, tuple[str, ConstraintStream]] = {}
+        self._streams: dict[str, tuple[str, ConstraintStream, Resample]] = {}
         self._lock = threading.Lock()
         self.samples_sent: Counter[str] = Counter()
         self.requests_rejected = 0
@@ -36,6 +36,10 @@ class BudgetService:
             raise WireError(f"no budget preset for device {device!r}")
         return name
 
+    def resample_for(self, actor_id: str, device: str) -> Resample:
+        by = self.settings.resample_by
+        return by.get(actor_id) or by.get(device) or self.settings.resample
+
     def handle(self, key: str, payload: bytes) -> bytes | None:
         """Answer one request; a bad one is counted and dropped."""
         try:
@@ -46,19 +50,22 @@ class BudgetService:
                 if request.actor_id not in self._streams:
                     name = self.preset_for(request.actor_id, request.device)
                     stream = ConstraintStream(get_preset(name), self.settings.seed, request.actor_id)
-                    self._streams[request.actor_id] = (name, stream)
+                    mode = self.resample_for(request.actor_id, request.device)
+                    self._streams[request.actor_id] = (name, stream, mode)
                     log.info("actor %s (%s) gets preset %s", request.actor_id, request.device, name)
-                name, stream = self._streams[request.actor_id]
+                name, stream, mode = self._streams[request.actor_id]
             values = stream.take(request.start_seq, request.count, request.full_latency_ms)
+            with self._lock:
+                self.samples_sent[request.actor_id] += request.count
         except (WireError, ValueError) as exc:
-            self.requests_rejected += 1
+            with self._lock:
+                self.requests_rejected += 1
             log.warning("dropped a budget request on %s: %s", key, exc)
             return None
-        self.samples_sent[request.actor_id] += request.count
         chunk = BudgetChunk(
             actor_id=request.actor_id,
             preset=name,
-            resample=self.settings.resample,
+            resample=mode,
             start_seq=request.start_seq,
             constraints_ms=values,
         )
@@ -84,6 +91,6 @@ class BudgetService:
             "samples_sent": sum(self.samples_sent.values()),
             "samples_sent_by_actor": dict(self.samples_sent),
             "requests_rejected": self.requests_rejected,
-            "presets": {a: name for a, (name, _) in self._streams.items()},
-            "resample": self.settings.resample,
+            "presets": {a: name for a, (name, _, _) in self._streams.items()},
+            "resample": {a: mode for a, (_, _, mode) in self._streams.items()},
         }

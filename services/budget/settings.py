@@ -18,6 +18,9 @@ class BudgetSettings(ServiceSettings):
     resample: Literal["step", "episode"] = Field(
         default="step", description="draw a new constraint every step or every episode"
     )
+    resample_by: dict[str, Literal["step", "episode"]] = Field(
+        default_factory=dict, description='resampling per actor id or device, e.g. {"nano": "episode"}'
+    )
     presets: dict[str, BudgetPresetName] = Field(
         default_factory=dict,
         description='preset per actor id or device name, e.g. {"orin": "orin-10-2"}; others use the device default',

@@ -30,7 +30,8 @@ class Ingest:
         self.received: Counter[str] = Counter()  # transitions per actor, every incarnation
         self.received_by_stream: Counter[str] = Counter()  # per "actor_id/incarnation"
         self.batches: Counter[str] = Counter()
-        self.rejected = 0  # transitions (or messages, when undecodable) refused
+        self.rejected = 0  # transitions refused (an undecodable message counts as one)
+        self.messages_rejected = 0
         self.gaps = 0  # batches missing in an actor's sequence
         self.next_seq: dict[str, int] = {}  # per stream
         self.transport_ms: deque[float] = deque(maxlen=100_000)
@@ -41,6 +42,7 @@ class Ingest:
         self.last_at = 0.0
 
     def accept(self, sample: Sample, policy_version: int) -> TransitionBatch | None:
+        batch: TransitionBatch | None = None
         try:
             batch = decode(sample.payload, TransitionBatch)
             if batch.actor_id != actor_id_of(sample.key):
@@ -56,7 +58,8 @@ class Ingest:
             if batch.seq < expected:
                 raise WireError(f"duplicate batch {batch.seq} from {stream} (expected {expected})")
         except WireError as exc:
-            self.rejected += 1
+            self.rejected += batch.size if batch is not None else 1
+            self.messages_rejected += 1
             log.warning("dropped a transition message on %s: %s", sample.key, exc)
             return None
         if batch.seq > expected:

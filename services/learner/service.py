@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from pathlib import Path
@@ -11,7 +12,7 @@ import torch
 
 from modec.devices import get_profile
 from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
-from modec.errors import WireError
+from modec.errors import ConfigError, WireError
 from modec.flow_control import CreditController
 from modec.keys import Keys, actor_id_of
 from modec.policies import make_policy
@@ -46,6 +47,7 @@ class LearnerService:
         self.replay = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.action_dim, seed=settings.seed)
         self.ingest = Ingest(self.obs_dim, self.action_dim)
         self.credits = CreditController(self.config.replay_ratio, self.config.learning_starts, settings.credit_chunk)
+        self.incarnation = secrets.token_hex(4)  # actors accept any version from a new incarnation
         self.version = 0
         self.versions_published = 0
         self.updates = 0
@@ -62,6 +64,7 @@ class LearnerService:
     # ---------------------------------------------------------------- weights
     def _publish_weights(self) -> None:
         weights = Weights(
+            learner_incarnation=self.incarnation,
             version=self.version,
             learner_step=self.updates,
             policy=self.s.policy,
@@ -92,6 +95,7 @@ class LearnerService:
             "sac_preset": self.s.sac_preset,
             "policy": self.s.policy,
             "obs_dim": self.obs_dim,
+            "net": self.s.net.model_dump(mode="json"),
             "replay_total_added": self.replay.total_added,
         }
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -103,6 +107,19 @@ class LearnerService:
         if loaded is None:
             return
         tensors, meta = loaded
+        ours = {
+            "obs_dim": self.obs_dim,
+            "policy": self.s.policy,
+            "sac_preset": self.s.sac_preset,
+            "net": self.s.net.model_dump(mode="json"),
+        }
+        for name, value in ours.items():
+            if meta.get(name) != value:
+                raise ConfigError(
+                    f"the checkpoint in {self.checkpoint_dir} was made with {name}={meta.get(name)!r}, this learner "
+                    f"has {value!r}; use the same settings (tasks, policy, sac_preset, net), another --out, "
+                    "or --no-resume"
+                )
         self.sac.load_state_dict(unflatten_state(tensors, meta["sac"]))
         self.replay.load(self.checkpoint_dir / "replay.npz")
         if self.replay.total_added != meta.get("replay_total_added"):
@@ -148,11 +165,18 @@ class LearnerService:
                 continue
             self.actors[stats.actor_id] = stats
 
-    def _grant(self) -> None:
-        # credits go to the current incarnation of each running actor, counted on its own stream
+    def _grant(self, resend: bool = False) -> None:
+        """Credits to the current incarnation of each running actor, counted on its own stream.
+
+        ``resend`` repeats every current grant (they are cumulative, so repeats are harmless):
+        a lost credits message must not leave an actor waiting forever.
+        """
         active = {stream_of(a, st.incarnation): st for a, st in self.actors.items() if not st.done}
-        received = {stream: self.ingest.received_by_stream[stream] for stream in active}
-        for stream, granted in self.credits.grant(received, self.updates, set(active)).items():
+        progress = {s: max(self.ingest.received_by_stream[s], st.env_step) for s, st in active.items()}
+        changed = self.credits.grant(progress, self.updates, set(active), received_total=self.ingest.total)
+        if resend:
+            changed = {s: self.credits.granted[s] for s in active if s in self.credits.granted}
+        for stream, granted in changed.items():
             st = active[stream]
             credits = Credits(actor_id=st.actor_id, incarnation=st.incarnation, granted_env_steps=granted)
             self.transport.put(self.keys.credits(st.actor_id), encode(credits))
@@ -192,6 +216,7 @@ class LearnerService:
                 self._grant()
                 now = time.monotonic()
                 if now - last_stats >= self.s.stats_every_s:
+                    self._grant(resend=True)
                     self._log_system(now - last_stats, self.updates - updates_at_last)
                     last_stats, updates_at_last = now, self.updates
                 if due <= self.updates:
@@ -238,6 +263,7 @@ class LearnerService:
             "transitions_received": received,
             "transitions_received_by_actor": dict(self.ingest.received),
             "transitions_rejected": self.ingest.rejected,
+            "messages_rejected": self.ingest.messages_rejected + self.stats_rejected,
             "batches_missing": self.ingest.gaps,
             "updates": self.updates,
             "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,

@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-STATE_DIM = 39
+from modec.envs import STATE_DIM
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 

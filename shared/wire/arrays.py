@@ -49,8 +49,8 @@ def unpack_array(value: Any) -> np.ndarray:
     if dtype.name not in ALLOWED_DTYPES:
         raise ValueError(f"dtype {dtype.name} is not allowed on the wire")
     shape = value["shape"]
-    if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
-        raise ValueError("shape must be a list of non-negative integers")
+    if not isinstance(shape, list) or len(shape) > 8 or not all(type(d) is int and 0 <= d < 2**31 for d in shape):
+        raise ValueError("shape must be a list of at most 8 integers in [0, 2**31)")
     data = value["data"]
     if not isinstance(data, bytes):
         raise ValueError("array data must be bytes")

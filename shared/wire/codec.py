@@ -52,3 +52,5 @@ def decode(payload: bytes | bytearray, model: type[M], max_bytes: int | None = N
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise InvalidMessage(f"{model.KIND}: field {where}: {first['msg']}") from exc
+    except (TypeError, OverflowError, ArithmeticError, MemoryError) as exc:  # raised past pydantic
+        raise InvalidMessage(f"{model.KIND}: {type(exc).__name__}: {exc}") from exc

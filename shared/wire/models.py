@@ -23,7 +23,7 @@ class Message(BaseModel):
     SCHEMA_VERSION: ClassVar[int] = 1
     MAX_BYTES: ClassVar[int] = 64 * KiB
 
-    schema_version: int = 1
+    schema_version: int = Field(default=1, strict=True)
 
     @classmethod
     def max_bytes(cls) -> int:
@@ -72,7 +72,7 @@ class TransitionBatch(Message):
     incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
     seq: int = Field(ge=0, description="batch sequence number per actor incarnation, from 0, no gaps")
-    sent_at: float = Field(description="unix time (s) at publication, for transport latency")
+    sent_at: float = Field(allow_inf_nan=False, description="unix time (s) at publication, for transport latency")
     env_step: Array
     task_id: Array
     obs: Array
@@ -109,6 +109,8 @@ class TransitionBatch(Message):
                 raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
             if array.dtype.kind == "f" and not np.isfinite(array).all():
                 raise ValueError(f"{name} contains NaN or infinity")
+        if (self.policy_version < 0).any() or (self.env_step < 0).any() or (self.task_id < 0).any():
+            raise ValueError("policy_version, env_step and task_id must be >= 0")
         return self
 
 
@@ -119,10 +121,11 @@ class Weights(Message):
     MAX_BYTES: ClassVar[int] = 256 * MiB
 
     kind: Literal["weights"] = "weights"
-    version: int = Field(ge=0)
+    learner_incarnation: str = Field(min_length=1, max_length=64, description="this run of the learner process")
+    version: int = Field(ge=0, description="increases within one learner incarnation")
     learner_step: int = Field(ge=0)
     policy: str
-    published_at: float
+    published_at: float = Field(allow_inf_nan=False)
     tensors: bytes = Field(min_length=8, description="safetensors serialisation of the state dict")
 
 

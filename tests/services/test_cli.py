@@ -53,3 +53,14 @@ def test_environment_variables_are_settings(monkeypatch: pytest.MonkeyPatch, cap
     monkeypatch.setenv("MODEC_UP_DEVICES", '["gpu"]')
     assert main(["up"]) == 2
     assert "unknown device 'gpu'" in capsys.readouterr().err
+
+
+def test_up_refuses_a_folder_that_holds_a_run(tmp_path, capsys) -> None:
+    (tmp_path / "parts").mkdir()
+    assert main(["up", "--out", str(tmp_path)]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+
+
+def test_up_checks_that_budget_preset_keys_name_devices(capsys) -> None:
+    assert main(["up", "--devices", "orin", "--budget-presets", '{"nano": "nano-36-8"}']) == 2
+    assert "neither a device nor an actor id" in capsys.readouterr().err

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from conftest import wait_until
 from test_end_to_end import NET, Running
 
@@ -129,3 +130,39 @@ def test_single_step_actor_still_reports(tmp_path: Path) -> None:
     summary = run_actor(actor(tmp_path, bus, steps=1)[0])
     running.finish()
     assert summary["env_steps"] == summary["transitions_sent"] == 1
+
+
+def test_actor_with_another_network_than_the_learner_stops_with_a_message(tmp_path: Path) -> None:
+    from modec.errors import ConfigError
+    from modec.policies.networks import ModularNetConfig
+
+    bus = MemoryBus()
+    running = Running(learner(tmp_path, bus))
+    telemetry = RecordingTelemetry()
+    s = ActorSettings(
+        **settings(tmp_path),
+        actor_id="orin-0",
+        device="orin",
+        tasks=TASKS,
+        steps=10,
+        net=ModularNetConfig(hidden=48, routing_hidden=32, head_hidden=(64,)),
+    )
+    service = ActorService(s, MemoryTransport(bus), telemetry)
+    import threading
+
+    with pytest.raises(ConfigError, match="same --tasks, --policy and --net"):
+        service.run(threading.Event())
+    running.finish()
+
+
+def test_learner_refuses_a_checkpoint_made_with_other_settings(tmp_path: Path) -> None:
+    from modec.errors import ConfigError
+
+    bus = MemoryBus()
+    first = learner(tmp_path, bus)
+    running = Running(first)
+    run_actor(actor(tmp_path, bus, steps=20)[0])
+    running.finish()
+    other = LearnerSettings(**settings(tmp_path), tasks="reach-v3", sac_preset="tiny", net=NET)
+    with pytest.raises(ConfigError, match="obs_dim"):
+        LearnerService(other, MemoryTransport(MemoryBus()), RecordingTelemetry())

@@ -166,3 +166,22 @@ def test_allowed_total_and_updates_due() -> None:
 def test_bad_arguments_raise(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         CreditController(**kwargs)
+
+
+def test_a_lost_batch_does_not_stall_the_actor() -> None:
+    # the actor took its 128 granted steps, but a 64-step batch never arrived: its reported
+    # progress (from its stats) still earns it new credit
+    controller = CreditController(replay_ratio=0.25, learning_starts=1000, chunk=128)
+    controller.grant({"a": 0}, updates=0, active={"a"})
+    assert controller.grant({"a": 64}, updates=0, active={"a"}, received_total=64) == {"a": 192}
+    assert controller.grant({"a": 192}, updates=0, active={"a"}, received_total=128) == {"a": 320}
+
+
+def test_finished_streams_still_count_against_the_replay_ratio() -> None:
+    # 900 steps came from an actor that has finished; the one still running may only add what
+    # the updates justify on the fleet's total
+    controller = CreditController(replay_ratio=0.25, learning_starts=100, chunk=64)
+    changed = controller.grant({"b": 0}, updates=0, active={"b"}, received_total=900)
+    assert changed == {}
+    changed = controller.grant({"b": 0}, updates=225, active={"b"}, received_total=900)
+    assert changed == {"b": 64}

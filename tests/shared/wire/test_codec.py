@@ -102,7 +102,9 @@ def test_single_step_batch_round_trips() -> None:
 
 def test_weights_round_trip() -> None:
     tensors = bytes(range(256)) * 1000
-    weights = Weights(version=12, learner_step=3400, policy="static", published_at=1.5, tensors=tensors)
+    weights = Weights(
+        learner_incarnation="beef", version=12, learner_step=3400, policy="static", published_at=1.5, tensors=tensors
+    )
     out = decode(encode(weights), Weights)
     assert out == weights and out.tensors == tensors
 
@@ -212,7 +214,11 @@ def test_oversized_payload_is_refused_before_unpacking() -> None:
 
 def test_a_valid_message_over_its_type_cap_is_refused() -> None:
     tensors = b"\0" * (LearnerStats.max_bytes() + 1)
-    weights = encode(Weights(version=0, learner_step=0, policy="static", published_at=0.0, tensors=tensors))
+    weights = encode(
+        Weights(
+            learner_incarnation="beef", version=0, learner_step=0, policy="static", published_at=0.0, tensors=tensors
+        )
+    )
     assert decode(weights, Weights).tensors == tensors  # Weights has a 256 MiB cap
     with pytest.raises(PayloadTooLarge):
         decode(weights, LearnerStats)
@@ -449,7 +455,14 @@ def test_field_validation_rejects_bad_values(model: type[Message], overrides: di
     valid: dict[type[Message], Message] = {
         Credits: Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1),
         BudgetRequest: BudgetRequest(actor_id="a", device="orin", start_seq=0, count=1, full_latency_ms=12.0),
-        Weights: Weights(version=1, learner_step=1, policy="static", published_at=0.0, tensors=b"12345678"),
+        Weights: Weights(
+            learner_incarnation="beef",
+            version=1,
+            learner_step=1,
+            policy="static",
+            published_at=0.0,
+            tensors=b"12345678",
+        ),
         BudgetChunk: BudgetChunk(
             actor_id="a",
             preset="orin-12-2",
@@ -470,3 +483,17 @@ def test_messages_are_frozen() -> None:
     credits = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1)
     with pytest.raises(ValueError):
         credits.granted_env_steps = 2  # type: ignore[misc]
+
+
+def test_huge_shape_is_a_wire_error_not_a_crash() -> None:
+    raw = msgpack.unpackb(encode(TransitionBatch(**transition_fields())), raw=False)
+    raw["reward"]["shape"] = [2**62, 2**62]
+    with pytest.raises(InvalidMessage):
+        decode(msgpack.packb(raw, use_bin_type=True), TransitionBatch)
+
+
+def test_negative_policy_version_is_rejected() -> None:
+    fields = transition_fields()
+    fields["policy_version"] = fields["policy_version"] - 5
+    with pytest.raises(InvalidMessage, match="policy_version"):
+        decode(encode(TransitionBatch.model_construct(**fields)), TransitionBatch)
