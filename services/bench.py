@@ -90,11 +90,9 @@ def fleet(s: BenchSettings) -> dict:
         raise ModecError(f"the fleet run failed ({summary.get('status')}); see {folder / 'logs'}")
     actors, learner = summary["actors"], summary["learner"]
     rates = [a["env_steps_per_s"] for a in actors]
-    by_version: dict[str, list[float]] = {}
-    for a in actors:
-        for version, delay in a.get("weight_apply_delay_by_version", {}).items():
-            by_version.setdefault(version, []).append(delay)
-    reach = [max(d) for d in by_version.values() if len(d) == len(actors)]
+    reach = weight_reach_ms(
+        learner["weight_published_at_by_version"], [a["weight_applied_at_by_version"] for a in actors]
+    )
     return {
         "actors": len(actors),
         "steps_per_s_total": round(sum(rates), 1),
@@ -109,6 +107,21 @@ def fleet(s: BenchSettings) -> dict:
         },
         "learner_updates_during_fleet": learner["updates"],
     }
+
+
+def weight_reach_ms(published: dict[str, float], applied: list[dict[str, float]]) -> list[float]:
+    """Per published version v: ms until every actor runs v or a newer version.
+
+    An actor that skips v (a newer one arrived first) is reached when it applies that newer one.
+    Versions that some actor never got to (the run ended first) are left out.
+    """
+    per_actor = [sorted((int(v), t) for v, t in a.items()) for a in applied]
+    reach = []
+    for version, published_at in sorted((int(v), t) for v, t in published.items()):
+        times = [next((t for v, t in actor if v >= version), None) for actor in per_actor]
+        if version > 0 and all(t is not None for t in times):
+            reach.append(max(0.0, (max(times) - published_at) * 1e3))
+    return reach
 
 
 def run_bench(s: BenchSettings) -> int:

@@ -17,7 +17,8 @@ class ActorMetrics:
         self.telemetry, self.actor_id = telemetry, actor_id
         self._columns: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
         self.total_latency_ms: list[float] = []
-        self.weight_apply_ms: dict[int, float] = {}  # version -> publish-to-apply delay
+        self.weight_apply_ms: dict[int, float] = {}  # pushed version -> publish-to-apply delay
+        self.weight_applied_at: dict[int, float] = {}  # pushed version -> unix time applied
 
     def _add(self, group: str, metric: str, step: int, value: float) -> None:
         steps, values = self._columns[entity("actor", self.actor_id, group, metric)]
@@ -36,10 +37,11 @@ class ActorMetrics:
         self._add("episode", "return", env_step, episode_return)
         self._add("episode", "success", env_step, float(success))
 
-    def weights_applied(self, env_step: int, version: int, delay_ms: float) -> None:
+    def weights_applied(self, env_step: int, version: int, delay_ms: float, applied_at: float) -> None:
         self._add("weights", "policy_version", env_step, version)
         self._add("weights", "apply_delay_ms", env_step, delay_ms)
         self.weight_apply_ms[version] = delay_ms
+        self.weight_applied_at[version] = applied_at
 
     def flush(self) -> None:
         for path, (steps, values) in self._columns.items():

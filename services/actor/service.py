@@ -123,8 +123,10 @@ class ActorService:
         self.policy_version = weights.version
         self.learner_incarnation = weights.learner_incarnation
         self.weight_versions_applied += 1
-        delay_ms = max(0.0, (time.time() - weights.published_at) * 1e3)
-        self.metrics.weights_applied(self.rollout.env_step, weights.version, delay_ms)
+        if not first:  # the first weights are fetched on joining, not pushed: no delivery delay
+            now = time.time()
+            delay_ms = max(0.0, (now - weights.published_at) * 1e3)
+            self.metrics.weights_applied(self.rollout.env_step, weights.version, delay_ms, now)
 
     def _read_credits(self, credits_sub, timeout: float | None = None) -> None:
         samples = credits_sub.drain()
@@ -271,7 +273,7 @@ class ActorService:
                 "p50": round(float(np.percentile(apply, 50)), 3),
                 "max": round(float(apply.max()), 3),
             },
-            "weight_apply_delay_by_version": {str(v): round(d, 3) for v, d in delays.items()},
+            "weight_applied_at_by_version": {str(v): t for v, t in self.metrics.weight_applied_at.items()},
             "budget_samples_received": self.budget.received,
             "budget_default_steps": self.budget.default_steps,
             "budget_preset": self.budget.preset,

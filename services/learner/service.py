@@ -50,6 +50,7 @@ class LearnerService:
         self.incarnation = secrets.token_hex(4)  # actors accept any version from a new incarnation
         self.version = 0
         self.versions_published = 0
+        self.published_at: dict[int, float] = {}  # version -> unix time published
         self.updates = 0
         self.actors: dict[str, ActorStats] = {}
         self.stats_rejected = 0
@@ -72,6 +73,7 @@ class LearnerService:
             tensors=policy_state_bytes(self.policy.network),
         )
         payload = encode(weights)
+        self.published_at[self.version] = weights.published_at
         with self._weights_lock:
             self._weights_payload = payload
         self.transport.put(self.keys.weights(), payload)
@@ -273,6 +275,7 @@ class LearnerService:
             },
             "weight_versions_published": self.versions_published,
             "final_policy_version": self.version,
+            "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
             "transport_latency_ms": self.ingest.transport_percentiles(),
             "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def test_bench_writes_every_figure(tmp_path: Path) -> None:
     out = tmp_path / "bench"
@@ -45,3 +47,13 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
     for threads in ("threads_1", "threads_2"):
         assert bench["sac"][threads]["updates_per_s"] > 0
     assert "| raw env steps/s" in result.stdout
+
+
+def test_weight_reach_counts_a_skipped_version_when_a_newer_one_lands() -> None:
+    from modec_services.bench import weight_reach_ms
+
+    published = {"0": 0.0, "1": 10.0, "2": 10.5, "3": 20.0}
+    applied = [{"1": 10.1, "3": 20.2}, {"2": 10.6}]  # actor 0 skipped 2, actor 1 skipped 1 and never got 3
+    reach = weight_reach_ms(published, applied)
+    # v1: actor 0 at 10.1, actor 1 (via v2) at 10.6 -> 600 ms; v2: 20.2 vs 10.6 -> 9700 ms; v3: unreached
+    assert reach == pytest.approx([600.0, 9700.0])
