@@ -325,7 +325,7 @@ def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscript
     return (
         sent is not None
         and learner is not None
-        and learner.transitions_received >= sent
+        and learner.transitions_received_session >= sent
         and learner.updates >= learner.updates_due
     )
 
@@ -338,6 +338,8 @@ def run_up(s: UpSettings) -> int:
         raise ConfigError(
             f"{fleet.folder} already holds a run; choose another --out / --run-id, or pass --resume to continue it"
         )
+    for stale in (fleet.folder / "parts").glob("actor-*.json"):  # --resume: this run's actors report anew
+        stale.unlink()
     fleet.folder.mkdir(parents=True, exist_ok=True)
     ports = free_ports(s.host, 3 + len(s.devices))
     endpoints = [f"tcp/{s.host}:{p}" for p in ports]

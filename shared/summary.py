@@ -24,7 +24,7 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     }
     if learner is not None:
         sent = sum(a["transitions_sent"] for a in actors)
-        summary["transitions_lost"] = sent - learner["transitions_received"]
+        summary["transitions_lost"] = sent - learner["transitions_received_session"]
     summary.update(extra or {})
     return summary
 
@@ -57,7 +57,10 @@ def markdown(summary: dict[str, Any]) -> str:
             learner["transport_latency_ms"],
         )
         rows = [
-            ("transitions received", learner["transitions_received"]),
+            (
+                "transitions received (this run / with earlier sessions)",
+                f"{learner['transitions_received_session']} / {learner['transitions_received']}",
+            ),
             ("transitions rejected", learner["transitions_rejected"]),
             ("transitions lost", summary.get("transitions_lost", "n/a")),
             ("updates", learner["updates"]),

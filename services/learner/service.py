@@ -61,6 +61,7 @@ class LearnerService:
         self._update_seconds = 0.0
         if settings.resume:
             self._resume()
+        self.received_before = self.ingest.total  # from the checkpoint, when resumed
 
     # ---------------------------------------------------------------- weights
     def _publish_weights(self) -> None:
@@ -251,6 +252,7 @@ class LearnerService:
         stats = LearnerStats(
             learner_step=self.updates,
             transitions_received=self.ingest.total,
+            transitions_received_session=self.ingest.total - self.received_before,
             transitions_rejected=self.ingest.rejected,
             updates=self.updates,
             updates_due=self.credits.updates_due(self.ingest.total, len(self.replay)),
@@ -263,6 +265,7 @@ class LearnerService:
         received = self.ingest.total
         return {
             "transitions_received": received,
+            "transitions_received_session": received - self.received_before,
             "transitions_received_by_actor": dict(self.ingest.received),
             "transitions_rejected": self.ingest.rejected,
             "messages_rejected": self.ingest.messages_rejected + self.stats_rejected,

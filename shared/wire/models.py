@@ -208,7 +208,8 @@ class LearnerStats(Message):
 
     kind: Literal["learner_stats"] = "learner_stats"
     learner_step: int = Field(ge=0)
-    transitions_received: int = Field(ge=0)
+    transitions_received: int = Field(ge=0, description="all received, before a resume included")
+    transitions_received_session: int = Field(ge=0, description="received by this learner process")
     transitions_rejected: int = Field(ge=0)
     updates: int = Field(ge=0)
     updates_due: int = Field(ge=0, description="updates the replay ratio asks for, given what was received")

@@ -91,6 +91,19 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert verify.returncode == 0, verify.stderr
     assert processes_of("up-test") == []  # every child reaped
 
+    # the same folder again: refused without --resume; with it, the learner resumes
+    again = [*MODEC, "up", "--steps", "50", "--devices", "orin", "--run-id", "up-test", "--out", str(out), *SMALL]
+    refused = subprocess.run(again, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "already holds a run" in refused.stderr
+    resumed = subprocess.run([*again, "--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["learner"]["resumed_from_updates"] == learner["updates"]
+    assert summary["learner"]["transitions_received"] == 350
+    assert summary["learner"]["transitions_received_session"] == 50
+    assert summary["transitions_lost"] == 0
+    assert [a["actor_id"] for a in summary["actors"]] == ["orin-0"]
+
 
 def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     out = tmp_path / "run"

@@ -131,6 +131,7 @@ def test_weights_round_trip() -> None:
         LearnerStats(
             learner_step=99,
             transitions_received=2000,
+            transitions_received_session=1500,
             transitions_rejected=1,
             updates=166,
             updates_due=170,
@@ -177,6 +178,7 @@ def test_numpy_scalars_are_converted_to_python_values() -> None:
     stats = LearnerStats(
         learner_step=np.int32(1),
         transitions_received=np.uint64(2),
+        transitions_received_session=np.uint16(2),
         transitions_rejected=np.int8(0),
         updates=np.int16(1),
         updates_due=np.uint32(2),
