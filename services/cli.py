@@ -17,7 +17,7 @@ from modec_services.actor.settings import ActorSettings
 from modec_services.bench import BenchSettings
 from modec_services.budget.settings import BudgetSettings
 from modec_services.learner.settings import LearnerSettings
-from modec_services.up import UpSettings
+from modec_services.up import SummarizeSettings, UpSettings
 
 
 class UpCommand(UpSettings):
@@ -65,6 +65,15 @@ class BenchCommand(BenchSettings):
         raise SystemExit(run_bench(self))
 
 
+class SummarizeCommand(SummarizeSettings):
+    """Merge a run folder's per-process parts into summary.json and summary.md."""
+
+    def cli_cmd(self) -> None:
+        from modec_services.up import run_summarize
+
+        raise SystemExit(run_summarize(self))
+
+
 class Modec(BaseSettings):
     """modec: deadline-aware robot-control policies, trained by a fleet of emulated embedded devices."""
 
@@ -80,18 +89,20 @@ class Modec(BaseSettings):
     learner: CliSubCommand[LearnerCommand] = Field(description="run the learner")
     budget: CliSubCommand[BudgetCommand] = Field(description="run the budget service")
     bench: CliSubCommand[BenchCommand] = Field(description="run the benchmark")
+    summarize: CliSubCommand[SummarizeCommand] = Field(description="merge a run folder's parts into its summary")
 
     def cli_cmd(self) -> None:
         CliApp.run_subcommand(self)
 
 
-COMMANDS = ("up", "actor", "learner", "budget", "bench")
+COMMANDS = ("up", "actor", "learner", "budget", "bench", "summarize")
 SETTINGS = {
     "up": UpSettings,
     "actor": ActorSettings,
     "learner": LearnerSettings,
     "budget": BudgetSettings,
     "bench": BenchSettings,
+    "summarize": SummarizeSettings,
 }
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import IO, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import SettingsConfigDict
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec import summary as run_summary
 from modec.errors import ConfigError, WireError
@@ -415,3 +415,22 @@ def run_up(s: UpSettings) -> int:
         f"Rerun: rerun {fleet.folder / 'rerun'}/*.rrd"
     )
     return code
+
+
+class SummarizeSettings(BaseSettings):
+    """Merge the per-process parts of a run folder into summary.json and summary.md."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_SUMMARIZE_", extra="forbid", frozen=True)
+
+    out: Path = Field(description="the run folder (it holds parts/ from each process)")
+    run_id: str = Field(default="", description="run id to record (default: the folder's name)")
+
+
+def run_summarize(s: SummarizeSettings) -> int:
+    """For runs started service by service (compose, several hosts): no `modec up` merged them."""
+    if not (s.out / "parts").is_dir():
+        raise ConfigError(f"{s.out} has no parts/ folder: is it a run folder (--out of the services)?")
+    summary = run_summary.collect(s.out, s.run_id or s.out.name)
+    run_summary.write(s.out, summary)
+    print(run_summary.markdown(summary))
+    return 0

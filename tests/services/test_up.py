@@ -91,6 +91,15 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert verify.returncode == 0, verify.stderr
     assert processes_of("up-test") == []  # every child reaped
 
+    # `modec summarize` rebuilds the same summary from the parts (for runs started service by service)
+    (out / "summary.json").unlink()
+    merged = subprocess.run(
+        [*MODEC, "summarize", "--out", str(out), "--run-id", "up-test"], capture_output=True, text=True, timeout=120
+    )
+    assert merged.returncode == 0, merged.stderr
+    rebuilt = json.loads((out / "summary.json").read_text())
+    assert rebuilt["actors"] == summary["actors"] and rebuilt["learner"] == summary["learner"]
+
     # the same folder again: refused without --resume; with it, the learner resumes
     again = [*MODEC, "up", "--steps", "50", "--devices", "orin", "--run-id", "up-test", "--out", str(out), *SMALL]
     refused = subprocess.run(again, capture_output=True, text=True, timeout=120)
