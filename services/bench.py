@@ -23,9 +23,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from modec.devices import get_profile
 from modec.envs import STATE_DIM, MultiTaskEnv, resolve_tasks
 from modec.errors import ModecError
+from modec.files import write_json_atomic
 from modec.policies import make_policy
 from modec.rollout import Rollout
-from modec.runtime import write_json_atomic
 from modec.sac.bench import measure_updates_per_s
 from modec.sac.config import SACConfig
 from modec.settings import PolicyName, SacPreset, TaskSet

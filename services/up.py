@@ -28,13 +28,13 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec import summary as run_summary
-from modec.errors import ConfigError, WireError
+from modec.errors import ConfigError
 from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
 from modec.settings import BudgetPresetName, DeviceName, PolicyName, RunSettings, SacPreset, TaskSet
 from modec.telemetry import RerunTelemetry
-from modec.transport import Subscription, ZenohTransport, zenoh_config
-from modec.wire.codec import decode
+from modec.transport import Sample, Subscription, ZenohTransport, zenoh_config
+from modec.wire.codec import decode_or_none
 from modec.wire.models import ActorStats, LearnerStats
 
 log = logging.getLogger("modec.up")
@@ -275,18 +275,13 @@ class Progress:
         self.learner: LearnerStats | None = None
         self.actor_ids = actor_ids
 
-    def take(self, samples_actor, samples_learner) -> None:
+    def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
         for sample in samples_actor:
-            try:
-                st = decode(sample.payload, ActorStats)
+            if (st := decode_or_none(sample.payload, ActorStats, sample.key)) is not None:
                 self.actors[st.actor_id] = st
-            except WireError as exc:
-                log.warning("dropped an actor stats message: %s", exc)
         for sample in samples_learner:
-            try:
-                self.learner = decode(sample.payload, LearnerStats)
-            except WireError as exc:
-                log.warning("dropped a learner stats message: %s", exc)
+            if (ln := decode_or_none(sample.payload, LearnerStats, sample.key)) is not None:
+                self.learner = ln
 
     def line(self, elapsed: float) -> str:
         parts = [f"[{elapsed:6.0f}s]"]

@@ -7,10 +7,9 @@ import threading
 import time
 from collections import deque
 
-from modec.errors import WireError
 from modec.keys import Keys
 from modec.transport import Transport
-from modec.wire.codec import decode, encode
+from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import BudgetChunk, BudgetRequest
 
 log = logging.getLogger(__name__)
@@ -97,11 +96,9 @@ class BudgetClient:
         self._transport.request(self._key, encode(request), self._on_reply, self.request_timeout_s)
 
     def _on_reply(self, payload: bytes) -> None:  # runs on a transport thread: no blocking calls
-        try:
-            chunk = decode(payload, BudgetChunk)
-        except WireError as exc:
+        chunk = decode_or_none(payload, BudgetChunk, self._key)
+        if chunk is None:
             self.rejected += 1
-            log.warning("dropped a budget reply: %s", exc)
             return
         with self._lock:
             if chunk.actor_id != self.actor_id or chunk.start_seq != self._next_seq:

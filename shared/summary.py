@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from modec.runtime import write_json_atomic
+from modec.files import write_json_atomic
 
 
 def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:

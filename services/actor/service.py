@@ -14,14 +14,14 @@ from modec.batching import TransitionBatcher
 from modec.budget_client import BudgetClient
 from modec.devices import COMPONENTS, get_profile
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
-from modec.errors import ConfigError, TransportError, WireError
+from modec.errors import ConfigError, TransportError
 from modec.keys import Keys
 from modec.policies import Policy, make_policy
 from modec.rollout import Rollout
 from modec.sac.learning import load_policy_state
 from modec.telemetry import Telemetry
 from modec.transport import Transport
-from modec.wire.codec import decode, encode
+from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, Weights
 from modec_services.actor.metrics import ActorMetrics
 from modec_services.actor.settings import ActorSettings
@@ -91,11 +91,9 @@ class ActorService:
     def _apply_weights(self, weights_sub) -> None:
         newest: Weights | None = None
         for sample in weights_sub.drain():
-            try:
-                w = decode(sample.payload, Weights)
-            except WireError as exc:
+            w = decode_or_none(sample.payload, Weights, sample.key)
+            if w is None:
                 self.rejected += 1
-                log.warning("dropped a weights message: %s", exc)
                 continue
             if self._newer(w) and (
                 newest is None or w.version > newest.version or w.learner_incarnation != newest.learner_incarnation
@@ -134,11 +132,9 @@ class ActorService:
             first = credits_sub.get(timeout)
             samples = [first] if first is not None else []
         for sample in samples:
-            try:
-                c = decode(sample.payload, Credits)
-            except WireError as exc:
+            c = decode_or_none(sample.payload, Credits, sample.key)
+            if c is None:
                 self.rejected += 1
-                log.warning("dropped a credits message: %s", exc)
                 continue
             if c.actor_id == self.s.actor_id and c.incarnation == self.incarnation:
                 self.granted = max(self.granted, c.granted_env_steps)
@@ -147,11 +143,11 @@ class ActorService:
         deadline = time.monotonic() + self.s.weights_timeout_s
         while not stop.is_set() and self.policy_version < 0:
             for payload in self.transport.request_sync(self.keys.weights(), b"", timeout=1.0):
-                try:
-                    self._load(decode(payload, Weights), first=True)
-                except WireError as exc:
+                weights = decode_or_none(payload, Weights, self.keys.weights())
+                if weights is None:
                     self.rejected += 1
-                    log.warning("dropped a weights reply: %s", exc)
+                else:
+                    self._load(weights, first=True)
             if self.policy_version < 0:
                 if time.monotonic() > deadline:
                     raise TransportError(

@@ -12,7 +12,7 @@ import torch
 
 from modec.devices import get_profile
 from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
-from modec.errors import ConfigError, WireError
+from modec.errors import ConfigError
 from modec.flow_control import CreditController
 from modec.keys import Keys, actor_id_of
 from modec.policies import make_policy
@@ -22,7 +22,7 @@ from modec.sac.learning import SAC, policy_state_bytes
 from modec.sac.replay import ReplayBuffer
 from modec.telemetry import Telemetry, entity
 from modec.transport import Sample, Subscription, Transport
-from modec.wire.codec import decode, encode
+from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
 from modec_services.learner.ingest import Ingest, stream_of
 from modec_services.learner.settings import LearnerSettings
@@ -158,13 +158,9 @@ class LearnerService:
 
     def _take_stats(self, subscription: Subscription) -> None:
         for sample in subscription.drain():
-            try:
-                stats = decode(sample.payload, ActorStats)
-                if stats.actor_id != actor_id_of(sample.key):
-                    raise WireError(f"stats of {stats.actor_id!r} on {sample.key!r}")
-            except WireError as exc:
+            stats = decode_or_none(sample.payload, ActorStats, sample.key)
+            if stats is None or stats.actor_id != actor_id_of(sample.key):
                 self.stats_rejected += 1
-                log.warning("dropped an actor stats message: %s", exc)
                 continue
             self.actors[stats.actor_id] = stats
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from modec.errors import ConfigError
-from modec.sac.checkpoint import atomic_write
+from modec.files import atomic_write
 
 FORMAT_VERSION = 1
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")

@@ -6,6 +6,7 @@ check the message kind and schema version, then validate with pydantic.
 
 from __future__ import annotations
 
+import logging
 from typing import TypeVar
 
 import msgpack
@@ -16,10 +17,12 @@ from modec.errors import (
     MalformedPayload,
     PayloadTooLarge,
     SchemaVersionMismatch,
+    WireError,
 )
 from modec.wire.models import Message
 
 M = TypeVar("M", bound=Message)
+log = logging.getLogger(__name__)
 
 
 def encode(message: Message) -> bytes:
@@ -54,3 +57,12 @@ def decode(payload: bytes | bytearray, model: type[M], max_bytes: int | None = N
         raise InvalidMessage(f"{model.KIND}: field {where}: {first['msg']}") from exc
     except (TypeError, OverflowError, ArithmeticError, MemoryError) as exc:  # raised past pydantic
         raise InvalidMessage(f"{model.KIND}: {type(exc).__name__}: {exc}") from exc
+
+
+def decode_or_none(payload: bytes | bytearray, model: type[M], where: str) -> M | None:
+    """``decode``, or log why the message is dropped and return None (the caller counts it)."""
+    try:
+        return decode(payload, model)
+    except WireError as exc:
+        log.warning("dropped a %s message on %s: %s", model.KIND, where, exc)
+        return None
