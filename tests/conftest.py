@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -58,3 +59,29 @@ def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 
             return True
         time.sleep(interval)
     return predicate()
+
+
+class Running:
+    """A service's ``run(stop)`` on a thread, its result or exception kept."""
+
+    def __init__(self, service) -> None:
+        self.stop = threading.Event()
+        self.result: dict | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(service,), daemon=True)
+        self.thread.start()
+
+    def _run(self, service) -> None:
+        try:
+            self.result = service.run(self.stop)
+        except BaseException as exc:  # handed to the test thread
+            self.error = exc
+
+    def finish(self, timeout: float = 60.0) -> dict:
+        self.stop.set()
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "service did not stop"
+        if self.error is not None:
+            raise self.error
+        assert self.result is not None
+        return self.result

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_until
+from conftest import Running, wait_until
 
 from modec.budget import ConstraintStream, get_preset
 from modec.policies.networks import ModularNetConfig
@@ -22,32 +21,6 @@ from modec_services.learner.settings import LearnerSettings
 TASKS = "reach-v3,button-press-v3"
 NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))
 STEPS = 300
-
-
-class Running:
-    """A service's ``run(stop)`` on a thread, its result or exception kept."""
-
-    def __init__(self, service) -> None:
-        self.stop = threading.Event()
-        self.result: dict | None = None
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, args=(service,), daemon=True)
-        self.thread.start()
-
-    def _run(self, service) -> None:
-        try:
-            self.result = service.run(self.stop)
-        except BaseException as exc:  # handed to the test thread
-            self.error = exc
-
-    def finish(self, timeout: float = 60.0) -> dict:
-        self.stop.set()
-        self.thread.join(timeout)
-        assert not self.thread.is_alive(), "service did not stop"
-        if self.error is not None:
-            raise self.error
-        assert self.result is not None
-        return self.result
 
 
 @pytest.fixture

@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import wait_until
-from test_end_to_end import NET, Running
+from conftest import Running, wait_until
+from test_end_to_end import NET
 
 from modec.telemetry import RecordingTelemetry
 from modec.transport import MemoryBus, MemoryTransport
