@@ -91,7 +91,8 @@ class SoftModularActor(nn.Module):
 
         active = selected(0)
         # (B, k, h): every selected module of layer 1 reads the state embedding
-        out = F.silu(torch.einsum("bh,khd->bkd", state, self.module_weight[0][active]) + self.module_bias[0][active])
+        # per module (B, h) @ (k, h, d) -> (k, B, d): matmul is much cheaper than einsum at batch 1
+        out = F.silu(torch.matmul(state, self.module_weight[0][active]).transpose(0, 1) + self.module_bias[0][active])
         for layer in range(1, cfg.layers):
             nxt = selected(layer)
             # routing from the selected modules of the previous layer into the selected ones here,
@@ -99,7 +100,7 @@ class SoftModularActor(nn.Module):
             route = torch.softmax(between[:, layer - 1][:, nxt][:, :, active], dim=-1)  # (B, k', k)
             mixed = torch.bmm(route, out)  # (B, k', h)
             w, b = self.module_weight[layer][nxt], self.module_bias[layer][nxt]
-            out = F.silu(torch.einsum("bkh,khd->bkd", mixed, w) + b)
+            out = F.silu(torch.matmul(mixed.transpose(0, 1), w).transpose(0, 1) + b)
             active = nxt
         weights = torch.softmax(final[:, active], dim=-1).unsqueeze(1)  # (B, 1, k)
         features = torch.bmm(weights, out).squeeze(1)
