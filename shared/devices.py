@@ -15,7 +15,8 @@ for the seed's *pixel* network whichever observation configuration runs on the h
   0.30 ms of kernel-launch-bound time plus a share of 5.0 ms proportional to its conv FLOPs
   (layer 1 at ~30x30x64->128, layer 2 ~15x15x128->128, layer 3 ~7x7x128->256, layer 4
   ~3x3x256->256: FLOP ratio 7.4 : 3.7 : 1.6 : 0.6), so 0.995 / 0.648 / 0.451 / 0.356 ms a module.
-  With this table 4.9 ms (A.12 at 8 ms) buys the fixed part and about 5 modules.
+  With this table 4.9 ms (A.12 at 8 ms) buys the fixed part and 4 to 5 modules, and 11.64 ms
+  (A.12 at 16 ms) is exactly the full network less one layer-4 module.
 """
 
 from __future__ import annotations
