@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -72,6 +73,7 @@ def fleet(s: BenchSettings) -> dict:
     from modec_services.up import UpSettings, run_up
 
     folder = s.out / "fleet"
+    shutil.rmtree(folder, ignore_errors=True)  # the bench's own scratch run, made anew each time
     up = UpSettings(
         run_id=f"bench-{int(time.time())}",
         out=folder,

@@ -304,6 +304,20 @@ class Progress:
         return sum(a.transitions_sent for a in self.actors.values())
 
 
+SESSION_FILES = ("parts", "logs", "rerun", "summary.json", "summary.md")
+
+
+def archive_session(folder: Path) -> Path:
+    """Move the previous session's outputs to ``folder/sessions/<n>/`` (the checkpoint stays)."""
+    sessions = folder / "sessions"
+    target = sessions / str(len(list(sessions.glob("*"))) if sessions.exists() else 0)
+    target.mkdir(parents=True)
+    for name in SESSION_FILES:
+        if (folder / name).exists():
+            (folder / name).rename(target / name)
+    return target
+
+
 def wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -333,8 +347,8 @@ def run_up(s: UpSettings) -> int:
         raise ConfigError(
             f"{fleet.folder} already holds a run; choose another --out / --run-id, or pass --resume to continue it"
         )
-    for stale in (fleet.folder / "parts").glob("actor-*.json"):  # --resume: this run's actors report anew
-        stale.unlink()
+    if s.resume and (fleet.folder / "parts").exists():
+        archive_session(fleet.folder)
     fleet.folder.mkdir(parents=True, exist_ok=True)
     ports = free_ports(s.host, 3 + len(s.devices))
     endpoints = [f"tcp/{s.host}:{p}" for p in ports]

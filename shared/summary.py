@@ -23,8 +23,11 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
         "budget": budget,
     }
     if learner is not None:
-        sent = sum(a["transitions_sent"] for a in actors)
-        summary["transitions_lost"] = sent - learner["transitions_received_session"]
+        # per actor process: what it sent less what the learner holds from that stream
+        by_stream = learner.get("transitions_received_by_stream", {})
+        summary["transitions_lost"] = sum(
+            a["transitions_sent"] - by_stream.get(f"{a['actor_id']}/{a['incarnation']}", 0) for a in actors
+        )
     summary.update(extra or {})
     return summary
 

@@ -18,7 +18,7 @@ from modec.errors import ConfigError, TransportError
 from modec.keys import Keys
 from modec.policies import Policy, make_policy
 from modec.rollout import Rollout
-from modec.sac.learning import load_policy_state
+from modec.sac.learning import WeightsMismatch, load_policy_state
 from modec.telemetry import Telemetry
 from modec.transport import Transport
 from modec.wire.codec import decode_or_none, encode
@@ -78,7 +78,7 @@ class ActorService:
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
         self.policy_version = -1
-        self.learner_incarnation = ""
+        self.weights_order: tuple[float, int] = (float("-inf"), -1)
         self.granted = 0
         self.transitions_sent = 0
         self.deadline_misses = 0
@@ -95,22 +95,21 @@ class ActorService:
             if w is None:
                 self.rejected += 1
                 continue
-            if self._newer(w) and (
-                newest is None or w.version > newest.version or w.learner_incarnation != newest.learner_incarnation
-            ):
+            if self._order(w) > self.weights_order and (newest is None or self._order(w) > self._order(newest)):
                 newest = w
         if newest is not None:
             self._load(newest)
 
-    def _newer(self, weights: Weights) -> bool:
-        """Versions increase within a learner incarnation; a restarted learner starts a new order."""
-        return weights.learner_incarnation != self.learner_incarnation or weights.version > self.policy_version
+    @staticmethod
+    def _order(weights: Weights) -> tuple[float, int]:
+        """Versions increase within one learner process; a later-started learner outranks earlier ones."""
+        return (weights.learner_started_at, weights.version)
 
     def _load(self, weights: Weights, first: bool = False) -> None:
         try:
             load_policy_state(self.policy.network, weights.tensors)
         except ValueError as exc:
-            if first:  # the learner trains another network: no weight will ever fit
+            if first and isinstance(exc, WeightsMismatch):  # another network: no weight will ever fit
                 raise ConfigError(
                     f"the learner's weights do not fit this actor's network ({exc}); the actor and the "
                     "learner must use the same --tasks, --policy and --net"
@@ -119,7 +118,7 @@ class ActorService:
             log.warning("dropped weights version %d: %s", weights.version, exc)
             return
         self.policy_version = weights.version
-        self.learner_incarnation = weights.learner_incarnation
+        self.weights_order = self._order(weights)
         self.weight_versions_applied += 1
         if not first:  # the first weights are fetched on joining, not pushed: no delivery delay
             now = time.time()
@@ -252,6 +251,7 @@ class ActorService:
         apply = np.asarray(list(delays.values()) or [0.0])
         return {
             "actor_id": self.s.actor_id,
+            "incarnation": self.incarnation,
             "device": self.s.device,
             "policy": self.s.policy,
             "env_steps": self.rollout.env_step,

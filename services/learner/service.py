@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import secrets
 import threading
 import time
 from pathlib import Path
@@ -47,7 +46,7 @@ class LearnerService:
         self.replay = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.action_dim, seed=settings.seed)
         self.ingest = Ingest(self.obs_dim, self.action_dim)
         self.credits = CreditController(self.config.replay_ratio, self.config.learning_starts, settings.credit_chunk)
-        self.incarnation = secrets.token_hex(4)  # actors accept any version from a new incarnation
+        self.started_at = time.time()  # weights order by (started_at, version): a restart outranks
         self.version = 0
         self.versions_published = 0
         self.published_at: dict[int, float] = {}  # version -> unix time published
@@ -66,7 +65,7 @@ class LearnerService:
     # ---------------------------------------------------------------- weights
     def _publish_weights(self) -> None:
         weights = Weights(
-            learner_incarnation=self.incarnation,
+            learner_started_at=self.started_at,
             version=self.version,
             learner_step=self.updates,
             policy=self.s.policy,
@@ -171,7 +170,11 @@ class LearnerService:
         a lost credits message must not leave an actor waiting forever.
         """
         active = {stream_of(a, st.incarnation): st for a, st in self.actors.items() if not st.done}
-        progress = {s: max(self.ingest.received_by_stream[s], st.env_step) for s, st in active.items()}
+        # an actor cannot have stepped past its grant: clamping keeps a bad report from inflating it
+        progress = {
+            s: max(self.ingest.received_by_stream[s], min(st.env_step, self.credits.granted.get(s, 0)))
+            for s, st in active.items()
+        }
         changed = self.credits.grant(progress, self.updates, set(active), received_total=self.ingest.total)
         if resend:
             changed = {s: self.credits.granted[s] for s in active if s in self.credits.granted}
@@ -263,6 +266,7 @@ class LearnerService:
             "transitions_received": received,
             "transitions_received_session": received - self.received_before,
             "transitions_received_by_actor": dict(self.ingest.received),
+            "transitions_received_by_stream": dict(self.ingest.received_by_stream),
             "transitions_rejected": self.ingest.rejected,
             "messages_rejected": self.ingest.messages_rejected + self.stats_rejected,
             "batches_missing": self.ingest.gaps,

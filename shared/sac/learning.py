@@ -181,6 +181,10 @@ class SAC:
         self.num_updates = int(state["num_updates"])
 
 
+class WeightsMismatch(ValueError):
+    """Valid weights for another network: keys, shapes or dtypes differ from the actor's."""
+
+
 def policy_state_bytes(actor: nn.Module) -> bytes:
     """The actor's weights as safetensors bytes: what the learner publishes to actors."""
     return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
@@ -198,14 +202,14 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
     expected = actor.state_dict()
     for name, tensor in expected.items():
         if name not in loaded:
-            raise ValueError(f"policy weights lack {name!r}")
+            raise WeightsMismatch(f"policy weights lack {name!r}")
         got = loaded[name]
         if got.shape != tensor.shape or got.dtype != tensor.dtype:
-            raise ValueError(
+            raise WeightsMismatch(
                 f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
                 f"the actor needs {tensor.dtype}{list(tensor.shape)}"
             )
     unexpected = sorted(name for name in loaded if name not in expected)
     if unexpected:
-        raise ValueError(f"policy weights have {unexpected[0]!r}, which the actor does not")
+        raise WeightsMismatch(f"policy weights have {unexpected[0]!r}, which the actor does not")
     actor.load_state_dict(loaded)

@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from modec.wire.arrays import Array
 
+MAX_COUNT = 2**53  # counters stay exact as floats and far from int64 overflow
 KiB = 1024
 MiB = 1024 * KiB
 
@@ -121,7 +122,9 @@ class Weights(Message):
     MAX_BYTES: ClassVar[int] = 256 * MiB
 
     kind: Literal["weights"] = "weights"
-    learner_incarnation: str = Field(min_length=1, max_length=64, description="this run of the learner process")
+    learner_started_at: float = Field(
+        allow_inf_nan=False, description="unix time the publishing learner process started: orders restarts"
+    )
     version: int = Field(ge=0, description="increases within one learner incarnation")
     learner_step: int = Field(ge=0)
     policy: str
@@ -137,7 +140,7 @@ class Credits(Message):
     kind: Literal["credits"] = "credits"
     actor_id: str
     incarnation: str = Field(min_length=1, max_length=64, description="the actor incarnation granted to")
-    granted_env_steps: int = Field(ge=0)
+    granted_env_steps: int = Field(ge=0, le=MAX_COUNT)
 
 
 class BudgetRequest(Message):
@@ -190,12 +193,12 @@ class ActorStats(Message):
     actor_id: str
     incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
-    env_step: int = Field(ge=0)
-    target_env_steps: int = Field(ge=0)
-    episodes: int = Field(ge=0)
-    transitions_sent: int = Field(ge=0)
-    deadline_misses: int = Field(ge=0)
-    budget_default_steps: int = Field(ge=0)
+    env_step: int = Field(ge=0, le=MAX_COUNT)
+    target_env_steps: int = Field(ge=0, le=MAX_COUNT)
+    episodes: int = Field(ge=0, le=MAX_COUNT)
+    transitions_sent: int = Field(ge=0, le=MAX_COUNT)
+    deadline_misses: int = Field(ge=0, le=MAX_COUNT)
+    budget_default_steps: int = Field(ge=0, le=MAX_COUNT)
     policy_version: int
     success_rate: float
     done: bool = False

@@ -166,3 +166,90 @@ def test_learner_refuses_a_checkpoint_made_with_other_settings(tmp_path: Path) -
     other = LearnerSettings(**settings(tmp_path), tasks="reach-v3", sac_preset="tiny", net=NET)
     with pytest.raises(ConfigError, match="obs_dim"):
         LearnerService(other, MemoryTransport(MemoryBus()), RecordingTelemetry())
+
+
+def test_actor_applies_only_newer_weights_and_a_restarted_learner_outranks(tmp_path: Path) -> None:
+    from modec.sac.learning import policy_state_bytes
+    from modec.wire.codec import encode
+    from modec.wire.models import Weights
+
+    bus = MemoryBus()
+    service, _ = actor(tmp_path, bus, steps=1)
+    sub = service.transport.subscribe(service.keys.weights())
+    tensors = policy_state_bytes(service.policy.network)
+
+    def push(started_at: float, version: int) -> None:
+        w = Weights(
+            learner_started_at=started_at,
+            version=version,
+            learner_step=0,
+            policy="static",
+            published_at=0.0,
+            tensors=tensors,
+        )
+        service.transport.put(service.keys.weights(), encode(w))
+
+    push(100.0, 5)
+    service._apply_weights(sub)
+    assert (service.weights_order, service.policy_version) == ((100.0, 5), 5)
+    push(100.0, 3)  # older version of the same learner
+    push(50.0, 12)  # a late message from a learner that was replaced
+    service._apply_weights(sub)
+    assert service.policy_version == 5
+    push(200.0, 0)  # a restarted learner starts again at 0 and wins
+    service._apply_weights(sub)
+    assert (service.weights_order, service.policy_version) == ((200.0, 0), 0)
+    service.transport.put(service.keys.weights(), b"\x00garbage")
+    service._apply_weights(sub)
+    assert service.rejected == 1 and service.policy_version == 0
+    service.env.close()
+
+
+def test_broken_first_weights_are_dropped_not_fatal(tmp_path: Path) -> None:
+    from modec.wire.codec import encode
+    from modec.wire.models import Weights
+
+    bus = MemoryBus()
+    service, _ = actor(tmp_path, bus, steps=1)
+    broken = Weights(
+        learner_started_at=1.0,
+        version=0,
+        learner_step=0,
+        policy="static",
+        published_at=0.0,
+        tensors=b"not safetensors at all",
+    )
+    service.transport.serve(service.keys.weights(), lambda _k, _p: encode(broken))
+    service._load(broken, first=True)  # counted and dropped: a later reply may be fine
+    assert service.rejected == 1 and service.policy_version == -1
+    service.env.close()
+
+
+def test_learner_clamps_a_wild_progress_report(tmp_path: Path) -> None:
+    from modec.wire.codec import decode, encode
+    from modec.wire.models import ActorStats, Credits
+
+    bus = MemoryBus()
+    service = learner(tmp_path, bus)
+    transport = MemoryTransport(bus)
+    stats_sub = service.transport.subscribe(service.keys.actor_stats_all())
+    credits_sub = transport.subscribe(service.keys.credits("orin-0"))
+    for env_step in (0, 2**52):  # the second report claims far more steps than were granted
+        stats = ActorStats(
+            actor_id="orin-0",
+            incarnation="i1",
+            device="orin",
+            env_step=env_step,
+            target_env_steps=10,
+            episodes=0,
+            transitions_sent=0,
+            deadline_misses=0,
+            budget_default_steps=0,
+            policy_version=0,
+            success_rate=0.0,
+        )
+        transport.put(service.keys.actor_stats("orin-0"), encode(stats))
+        service._take_stats(stats_sub)
+        service._grant()
+    grants = [decode(s.payload, Credits).granted_env_steps for s in credits_sub.drain()]
+    assert grants and max(grants) <= 2 * service.s.credit_chunk

@@ -112,6 +112,10 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert summary["learner"]["transitions_received_session"] == 50
     assert summary["transitions_lost"] == 0
     assert [a["actor_id"] for a in summary["actors"]] == ["orin-0"]
+    # the first session's outputs were kept aside, not mixed in
+    first = json.loads((out / "sessions" / "0" / "summary.json").read_text())
+    assert first["learner"]["transitions_received"] == 300
+    assert (out / "sessions" / "0" / "logs" / "learner.log").exists()
 
 
 def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:

@@ -103,7 +103,7 @@ def test_single_step_batch_round_trips() -> None:
 def test_weights_round_trip() -> None:
     tensors = bytes(range(256)) * 1000
     weights = Weights(
-        learner_incarnation="beef", version=12, learner_step=3400, policy="static", published_at=1.5, tensors=tensors
+        learner_started_at=1.0, version=12, learner_step=3400, policy="static", published_at=1.5, tensors=tensors
     )
     out = decode(encode(weights), Weights)
     assert out == weights and out.tensors == tensors
@@ -217,9 +217,7 @@ def test_oversized_payload_is_refused_before_unpacking() -> None:
 def test_a_valid_message_over_its_type_cap_is_refused() -> None:
     tensors = b"\0" * (LearnerStats.max_bytes() + 1)
     weights = encode(
-        Weights(
-            learner_incarnation="beef", version=0, learner_step=0, policy="static", published_at=0.0, tensors=tensors
-        )
+        Weights(learner_started_at=1.0, version=0, learner_step=0, policy="static", published_at=0.0, tensors=tensors)
     )
     assert decode(weights, Weights).tensors == tensors  # Weights has a 256 MiB cap
     with pytest.raises(PayloadTooLarge):
@@ -458,7 +456,7 @@ def test_field_validation_rejects_bad_values(model: type[Message], overrides: di
         Credits: Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1),
         BudgetRequest: BudgetRequest(actor_id="a", device="orin", start_seq=0, count=1, full_latency_ms=12.0),
         Weights: Weights(
-            learner_incarnation="beef",
+            learner_started_at=1.0,
             version=1,
             learner_step=1,
             policy="static",
