@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import socket
 import threading
 from collections.abc import Callable, Iterator
 
 import pytest
 
 from modec.transport import ZenohTransport, zenoh_config
+from modec_services.up import free_ports as up_free_ports
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -21,14 +21,7 @@ def _private_dirs(tmp_path_factory: pytest.TempPathFactory) -> None:
 
 
 def free_ports(n: int) -> list[int]:
-    sockets = [socket.socket() for _ in range(n)]
-    try:
-        for s in sockets:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
+    return up_free_ports("127.0.0.1", n)
 
 
 @pytest.fixture

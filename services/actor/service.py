@@ -47,18 +47,19 @@ class ActorService:
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed * 7919 + settings.actor_index)
+        seed = settings.seed * 1000 + settings.actor_index  # env and latency-jitter streams
         task_names = resolve_tasks(settings.tasks)
         task_ids = assign_tasks(task_names, settings.n_actors, settings.actor_index)
         self.env = MultiTaskEnv(
             task_names,
             task_ids,
-            seed=settings.seed * 1000 + settings.actor_index,
+            seed=seed,
             max_episode_steps=settings.max_episode_steps,
         )
         self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
         self.device = get_profile(settings.device)
         self.policy = make_policy(settings.policy, self.env.obs_dim, self.env.action_dim, self.device, settings.net)
-        self.rollout = Rollout(self.env, self.policy, self.device, seed=settings.seed * 1000 + settings.actor_index)
+        self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
         self.full_latency_ms = full_latency_ms(self.policy, self.rollout.obs, np.random.default_rng(0))
         self.budget = BudgetClient(
             transport,
@@ -77,8 +78,7 @@ class ActorService:
             incarnation=self.incarnation,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
-        self.policy_version = -1
-        self.weights_order: tuple[float, int] = (float("-inf"), -1)
+        self.weights_order: tuple[float, int] = (float("-inf"), -1)  # (learner started at, version)
         self.granted = 0
         self.transitions_sent = 0
         self.deadline_misses = 0
@@ -89,16 +89,16 @@ class ActorService:
 
     # ---------------------------------------------------------------- learner messages
     def _apply_weights(self, weights_sub) -> None:
-        newest: Weights | None = None
-        for sample in weights_sub.drain():
-            w = decode_or_none(sample.payload, Weights, sample.key)
-            if w is None:
-                self.rejected += 1
-                continue
-            if self._order(w) > self.weights_order and (newest is None or self._order(w) > self._order(newest)):
-                newest = w
-        if newest is not None:
+        received = [decode_or_none(sample.payload, Weights, sample.key) for sample in weights_sub.drain()]
+        self.rejected += received.count(None)
+        newest = max((w for w in received if w is not None), key=self._order, default=None)
+        if newest is not None and self._order(newest) > self.weights_order:
             self._load(newest)
+
+    @property
+    def policy_version(self) -> int:
+        """Version of the weights acting now; -1 before the first."""
+        return self.weights_order[1]
 
     @staticmethod
     def _order(weights: Weights) -> tuple[float, int]:
@@ -117,7 +117,6 @@ class ActorService:
             self.rejected += 1
             log.warning("dropped weights version %d: %s", weights.version, exc)
             return
-        self.policy_version = weights.version
         self.weights_order = self._order(weights)
         self.weight_versions_applied += 1
         if not first:  # the first weights are fetched on joining, not pushed: no delivery delay

@@ -48,9 +48,7 @@ class LearnerService:
         self.credits = CreditController(self.config.replay_ratio, self.config.learning_starts, settings.credit_chunk)
         self.started_at = time.time()  # weights order by (started_at, version): a restart outranks
         self.version = 0
-        self.versions_published = 0
         self.published_at: dict[int, float] = {}  # version -> unix time published
-        self.updates = 0
         self.actors: dict[str, ActorStats] = {}
         self.stats_rejected = 0
         self._weights_payload = b""
@@ -61,6 +59,11 @@ class LearnerService:
         if settings.resume:
             self._resume()
         self.received_before = self.ingest.total  # from the checkpoint, when resumed
+
+    @property
+    def updates(self) -> int:
+        """Gradient updates done, across resumes (SAC counts them and checkpoints the count)."""
+        return self.sac.num_updates
 
     # ---------------------------------------------------------------- weights
     def _publish_weights(self) -> None:
@@ -77,7 +80,6 @@ class LearnerService:
         with self._weights_lock:
             self._weights_payload = payload
         self.transport.put(self.keys.weights(), payload)
-        self.versions_published += 1
 
     def _serve_weights(self, _key: str, _payload: bytes) -> bytes | None:
         with self._weights_lock:
@@ -131,7 +133,7 @@ class LearnerService:
                 self.replay.total_added,
                 meta.get("replay_total_added"),
             )
-        self.version, self.updates = int(meta["version"]), int(meta["updates"])
+        self.version = int(meta["version"])  # updates come back with the SAC state
         self.ingest.received.update(meta["received"])
         self.ingest.received_by_stream.update(meta["received_by_stream"])
         self.ingest.next_seq.update(meta["next_seq"])
@@ -187,7 +189,6 @@ class LearnerService:
         started = time.perf_counter()
         info = self.sac.update(self.replay.sample(self.config.batch_size))
         self._update_seconds += time.perf_counter() - started
-        self.updates += 1
         if self.updates % log_every == 0:
             times = {"learner_step": self.updates, "policy_version": self.version}
             for name in ("critic_loss", "actor_loss", "alpha_loss"):
@@ -276,7 +277,7 @@ class LearnerService:
                 "configured": self.config.replay_ratio,
                 "achieved": round(self.updates / received, 4) if received else 0.0,
             },
-            "weight_versions_published": self.versions_published,
+            "weight_versions_published": len(self.published_at),
             "final_policy_version": self.version,
             "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
