@@ -70,7 +70,7 @@ def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
 
 
 def fleet(s: BenchSettings) -> dict:
-    from modec_services.up import UpSettings, run_up
+    from services.up import UpSettings, run_up
 
     folder = s.out / "fleet"
     shutil.rmtree(folder, ignore_errors=True)  # the bench's own scratch run, made anew each time
@@ -142,8 +142,8 @@ def run_bench(s: BenchSettings) -> int:
         sac[f"threads_{threads}"] = measure_updates_per_s(
             config=config, actor_factory=actor, obs_dim=obs_dim, seconds=s.sac_seconds
         )
-    from modec_services.bench_transport import run_pair
-    from modec_services.up import free_ports
+    from services.bench_transport import run_pair
+    from services.up import free_ports
 
     ports = free_ports("127.0.0.1", 2)
     transport = {

@@ -1,6 +1,6 @@
 """Transport benchmark: TransitionBatch messages between two processes over Zenoh on loopback.
 
-The receiver runs as a child process (``python -m modec_services.bench_transport``) so the two
+The receiver runs as a child process (``python -m services.bench_transport``) so the two
 ends do not share an interpreter. Figures: messages/s when the sender publishes as fast as BLOCK
 lets it, and publish-to-receive latency at a paced rate.
 """
@@ -79,7 +79,7 @@ def receive(endpoint: str, count: int) -> dict:
 def run_pair(endpoint: str, count: int, rate_hz: float | None, batch: int) -> dict:
     """Start a receiver child, publish ``count`` batches (paced at ``rate_hz`` or flat out)."""
     child = subprocess.Popen(
-        [sys.executable, "-m", "modec_services.bench_transport", endpoint, str(count)],
+        [sys.executable, "-m", "services.bench_transport", endpoint, str(count)],
         stdout=subprocess.PIPE,
         text=True,
     )

@@ -13,18 +13,18 @@ from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, CliApp, CliSubCommand, SettingsConfigDict
 
 from modec.errors import ConfigError, ModecError
-from modec_services.actor.settings import ActorSettings
-from modec_services.bench import BenchSettings
-from modec_services.budget.settings import BudgetSettings
-from modec_services.learner.settings import LearnerSettings
-from modec_services.up import SummarizeSettings, UpSettings
+from services.actor.settings import ActorSettings
+from services.bench import BenchSettings
+from services.budget.settings import BudgetSettings
+from services.learner.settings import LearnerSettings
+from services.up import SummarizeSettings, UpSettings
 
 
 class UpCommand(UpSettings):
     """Run the whole system on this machine: budget, learner and one actor per device."""
 
     def cli_cmd(self) -> None:
-        from modec_services.up import run_up
+        from services.up import run_up
 
         raise SystemExit(run_up(self))
 
@@ -33,7 +33,7 @@ class ActorCommand(ActorSettings):
     """Run one actor (one emulated device)."""
 
     def cli_cmd(self) -> None:
-        from modec_services.actor.main import run
+        from services.actor.main import run
 
         raise SystemExit(run(self))
 
@@ -42,7 +42,7 @@ class LearnerCommand(LearnerSettings):
     """Run the learner (SAC over every actor's transitions)."""
 
     def cli_cmd(self) -> None:
-        from modec_services.learner.main import run
+        from services.learner.main import run
 
         raise SystemExit(run(self))
 
@@ -51,7 +51,7 @@ class BudgetCommand(BudgetSettings):
     """Run the budget service (inference-time constraints per actor)."""
 
     def cli_cmd(self) -> None:
-        from modec_services.budget.main import run
+        from services.budget.main import run
 
         raise SystemExit(run(self))
 
@@ -60,7 +60,7 @@ class BenchCommand(BenchSettings):
     """Benchmark: env steps/s, fleet steps/s, transport latency, weight sync, SAC updates/s."""
 
     def cli_cmd(self) -> None:
-        from modec_services.bench import run_bench
+        from services.bench import run_bench
 
         raise SystemExit(run_bench(self))
 
@@ -69,7 +69,7 @@ class SummarizeCommand(SummarizeSettings):
     """Merge a run folder's per-process parts into summary.json and summary.md."""
 
     def cli_cmd(self) -> None:
-        from modec_services.up import run_summarize
+        from services.up import run_summarize
 
         raise SystemExit(run_summarize(self))
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import json
 import logging
+import os
 import secrets
 import signal
 import socket
@@ -166,6 +167,20 @@ def _flag(name: str, value: object) -> list[str]:
     return [flag, str(value)]
 
 
+def child_environment() -> dict[str, str]:
+    """This process's environment, with the roots of the code it runs first on PYTHONPATH.
+
+    A child then imports the same checkout as `modec up` itself, whichever checkout an
+    editable install happens to point at.
+    """
+    import modec
+    import services
+
+    roots = [str(Path(p.__file__).resolve().parents[1]) for p in (modec, services)]
+    inherited = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys([*roots, *inherited]))}
+
+
 class Fleet:
     """Starts, watches and stops the child processes of one run."""
 
@@ -188,9 +203,10 @@ class Fleet:
     def _spawn(self, name: str, role: str, args: list[str]) -> None:
         log_path = self.folder / "logs" / f"{name}.log"
         log_file = log_path.open("w")
-        command = [sys.executable, "-m", "modec_services.cli", role, *args]
+        command = [sys.executable, "-m", "services.cli", role, *args]
         process = subprocess.Popen(
             command,
+            env=child_environment(),
             stdout=log_file,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

@@ -9,7 +9,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from modec.transport import ZenohTransport, zenoh_config
-from modec_services.up import free_ports as up_free_ports
+from services.up import free_ports as up_free_ports
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from modec.runtime import run_process
-from modec_services.actor.service import ActorService
-from modec_services.actor.settings import ActorSettings
+from services.actor.service import ActorService
+from services.actor.settings import ActorSettings
 
 
 def run(settings: ActorSettings) -> int:

@@ -23,8 +23,8 @@ from modec.telemetry import Telemetry
 from modec.transport import Transport
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, Weights
-from modec_services.actor.metrics import ActorMetrics
-from modec_services.actor.settings import ActorSettings
+from services.actor.metrics import ActorMetrics
+from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from modec.runtime import run_process
-from modec_services.budget.service import BudgetService
-from modec_services.budget.settings import BudgetSettings
+from services.budget.service import BudgetService
+from services.budget.settings import BudgetSettings
 
 
 def run(settings: BudgetSettings) -> int:

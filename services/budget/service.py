@@ -13,7 +13,7 @@ from modec.telemetry import Telemetry, entity
 from modec.transport import Transport
 from modec.wire.codec import decode, encode
 from modec.wire.models import BudgetChunk, BudgetRequest
-from modec_services.budget.settings import BudgetSettings
+from services.budget.settings import BudgetSettings
 
 log = logging.getLogger(__name__)
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from modec.runtime import run_process
-from modec_services.learner.service import LearnerService
-from modec_services.learner.settings import LearnerSettings
+from services.learner.service import LearnerService
+from services.learner.settings import LearnerSettings
 
 
 def run(settings: LearnerSettings) -> int:

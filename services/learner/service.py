@@ -23,8 +23,8 @@ from modec.telemetry import Telemetry, entity
 from modec.transport import Sample, Subscription, Transport
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
-from modec_services.learner.ingest import Ingest, stream_of
-from modec_services.learner.settings import LearnerSettings
+from services.learner.ingest import Ingest, stream_of
+from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
     args = [
         sys.executable,
         "-m",
-        "modec_services.cli",
+        "services.cli",
         "bench",
         "--out",
         str(out),
@@ -50,7 +50,7 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
 
 
 def test_weight_reach_counts_a_skipped_version_when_a_newer_one_lands() -> None:
-    from modec_services.bench import weight_reach_ms
+    from services.bench import weight_reach_ms
 
     published = {"0": 0.0, "1": 10.0, "2": 10.5, "3": 20.0}
     applied = [{"1": 10.1, "3": 20.2}, {"2": 10.6}]  # actor 0 skipped 2, actor 1 skipped 1 and never got 3

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from modec_services.cli import COMMANDS, main
+from services.cli import COMMANDS, main
 
-MODEC = [sys.executable, "-m", "modec_services.cli"]
+MODEC = [sys.executable, "-m", "services.cli"]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

@@ -11,12 +11,12 @@ from conftest import Running, wait_until
 from modec.budget import ConstraintStream, get_preset
 from modec.policies.networks import ModularNetConfig
 from modec.telemetry import RecordingTelemetry
-from modec_services.actor.service import ActorService
-from modec_services.actor.settings import ActorSettings
-from modec_services.budget.service import BudgetService
-from modec_services.budget.settings import BudgetSettings
-from modec_services.learner.service import LearnerService
-from modec_services.learner.settings import LearnerSettings
+from services.actor.service import ActorService
+from services.actor.settings import ActorSettings
+from services.budget.service import BudgetService
+from services.budget.settings import BudgetSettings
+from services.learner.service import LearnerService
+from services.learner.settings import LearnerSettings
 
 TASKS = "reach-v3,button-press-v3"
 NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))

@@ -11,12 +11,12 @@ from test_end_to_end import NET
 
 from modec.telemetry import RecordingTelemetry
 from modec.transport import MemoryBus, MemoryTransport
-from modec_services.actor.service import ActorService
-from modec_services.actor.settings import ActorSettings
-from modec_services.budget.service import BudgetService
-from modec_services.budget.settings import BudgetSettings
-from modec_services.learner.service import LearnerService
-from modec_services.learner.settings import LearnerSettings
+from services.actor.service import ActorService
+from services.actor.settings import ActorSettings
+from services.budget.service import BudgetService
+from services.budget.settings import BudgetSettings
+from services.learner.service import LearnerService
+from services.learner.settings import LearnerSettings
 
 TASKS = "reach-v3,button-press-v3"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from conftest import wait_until
 
-MODEC = [sys.executable, "-m", "modec_services.cli"]
+MODEC = [sys.executable, "-m", "services.cli"]
 SMALL = ["--tasks", "reach-v3,button-press-v3", "--sac-preset", "tiny", "--transition-batch", "16"]
 
 
