@@ -25,7 +25,8 @@ from modec.devices import get_profile
 from modec.envs import STATE_DIM, MultiTaskEnv, resolve_tasks
 from modec.errors import ModecError
 from modec.files import write_json_atomic
-from modec.policies import make_policy
+from modec.policies import EnvSpec, get_builder
+from modec.policies.networks import ModularNetConfig
 from modec.rollout import Rollout
 from modec.sac.bench import measure_updates_per_s
 from modec.sac.config import SACConfig
@@ -56,7 +57,7 @@ def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
     names = resolve_tasks(s.tasks)
     env = MultiTaskEnv(names, range(len(names)), seed=s.seed)
     device = get_profile("orin")
-    policy = make_policy(s.policy, env.obs_dim, env.action_dim, device)
+    policy = get_builder(s.policy).make_policy(EnvSpec(env.obs_dim, env.action_dim), ModularNetConfig())
     rollout = Rollout(env, policy, device, seed=s.seed)
     env.build_all()  # build every task's simulator before timing
     for _ in range(200):
@@ -134,7 +135,7 @@ def run_bench(s: BenchSettings) -> int:
     obs_dim = STATE_DIM + len(names)
 
     def actor(o: int, a: int) -> torch.nn.Module:
-        return make_policy(s.policy, o, a, get_profile("host")).network
+        return get_builder(s.policy).make_policy(EnvSpec(o, a), ModularNetConfig()).network
 
     sac = {}
     for threads in (1, 2):

@@ -16,6 +16,8 @@ import numpy as np
 
 from modec.errors import ModecError
 from modec.keys import Keys
+from modec.policies import EnvSpec, get_builder
+from modec.policies.networks import ModularNetConfig
 from modec.transport import ZenohTransport, zenoh_config
 from modec.wire.codec import decode, encode
 from modec.wire.models import TransitionBatch
@@ -24,27 +26,22 @@ KEYS = Keys("bench-transport")
 
 
 def make_batch(n: int, seq: int, obs_dim: int = 49) -> TransitionBatch:
+    """A static-policy batch of ``n`` random rows (the shape the fleet sends with 10 tasks)."""
     rng = np.random.default_rng(seq)
-    f32 = np.float32
+    spec = get_builder("static").spec(EnvSpec(obs_dim), ModularNetConfig())
+    columns = spec.allocate(n)
+    for array in columns.values():
+        if array.dtype.kind == "f":
+            array[...] = rng.standard_normal(array.shape)
+    columns["env_step"][:] = np.arange(seq * n, (seq + 1) * n)
     return TransitionBatch(
         actor_id="bench",
         incarnation="bench",
         device="orin",
+        policy="static",
         seq=seq,
         sent_at=time.time(),
-        env_step=np.arange(seq * n, (seq + 1) * n, dtype=np.int64),
-        task_id=np.zeros(n, np.int32),
-        obs=rng.standard_normal((n, obs_dim), dtype=f32),
-        action=rng.uniform(-1, 1, (n, 4)).astype(f32),
-        reward=rng.standard_normal(n, dtype=f32),
-        next_obs=rng.standard_normal((n, obs_dim), dtype=f32),
-        terminated=np.zeros(n, bool),
-        truncated=np.zeros(n, bool),
-        constraint_ms=np.full(n, 12, f32),
-        latency_ms=np.full(n, 12, f32),
-        deadline_miss=np.zeros(n, bool),
-        executed_fraction=np.ones(n, f32),
-        policy_version=np.zeros(n, np.int64),
+        columns=columns,
     )
 
 

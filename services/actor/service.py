@@ -12,15 +12,15 @@ import torch
 
 from modec.batching import TransitionBatcher
 from modec.budget_client import BudgetClient
-from modec.devices import COMPONENTS, get_profile
+from modec.devices import COMPONENTS, DeviceProfile, get_profile
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
-from modec.errors import ConfigError, TransportError
+from modec.errors import TransportError
 from modec.keys import Keys
-from modec.policies import Policy, make_policy
+from modec.policies import ActingPolicy, EnvSpec, get_builder
 from modec.rollout import Rollout
-from modec.sac.learning import WeightsMismatch, load_policy_state
 from modec.telemetry import Telemetry
 from modec.transport import Transport
+from modec.weights import WeightsApplier
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, Weights
 from services.actor.metrics import ActorMetrics
@@ -31,11 +31,11 @@ log = logging.getLogger(__name__)
 UNLIMITED_MS = 1e9
 
 
-def full_latency_ms(policy: Policy, obs: np.ndarray, rng: np.random.Generator) -> float:
+def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
     """The device's latency for the full network: nominal for a model, median of 30 runs on host."""
-    if not policy.device.measured:
-        return policy.device.nominal_ms(policy.act(obs, UNLIMITED_MS).trace.units)
-    runs = [policy.device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
+    if not device.measured:
+        return device.nominal_ms(policy.act(obs, UNLIMITED_MS).trace.units)
+    runs = [device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
     return float(np.median(runs))
 
 
@@ -58,9 +58,12 @@ class ActorService:
         )
         self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
         self.device = get_profile(settings.device)
-        self.policy = make_policy(settings.policy, self.env.obs_dim, self.env.action_dim, self.device, settings.net)
+        builder = get_builder(settings.policy)
+        env_spec = EnvSpec(self.env.obs_dim, self.env.action_dim)
+        self.policy = builder.make_policy(env_spec, settings.net)
+        self.weights = WeightsApplier(self.policy.network)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
-        self.full_latency_ms = full_latency_ms(self.policy, self.rollout.obs, np.random.default_rng(0))
+        self.full_latency_ms = full_latency_ms(self.policy, self.device, self.rollout.obs, np.random.default_rng(0))
         self.budget = BudgetClient(
             transport,
             self.keys,
@@ -71,18 +74,18 @@ class ActorService:
         )
         self.incarnation = secrets.token_hex(4)  # a restarted actor is a new stream to the learner
         self.batcher = TransitionBatcher(
+            builder.spec(env_spec, settings.net),
             settings.actor_id,
             settings.device,
+            settings.policy,
             settings.transition_batch,
             settings.transition_max_delay_ms / 1e3,
             incarnation=self.incarnation,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
-        self.weights_order: tuple[float, int] = (float("-inf"), -1)  # (learner started at, version)
         self.granted = 0
         self.transitions_sent = 0
         self.deadline_misses = 0
-        self.weight_versions_applied = 0
         self.rejected = 0
         self.credit_wait_s = 0.0
         self.stepping_s = 0.0  # from the first step to the last, credit waits included
@@ -90,39 +93,16 @@ class ActorService:
     # ---------------------------------------------------------------- learner messages
     def _apply_weights(self, weights_sub) -> None:
         received = [decode_or_none(sample.payload, Weights, sample.key) for sample in weights_sub.drain()]
-        self.rejected += received.count(None)
-        newest = max((w for w in received if w is not None), key=self._order, default=None)
-        if newest is not None and self._order(newest) > self.weights_order:
-            self._load(newest)
+        applied = self.weights.offer(received)
+        if applied is not None:
+            now = time.time()
+            delay_ms = max(0.0, (now - applied.published_at) * 1e3)
+            self.metrics.weights_applied(self.rollout.env_step, applied.version, delay_ms, now)
 
     @property
     def policy_version(self) -> int:
         """Version of the weights acting now; -1 before the first."""
-        return self.weights_order[1]
-
-    @staticmethod
-    def _order(weights: Weights) -> tuple[float, int]:
-        """Versions increase within one learner process; a later-started learner outranks earlier ones."""
-        return (weights.learner_started_at, weights.version)
-
-    def _load(self, weights: Weights, first: bool = False) -> None:
-        try:
-            load_policy_state(self.policy.network, weights.tensors)
-        except ValueError as exc:
-            if first and isinstance(exc, WeightsMismatch):  # another network: no weight will ever fit
-                raise ConfigError(
-                    f"the learner's weights do not fit this actor's network ({exc}); the actor and the "
-                    "learner must use the same --tasks, --policy and --net"
-                ) from exc
-            self.rejected += 1
-            log.warning("dropped weights version %d: %s", weights.version, exc)
-            return
-        self.weights_order = self._order(weights)
-        self.weight_versions_applied += 1
-        if not first:  # the first weights are fetched on joining, not pushed: no delivery delay
-            now = time.time()
-            delay_ms = max(0.0, (now - weights.published_at) * 1e3)
-            self.metrics.weights_applied(self.rollout.env_step, weights.version, delay_ms, now)
+        return self.weights.version
 
     def _read_credits(self, credits_sub, timeout: float | None = None) -> None:
         samples = credits_sub.drain()
@@ -144,8 +124,8 @@ class ActorService:
                 weights = decode_or_none(payload, Weights, self.keys.weights())
                 if weights is None:
                     self.rejected += 1
-                else:
-                    self._load(weights, first=True)
+                else:  # fetched on joining, not pushed: no delivery delay to log
+                    self.weights.load(weights, first=True)
             if self.policy_version < 0:
                 if time.monotonic() > deadline:
                     raise TransportError(
@@ -262,7 +242,7 @@ class ActorService:
             "latency_ms": self.metrics.latency_percentiles(),
             "full_network_latency_ms": round(self.full_latency_ms, 4),
             "latency_components": list(COMPONENTS),
-            "weight_versions_applied": self.weight_versions_applied,
+            "weight_versions_applied": self.weights.applied,
             "final_policy_version": self.policy_version,
             "weight_apply_delay_ms": {
                 "p50": round(float(np.percentile(apply, 50)), 3),
@@ -272,7 +252,7 @@ class ActorService:
             "budget_samples_received": self.budget.received,
             "budget_default_steps": self.budget.default_steps,
             "budget_preset": self.budget.preset,
-            "messages_rejected": self.rejected + self.budget.rejected,
+            "messages_rejected": self.rejected + self.weights.rejected + self.budget.rejected,
             "credit_wait_s": round(self.credit_wait_s, 3),
             "elapsed_s": round(elapsed_s, 3),
             "stepping_s": round(self.stepping_s, 3),

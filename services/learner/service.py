@@ -1,4 +1,5 @@
-"""The learner service: one replay buffer fed by all actors, SAC updates, weights and credits out."""
+"""The learner service: one replay buffer fed by all actors, the policy's updates, weights and
+credits out. It is the same for every policy: the builder says what to train and when."""
 
 from __future__ import annotations
 
@@ -9,21 +10,19 @@ from pathlib import Path
 
 import torch
 
-from modec.devices import get_profile
-from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
 from modec.errors import ConfigError
-from modec.flow_control import CreditController
+from modec.flow_control import CreditController, TrainingPlan, progress_of
+from modec.ingest import Ingest, stream_of
 from modec.keys import Keys, actor_id_of
-from modec.policies import make_policy
+from modec.policies import EnvSpec, Schedule, get_builder
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.config import SACConfig
-from modec.sac.learning import SAC, policy_state_bytes
 from modec.sac.replay import ReplayBuffer
 from modec.telemetry import Telemetry, entity
 from modec.transport import Sample, Subscription, Transport
+from modec.weights import policy_state_bytes
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
-from services.learner.ingest import Ingest, stream_of
 from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
@@ -38,14 +37,15 @@ class LearnerService:
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed)
         self.config = SACConfig.preset(settings.sac_preset)
-        self.obs_dim = STATE_DIM + len(resolve_tasks(settings.tasks))
-        self.action_dim = ACTION_DIM
-        # the policy's network is what gets trained; its device does not matter here
-        self.policy = make_policy(settings.policy, self.obs_dim, self.action_dim, get_profile("host"), settings.net)
-        self.sac = SAC(self.policy.network, self.obs_dim, self.action_dim, self.config, seed=settings.seed)
-        self.replay = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.action_dim, seed=settings.seed)
-        self.ingest = Ingest(self.obs_dim, self.action_dim)
-        self.credits = CreditController(self.config.replay_ratio, self.config.learning_starts, settings.credit_chunk)
+        self.env = EnvSpec.of_tasks(settings.tasks)
+        builder = get_builder(settings.policy)
+        self.spec = builder.spec(self.env, settings.net)
+        # the learner owns its copy of the acting network (what gets trained and published)
+        self.learner = builder.make_learner(self.env, settings.net, self.config, settings.seed)
+        self.plan = TrainingPlan(self.learner.schedules)
+        self.replay = ReplayBuffer(self.spec, self.config.buffer_size, seed=settings.seed)
+        self.ingest = Ingest(self.spec, settings.policy)
+        self.credits = CreditController(self.plan, settings.credit_chunk)
         self.started_at = time.time()  # weights order by (started_at, version): a restart outranks
         self.version = 0
         self.published_at: dict[int, float] = {}  # version -> unix time published
@@ -62,8 +62,14 @@ class LearnerService:
 
     @property
     def updates(self) -> int:
-        """Gradient updates done, across resumes (SAC counts them and checkpoints the count)."""
-        return self.sac.num_updates
+        """Gradient updates done over every schedule, across resumes (checkpointed by the learner)."""
+        return self.learner.updates
+
+    def _done(self) -> dict[str, int]:
+        return {s.name: self.learner.done(s.name) for s in self.plan.schedules}
+
+    def _updates_due(self) -> int:
+        return sum(self.plan.due(self.ingest.total, len(self.replay)).values())
 
     # ---------------------------------------------------------------- weights
     def _publish_weights(self) -> None:
@@ -73,7 +79,7 @@ class LearnerService:
             learner_step=self.updates,
             policy=self.s.policy,
             published_at=time.time(),
-            tensors=policy_state_bytes(self.policy.network),
+            tensors=policy_state_bytes(self.learner.network),
         )
         payload = encode(weights)
         self.published_at[self.version] = weights.published_at
@@ -87,9 +93,9 @@ class LearnerService:
 
     # ---------------------------------------------------------------- checkpoints
     def _checkpoint(self) -> None:
-        tensors, tree = flatten_state(self.sac.state_dict())
+        tensors, tree = flatten_state(self.learner.state_dict())
         meta = {
-            "sac": tree,
+            "learner": tree,
             "version": self.version,
             "updates": self.updates,
             "received": dict(self.ingest.received),
@@ -98,7 +104,7 @@ class LearnerService:
             "granted": dict(self.credits.granted),
             "sac_preset": self.s.sac_preset,
             "policy": self.s.policy,
-            "obs_dim": self.obs_dim,
+            "obs_dim": self.env.obs_dim,
             "net": self.s.net.model_dump(mode="json"),
             "replay_total_added": self.replay.total_added,
         }
@@ -112,7 +118,7 @@ class LearnerService:
             return
         tensors, meta = loaded
         ours = {
-            "obs_dim": self.obs_dim,
+            "obs_dim": self.env.obs_dim,
             "policy": self.s.policy,
             "sac_preset": self.s.sac_preset,
             "net": self.s.net.model_dump(mode="json"),
@@ -124,7 +130,12 @@ class LearnerService:
                     f"has {value!r}; use the same settings (tasks, policy, sac_preset, net), another --out, "
                     "or --no-resume"
                 )
-        self.sac.load_state_dict(unflatten_state(tensors, meta["sac"]))
+        if "learner" not in meta:
+            raise ConfigError(
+                f"the checkpoint in {self.checkpoint_dir} was written by an older modec; "
+                "use another --out or --no-resume"
+            )
+        self.learner.load_state_dict(unflatten_state(tensors, meta["learner"]))
         self.replay.load(self.checkpoint_dir / "replay.npz")
         if self.replay.total_added != meta.get("replay_total_added"):
             log.warning(
@@ -149,9 +160,9 @@ class LearnerService:
 
     # ---------------------------------------------------------------- the loop
     def _take(self, sample: Sample) -> None:
-        batch = self.ingest.accept(sample, self.version)
-        if batch is not None:
-            self.replay.add_batch(batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated)
+        rows = self.ingest.accept(sample, self.version)
+        if rows is not None:
+            self.replay.add(rows)
 
     def _take_transitions(self, subscription: Subscription) -> None:
         for sample in subscription.drain(limit=256):
@@ -172,34 +183,43 @@ class LearnerService:
         a lost credits message must not leave an actor waiting forever.
         """
         active = {stream_of(a, st.incarnation): st for a, st in self.actors.items() if not st.done}
-        # an actor cannot have stepped past its grant: clamping keeps a bad report from inflating it
         progress = {
-            s: max(self.ingest.received_by_stream[s], min(st.env_step, self.credits.granted.get(s, 0)))
+            s: progress_of(self.ingest.received_by_stream[s], st.env_step, self.credits.granted.get(s, 0))
             for s, st in active.items()
         }
-        changed = self.credits.grant(progress, self.updates, set(active), received_total=self.ingest.total)
+        changed = self.credits.grant(progress, self._done(), set(active), received_total=self.ingest.total)
         if resend:
-            changed = {s: self.credits.granted[s] for s in active if s in self.credits.granted}
+            changed = self.credits.resend(list(active))
         for stream, granted in changed.items():
             st = active[stream]
             credits = Credits(actor_id=st.actor_id, incarnation=st.incarnation, granted_env_steps=granted)
             self.transport.put(self.keys.credits(st.actor_id), encode(credits))
 
-    def _update(self, log_every: int) -> None:
+    def _update(self, schedule: Schedule, log_every: int) -> None:
         started = time.perf_counter()
-        info = self.sac.update(self.replay.sample(self.config.batch_size))
+        info = self.learner.update(schedule, self.replay.sample(schedule.batch_size, schedule.columns))
         self._update_seconds += time.perf_counter() - started
-        if self.updates % log_every == 0:
+        if self.learner.done(schedule.name) % log_every == 0:
             times = {"learner_step": self.updates, "policy_version": self.version}
-            for name in ("critic_loss", "actor_loss", "alpha_loss"):
-                self.telemetry.scalar(entity("learner", "main", "loss", name), info[name], times)
-            for name in ("entropy", "alpha", "q_mean"):
-                self.telemetry.scalar(entity("learner", "main", "train", name), info[name], times)
-        if self.updates % self.config.weights_every == 0:
+            for name, value in info.items():
+                group = "loss" if name.endswith("_loss") else "train"
+                self.telemetry.scalar(entity("learner", "main", f"{schedule.name}/{group}", name), value, times)
+        if self.updates % self.learner.weights_every == 0:
             self.version += 1
             self._publish_weights()
-        if self.config.checkpoint_every and self.updates % self.config.checkpoint_every == 0:
+        if self.learner.checkpoint_every and self.updates % self.learner.checkpoint_every == 0:
             self._checkpoint()
+
+    def _train(self) -> bool:
+        """Do due updates, at most ``max_updates_per_loop`` per schedule; True if still behind."""
+        due = self.plan.due(self.ingest.total, len(self.replay))
+        behind = False
+        for schedule in self.plan.schedules:
+            pending = due[schedule.name] - self.learner.done(schedule.name)
+            behind |= pending > self.s.max_updates_per_loop
+            for _ in range(min(pending, self.s.max_updates_per_loop)):
+                self._update(schedule, log_every=10)
+        return behind
 
     def run(self, stop: threading.Event) -> dict:
         transitions = self.transport.subscribe(self.keys.transitions_all())
@@ -213,16 +233,14 @@ class LearnerService:
             while not stop.is_set():
                 self._take_stats(actor_stats)
                 self._take_transitions(transitions)
-                due = self.credits.updates_due(self.ingest.total, len(self.replay))
-                for _ in range(min(due - self.updates, self.s.max_updates_per_loop)):
-                    self._update(log_every=10)
+                behind = self._train()
                 self._grant()
                 now = time.monotonic()
                 if now - last_stats >= self.s.stats_every_s:
                     self._grant(resend=True)
                     self._log_system(now - last_stats, self.updates - updates_at_last)
                     last_stats, updates_at_last = now, self.updates
-                if due <= self.updates:
+                if not behind:
                     sample = transitions.get(timeout=0.01)  # idle: wait for data, not spin
                     if sample is not None:
                         self._take(sample)
@@ -255,7 +273,7 @@ class LearnerService:
             transitions_received_session=self.ingest.total - self.received_before,
             transitions_rejected=self.ingest.rejected,
             updates=self.updates,
-            updates_due=self.credits.updates_due(self.ingest.total, len(self.replay)),
+            updates_due=self._updates_due(),
             policy_version=self.version,
             updates_per_s=rate,
         )
@@ -285,6 +303,9 @@ class LearnerService:
             "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),
             "replay_size": len(self.replay),
             "sac_preset": self.s.sac_preset,
+            "policy": self.s.policy,
+            **self.learner.describe(),
+            "updates_by_schedule": self._done(),
             "resumed_from_updates": self.resumed_from,
             "checkpoint": str(Path(self.checkpoint_dir) / "checkpoint.json"),
             "elapsed_s": round(elapsed_s, 3),

@@ -183,6 +183,12 @@ def get_profile(name: str) -> DeviceProfile:
         raise ConfigError(f"unknown device {name!r}; choose one of {', '.join(PROFILES)}") from None
 
 
+def device_index(name: str) -> int:
+    """A device's position in :data:`PROFILES` (the replay's ``device_id``); ConfigError if unknown."""
+    get_profile(name)
+    return list(PROFILES).index(name)
+
+
 def apply_deadline(
     action: np.ndarray, previous_action: np.ndarray, latency_ms: float, constraint_ms: float
 ) -> tuple[np.ndarray, bool]:

@@ -7,13 +7,14 @@ the environment and return the transition. It is pure enough to test without pro
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from modec.devices import DeviceProfile, LatencyBreakdown, apply_deadline
 from modec.envs import MultiTaskEnv
-from modec.policies import Policy
+from modec.policies import ActingPolicy
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class StepRecord:
     deadline_miss: bool
     executed_fraction: float
     policy_version: int
+    executed: Mapping[str, np.ndarray]  # the policy's own columns: what it executed (mask, width, depth)
 
 
 @dataclass
@@ -51,7 +53,7 @@ class EpisodeStats:
 class Rollout:
     """Steps ``env`` with ``policy`` on ``device``; the previous action starts at zero each episode."""
 
-    def __init__(self, env: MultiTaskEnv, policy: Policy, device: DeviceProfile, seed: int) -> None:
+    def __init__(self, env: MultiTaskEnv, policy: ActingPolicy, device: DeviceProfile, seed: int) -> None:
         self.env, self.policy, self.device = env, policy, device
         self.rng = np.random.default_rng([seed, 0x1A7])  # latency jitter stream
         self.env_step = 0
@@ -84,6 +86,7 @@ class Rollout:
             deadline_miss=missed,
             executed_fraction=decision.trace.executed_fraction,
             policy_version=policy_version,
+            executed=decision.executed,
         )
         self.env_step += 1
         self.episode_return += result.reward

@@ -63,12 +63,9 @@ def check_tasks(value: str) -> str:
 
 
 def check_policy(value: str) -> str:
-    from modec.errors import ConfigError
-    from modec.policies import AVAILABLE, PLANNED
+    from modec.policies import get_builder
 
-    if value not in AVAILABLE:
-        state = "is not built yet" if value in PLANNED else "is unknown"
-        raise ConfigError(f"policy {value!r} {state}; available: {', '.join(AVAILABLE)}")
+    get_builder(value)
     return value
 
 

@@ -169,7 +169,7 @@ def test_learner_refuses_a_checkpoint_made_with_other_settings(tmp_path: Path) -
 
 
 def test_actor_applies_only_newer_weights_and_a_restarted_learner_outranks(tmp_path: Path) -> None:
-    from modec.sac.learning import policy_state_bytes
+    from modec.weights import policy_state_bytes
     from modec.wire.codec import encode
     from modec.wire.models import Weights
 
@@ -191,17 +191,17 @@ def test_actor_applies_only_newer_weights_and_a_restarted_learner_outranks(tmp_p
 
     push(100.0, 5)
     service._apply_weights(sub)
-    assert (service.weights_order, service.policy_version) == ((100.0, 5), 5)
+    assert (service.weights.order, service.policy_version) == ((100.0, 5), 5)
     push(100.0, 3)  # older version of the same learner
     push(50.0, 12)  # a late message from a learner that was replaced
     service._apply_weights(sub)
     assert service.policy_version == 5
     push(200.0, 0)  # a restarted learner starts again at 0 and wins
     service._apply_weights(sub)
-    assert (service.weights_order, service.policy_version) == ((200.0, 0), 0)
+    assert (service.weights.order, service.policy_version) == ((200.0, 0), 0)
     service.transport.put(service.keys.weights(), b"\x00garbage")
     service._apply_weights(sub)
-    assert service.rejected == 1 and service.policy_version == 0
+    assert service.weights.rejected == 1 and service.policy_version == 0
     service.env.close()
 
 
@@ -220,8 +220,8 @@ def test_broken_first_weights_are_dropped_not_fatal(tmp_path: Path) -> None:
         tensors=b"not safetensors at all",
     )
     service.transport.serve(service.keys.weights(), lambda _k, _p: encode(broken))
-    service._load(broken, first=True)  # counted and dropped: a later reply may be fine
-    assert service.rejected == 1 and service.policy_version == -1
+    assert not service.weights.load(broken, first=True)  # counted and dropped: a later reply may be fine
+    assert service.weights.rejected == 1 and service.policy_version == -1
     service.env.close()
 
 

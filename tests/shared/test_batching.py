@@ -10,10 +10,16 @@ import pytest
 from modec.batching import TransitionBatcher
 from modec.devices import LatencyBreakdown
 from modec.rollout import StepRecord
+from modec.transitions import Column, TransitionSpec
 from modec.wire.codec import decode, encode
 from modec.wire.models import TransitionBatch
 
 OBS_DIM = 41  # 39 state dims + 2 tasks
+SPEC = TransitionSpec.of(OBS_DIM, 4, executed=[Column("module_mask", "bool", (2, 2))])
+
+
+def batcher_of(size: int, max_delay_s: float, actor_id: str = "orin-0", device: str = "orin") -> TransitionBatcher:
+    return TransitionBatcher(SPEC, actor_id, device, "static", size=size, max_delay_s=max_delay_s)
 
 
 def record(i: int) -> StepRecord:
@@ -34,11 +40,12 @@ def record(i: int) -> StepRecord:
         deadline_miss=i % 3 == 0,
         executed_fraction=0.25 * (i % 5),
         policy_version=i // 4,
+        executed={"module_mask": np.array([[True, i % 2 == 0], [i % 3 == 0, True]])},
     )
 
 
 def test_flush_by_size() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=4, max_delay_s=3600)
+    batcher = batcher_of(size=4, max_delay_s=3600)
     assert not batcher.due() and len(batcher) == 0
     for i in range(3):
         batcher.add(record(i))
@@ -51,7 +58,7 @@ def test_flush_by_size() -> None:
 
 
 def test_flush_by_delay() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=1000, max_delay_s=0.02)
+    batcher = batcher_of(size=1000, max_delay_s=0.02)
     batcher.add(record(0))
     start = time.monotonic()
     deadline = start + 5.0
@@ -64,7 +71,7 @@ def test_flush_by_delay() -> None:
 
 
 def test_delay_counts_from_the_oldest_pending_step() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=1000, max_delay_s=0.05)
+    batcher = batcher_of(size=1000, max_delay_s=0.05)
     batcher.add(record(0))
     first = time.monotonic()
     while time.monotonic() - first < 0.03:
@@ -80,7 +87,7 @@ def test_delay_counts_from_the_oldest_pending_step() -> None:
 
 
 def test_take_on_empty_returns_none_and_keeps_seq() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=2, max_delay_s=1)
+    batcher = batcher_of(size=2, max_delay_s=1)
     assert batcher.take() is None
     assert batcher.seq == 0
     batcher.add(record(0))
@@ -91,23 +98,23 @@ def test_take_on_empty_returns_none_and_keeps_seq() -> None:
 
 
 def test_seq_increments_per_batch() -> None:
-    batcher = TransitionBatcher("xavier-2", "xavier", size=3, max_delay_s=60)
+    batcher = batcher_of(size=3, max_delay_s=60, actor_id="xavier-2", device="xavier")
     seqs, steps = [], []
     for i in range(10):
         batcher.add(record(i))
         if batcher.due():
             batch = batcher.take()
             seqs.append(batch.seq)
-            steps.extend(batch.env_step.tolist())
+            steps.extend(batch["env_step"].tolist())
     last = batcher.take()
     seqs.append(last.seq)
-    steps.extend(last.env_step.tolist())
+    steps.extend(last["env_step"].tolist())
     assert seqs == [0, 1, 2, 3]
     assert steps == list(range(10))  # nothing lost or repeated
 
 
 def test_batch_columns_follow_the_records_and_survive_the_wire() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=6, max_delay_s=60)
+    batcher = batcher_of(size=6, max_delay_s=60)
     records = [record(i) for i in range(6)]
     for r in records:
         batcher.add(r)
@@ -116,31 +123,48 @@ def test_batch_columns_follow_the_records_and_survive_the_wire() -> None:
     assert (batch.actor_id, batch.device) == ("orin-0", "orin")
     assert before - 1 <= batch.sent_at <= time.time()
     out = decode(encode(batch), TransitionBatch)
-    assert out.obs.shape == (6, OBS_DIM) and out.action.shape == (6, 4)
-    assert out.env_step.tolist() == list(range(6))
-    assert out.task_id.tolist() == [i % 2 for i in range(6)]
-    assert (out.obs[:, 0] == np.arange(6)).all() and (out.next_obs[:, 7] == np.arange(6) + 0.5).all()
-    assert out.action.tobytes() == np.stack([r.action for r in records]).tobytes()
-    assert out.reward.tolist() == pytest.approx([i / 10 for i in range(6)])
-    assert out.truncated.tolist() == [i % 5 == 4 for i in range(6)]
-    assert not out.terminated.any()
-    assert out.constraint_ms.tolist() == [12.0 + i for i in range(6)]
-    assert out.latency_ms.tolist() == pytest.approx([2.95 + i for i in range(6)])  # total of the breakdown
-    assert out.deadline_miss.tolist() == [i % 3 == 0 for i in range(6)]
-    assert out.executed_fraction.tolist() == [0.25 * (i % 5) for i in range(6)]
-    assert out.policy_version.tolist() == [i // 4 for i in range(6)]
+    assert out["obs"].shape == (6, OBS_DIM) and out["action"].shape == (6, 4)
+    assert out["env_step"].tolist() == list(range(6))
+    assert out["task_id"].tolist() == [i % 2 for i in range(6)]
+    assert (out["obs"][:, 0] == np.arange(6)).all() and (out["next_obs"][:, 7] == np.arange(6) + 0.5).all()
+    assert out["action"].tobytes() == np.stack([r.action for r in records]).tobytes()
+    assert out["reward"].tolist() == pytest.approx([i / 10 for i in range(6)])
+    assert out["truncated"].tolist() == [i % 5 == 4 for i in range(6)]
+    assert not out["terminated"].any()
+    assert out["constraint_ms"].tolist() == [12.0 + i for i in range(6)]
+    assert out["selection_ms"].tolist() == pytest.approx([2.45] * 6)
+    assert out["adapter_ms"].tolist() == pytest.approx([0.5] * 6)
+    assert out["base_ms"].tolist() == pytest.approx(list(range(6)))
+    assert not out["encoder_ms"].any()
+    assert out["module_mask"].tolist() == [r.executed["module_mask"].tolist() for r in records]
+    assert out.policy == "static"
+    SPEC.check(out.columns)
+    assert out["deadline_miss"].tolist() == [i % 3 == 0 for i in range(6)]
+    assert out["executed_fraction"].tolist() == [0.25 * (i % 5) for i in range(6)]
+    assert out["policy_version"].tolist() == [i // 4 for i in range(6)]
 
 
 def test_float64_observations_are_cast_to_float32() -> None:
-    batcher = TransitionBatcher("orin-0", "orin", size=1, max_delay_s=1)
+    batcher = batcher_of(size=1, max_delay_s=1)
     r = record(3)
     batcher.add(StepRecord(**{**r.__dict__, "obs": r.obs.astype(np.float64)}))
     batch = batcher.take()
-    assert batch.obs.dtype == np.float32
+    assert batch["obs"].dtype == np.float32
     decode(encode(batch), TransitionBatch)
 
 
 @pytest.mark.parametrize(("size", "delay"), [(0, 1.0), (-1, 1.0), (4, 0.0), (4, -1.0)])
 def test_bad_settings_raise(size: int, delay: float) -> None:
     with pytest.raises(ValueError):
-        TransitionBatcher("orin-0", "orin", size=size, max_delay_s=delay)
+        batcher_of(size=size, max_delay_s=delay)
+
+
+def test_a_policy_reporting_other_columns_than_its_spec_is_refused() -> None:
+    batcher = batcher_of(size=4, max_delay_s=1)
+    r = record(1)
+    with pytest.raises(ValueError, match="module_mask"):
+        batcher.add(StepRecord(**{**r.__dict__, "executed": {}}))
+    for _ in range(4):
+        batcher.add(r)
+    with pytest.raises(ValueError, match="full"):
+        batcher.add(r)

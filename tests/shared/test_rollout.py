@@ -10,7 +10,8 @@ import torch
 
 from modec.devices import get_profile
 from modec.envs import SEED_TASKS, MultiTaskEnv
-from modec.policies import make_policy
+from modec.policies import EnvSpec, get_builder
+from modec.policies.networks import ModularNetConfig
 from modec.rollout import Rollout
 
 TASKS = SEED_TASKS[:2]
@@ -39,7 +40,7 @@ def twin() -> Iterator[MultiTaskEnv]:
 
 def make_rollout(env: MultiTaskEnv, device: str = "orin", seed: int = SEED) -> Rollout:
     torch.manual_seed(0)
-    policy = make_policy("static", env.obs_dim, env.action_dim, get_profile(device))
+    policy = get_builder("static").make_policy(EnvSpec(env.obs_dim, env.action_dim), ModularNetConfig())
     return Rollout(env, policy, get_profile(device), seed=seed)
 
 

@@ -1,31 +1,52 @@
-"""Policies behind one interface; ``make_policy`` builds one by name."""
+"""Policies behind one interface, each one builder found by name (DESIGN decision 6).
+
+``get_builder(name)`` is the registry: ``static`` today; ``modec`` and the four baselines plug
+in beside it by calling :func:`register` when their module is imported below.
+"""
 
 from __future__ import annotations
 
-from modec.devices import DeviceProfile
 from modec.errors import ConfigError
-from modec.policies.base import Policy, PolicyOutput
-from modec.policies.networks import ModularNetConfig
+from modec.policies.base import ActingPolicy, EnvSpec, PolicyBuilder, PolicyLearner, PolicyOutput, Schedule
 
-AVAILABLE = ("static",)
 PLANNED = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
+_BUILDERS: dict[str, PolicyBuilder] = {}
 
 
-def make_policy(
-    name: str,
-    obs_dim: int,
-    action_dim: int,
-    device: DeviceProfile,
-    net: ModularNetConfig | None = None,
-) -> Policy:
-    """Build the policy called ``name`` for ``device``."""
-    if name == "static":
-        from modec.policies.static import StaticPolicy
-
-        return StaticPolicy(obs_dim, action_dim, device, net)
-    if name in PLANNED:
-        raise ConfigError(f"policy {name!r} is not built yet; available: {', '.join(AVAILABLE)}")
-    raise ConfigError(f"unknown policy {name!r}; available: {', '.join(AVAILABLE)}")
+def register(builder: PolicyBuilder) -> PolicyBuilder:
+    """Make ``builder`` available under ``builder.name``."""
+    if builder.name in _BUILDERS:
+        raise ValueError(f"policy {builder.name!r} is registered twice")
+    _BUILDERS[builder.name] = builder
+    return builder
 
 
-__all__ = ["AVAILABLE", "Policy", "PolicyOutput", "make_policy"]
+def available() -> tuple[str, ...]:
+    """Names of the policies that can be run, in registration order."""
+    return tuple(_BUILDERS)
+
+
+def get_builder(name: str) -> PolicyBuilder:
+    """The builder of policy ``name``; ConfigError naming the choices otherwise."""
+    try:
+        return _BUILDERS[name]
+    except KeyError:
+        state = "is not built yet" if name in PLANNED else "is unknown"
+        raise ConfigError(f"policy {name!r} {state}; available: {', '.join(available())}") from None
+
+
+from modec.policies import static  # noqa: E402  (registers itself)
+
+__all__ = [
+    "PLANNED",
+    "ActingPolicy",
+    "EnvSpec",
+    "PolicyBuilder",
+    "PolicyLearner",
+    "PolicyOutput",
+    "Schedule",
+    "available",
+    "get_builder",
+    "register",
+    "static",
+]

@@ -1,33 +1,156 @@
-"""The policy interface every dynamic-inference policy implements (DESIGN decision 6)."""
+"""What a policy is (DESIGN decision 6): one builder per policy name, as an Acme agent is.
+
+A :class:`PolicyBuilder` gives, for one policy:
+
+* ``spec``: the columns its transitions carry (the core columns plus what it executed), which
+  are both the wire schema and the replay's columns;
+* ``make_policy``: the acting policy an actor runs (observation, task and the step's constraint
+  in; action, what was executed and its execution trace out);
+* ``make_learner``: its learner, which says which networks it updates, with which optimisers,
+  on which :class:`Schedule` (rate, minibatch size, replay columns, phase) and how to update them.
+
+The actor and learner services are the same for every policy: they only call these.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
-from torch import nn
+from torch import Tensor, nn
 
-from modec.devices import DeviceProfile, ExecutionTrace
+from modec.devices import ExecutionTrace
+from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
+from modec.transitions import TransitionSpec
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The sizes a policy is built for: the observation (state + task one-hot) and the action."""
+
+    obs_dim: int
+    action_dim: int = ACTION_DIM
+
+    @property
+    def n_tasks(self) -> int:
+        return self.obs_dim - STATE_DIM
+
+    @classmethod
+    def of_tasks(cls, tasks: str) -> EnvSpec:
+        """The spec of a task-set setting (``seed10``, ``mt10``, ``a,b,c``)."""
+        return cls(obs_dim=STATE_DIM + len(resolve_tasks(tasks)))
 
 
 @dataclass(frozen=True)
 class PolicyOutput:
-    """An action and what was executed to compute it."""
+    """An action, what was executed to compute it, and the executed columns of its transition."""
 
     action: np.ndarray  # float32 (action_dim,), in [-1, 1]
     trace: ExecutionTrace
+    executed: Mapping[str, np.ndarray] = field(default_factory=dict)  # the spec's policy columns
 
 
-class Policy(Protocol):
+class ActingPolicy(Protocol):
     """Given observation (state + task one-hot) and the step's constraint, act.
 
     ``network`` is the module whose parameters the learner trains and publishes; ``act`` runs only
-    as much of it as the constraint allows on ``device`` and reports what ran.
+    as much of it as the constraint allows and reports what ran. A policy never reads a device
+    profile: what it knows of a device it learns from that device's latency samples.
     """
 
     name: str
     network: nn.Module
-    device: DeviceProfile
 
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """When one part of a policy is trained: a rate, a minibatch size, the columns, the phase.
+
+    ``ratio`` is gradient updates per env step received by the learner (the seed's "train
+    frequency 12, one gradient step" is 1/12). Updates are due once the replay holds
+    ``learning_starts`` rows, counted over the env steps in ``[start_step, stop_step)``, so a
+    schedule can run all along, or only in its phase.
+    """
+
+    name: str
+    ratio: float
+    batch_size: int
+    learning_starts: int
+    columns: tuple[str, ...]
+    networks: tuple[str, ...] = ()
+    start_step: int = 0
+    stop_step: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.ratio <= 0 or self.batch_size < 1 or self.learning_starts < 0:
+            raise ValueError(f"schedule {self.name}: ratio > 0, batch_size >= 1 and learning_starts >= 0 needed")
+
+    def due(self, received_total: int, replay_size: int) -> int:
+        """Total updates this schedule should have done once ``received_total`` steps arrived."""
+        if replay_size < self.learning_starts:
+            return 0
+        end = received_total if self.stop_step is None else min(received_total, self.stop_step)
+        return max(0, int((end - self.start_step) * self.ratio))
+
+    def covered(self, done: int) -> float:
+        """Env steps through which ``done`` updates keep this schedule up to date."""
+        if self.stop_step is not None and done >= self.due(self.stop_step, self.learning_starts):
+            return math.inf  # its phase is over: it no longer holds the actors back
+        return self.start_step + done / self.ratio
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "ratio": self.ratio,
+            "batch_size": self.batch_size,
+            "learning_starts": self.learning_starts,
+            "columns": list(self.columns),
+            "networks": list(self.networks),
+            "start_step": self.start_step,
+            "stop_step": self.stop_step,
+        }
+
+
+class PolicyLearner(Protocol):
+    """A policy's learning side: the networks it owns, their optimisers and schedules."""
+
+    network: nn.Module  # the acting network, published to the actors
+    schedules: tuple[Schedule, ...]
+    weights_every: int  # publish the acting network every K updates (all schedules counted)
+    checkpoint_every: int  # checkpoint every K updates; 0 = only at the end
+
+    @property
+    def updates(self) -> int:
+        """Updates done over all schedules, across resumes."""
+
+    def done(self, schedule: str) -> int:
+        """Updates done by one schedule, across resumes."""
+
+    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        """One update of ``schedule``'s networks; returns its figures for telemetry."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+    def describe(self) -> dict[str, Any]:
+        """The effective hyper-parameters (JSON-able): ``summary.json`` shows them."""
+
+
+class PolicyBuilder(Protocol):
+    """Everything one policy is, behind its name."""
+
+    name: str
+
+    def spec(self, env: EnvSpec, net: Any) -> TransitionSpec:
+        """The transition columns (wire and replay) of this policy."""
+
+    def make_policy(self, env: EnvSpec, net: Any) -> ActingPolicy:
+        """The acting policy an actor runs."""
+
+    def make_learner(self, env: EnvSpec, net: Any, sac: Any, seed: int) -> PolicyLearner:
+        """The learner; it builds its own copy of the acting network."""

@@ -38,8 +38,11 @@ class ModularNetConfig(BaseModel):
 class SoftModularActor(nn.Module):
     """The actor: ``forward(obs, mask) -> (mean, log_std)`` of a tanh-Gaussian policy.
 
-    ``obs`` is the 39-dim state followed by the task one-hot. ``mask`` is a bool (L, M) tensor shared
-    by the whole minibatch, or None for the full network.
+    ``obs`` is the 39-dim state followed by the task one-hot. ``mask`` is None (the full network),
+    a bool (L, M) tensor shared by every row (unselected modules are not computed: the acting
+    path), or a bool (B, L, M) tensor, one mask per row (the training path: every module is
+    computed and the unselected ones get zero routing weight, so each row's output and gradients
+    are those of its own masked network).
     """
 
     def __init__(self, obs_dim: int, action_dim: int, config: ModularNetConfig | None = None) -> None:
@@ -79,8 +82,10 @@ class SoftModularActor(nn.Module):
         state = F.silu(self.state_encoder(obs[:, :STATE_DIM]))
         task = F.silu(self.task_encoder(obs[:, STATE_DIM:]))
         logits = self.routing(state * task)
-        if mask is not None and not bool(mask.any(dim=1).all()):
+        if mask is not None and not bool(mask.any(dim=-1).all()):
             raise ValueError("every modular layer needs at least one selected module")
+        if mask is not None and mask.dim() == 3:
+            return self._head(self._per_row(state, logits, mask))
 
         def selected(layer: int) -> Tensor | slice:
             # the full network skips the gathers: a slice selects every module
@@ -103,7 +108,28 @@ class SoftModularActor(nn.Module):
             out = F.silu(torch.matmul(mixed.transpose(0, 1), w).transpose(0, 1) + b)
             active = nxt
         weights = torch.softmax(final[:, active], dim=-1).unsqueeze(1)  # (B, 1, k)
-        features = torch.bmm(weights, out).squeeze(1)
+        return self._head(torch.bmm(weights, out).squeeze(1))
+
+    def _per_row(self, state: Tensor, logits: Tensor, mask: Tensor) -> Tensor:
+        """Features of each row's own masked network; ``mask`` is (B, L, M)."""
+        cfg = self.config
+        batch = state.shape[0]
+        if mask.shape != (batch, cfg.layers, cfg.modules):
+            raise ValueError(f"mask has shape {tuple(mask.shape)}, expected {(batch, cfg.layers, cfg.modules)}")
+        between = logits[:, : -cfg.modules].reshape(batch, cfg.layers - 1, cfg.modules, cfg.modules)
+        final = logits[:, -cfg.modules :]
+        out = F.silu(torch.matmul(state, self.module_weight[0]).transpose(0, 1) + self.module_bias[0])  # (B, M, h)
+        for layer in range(1, cfg.layers):
+            # a destination reads only the selected sources of the previous layer
+            route = torch.softmax(between[:, layer - 1].masked_fill(~mask[:, None, layer - 1], -torch.inf), dim=-1)
+            mixed = torch.bmm(route, out)
+            out = F.silu(
+                torch.matmul(mixed.transpose(0, 1), self.module_weight[layer]).transpose(0, 1) + self.module_bias[layer]
+            )
+        weights = torch.softmax(final.masked_fill(~mask[:, -1], -torch.inf), dim=-1).unsqueeze(1)
+        return torch.bmm(weights, out).squeeze(1)
+
+    def _head(self, features: Tensor) -> tuple[Tensor, Tensor]:
         mean, log_std = self.head(features).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std

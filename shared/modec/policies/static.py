@@ -1,4 +1,8 @@
-"""``static``: the full soft-modular network every step, whatever the constraint (no adaptation)."""
+"""``static``: the full soft-modular network every step, whatever the constraint (no adaptation).
+
+Its transitions carry the module mask that ran (always every module) beside the core columns;
+it learns by plain SAC on obs, action, reward, next_obs and terminated.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +12,14 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
-from modec.devices import DeviceProfile, ExecutionTrace
-from modec.policies.base import PolicyOutput
+from modec.devices import ExecutionTrace
+from modec.policies import register
+from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.networks import ModularNetConfig, SoftModularActor
+from modec.sac.config import SACConfig
+from modec.sac.learner import SACLearner
 from modec.sac.learning import sample_action
+from modec.transitions import Column, TransitionSpec
 
 
 def full_network_units(config: ModularNetConfig) -> dict[str, dict[str, int]]:
@@ -21,21 +29,20 @@ def full_network_units(config: ModularNetConfig) -> dict[str, dict[str, int]]:
     return {"base": base}
 
 
+def mask_column(config: ModularNetConfig) -> Column:
+    return Column("module_mask", "bool", (config.layers, config.modules), "modules that ran, per layer")
+
+
 class StaticPolicy:
     """Runs every module every step; misses the deadline whenever the device is too slow."""
 
     name = "static"
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        device: DeviceProfile,
-        config: ModularNetConfig | None = None,
-    ) -> None:
-        self.network = SoftModularActor(obs_dim, action_dim, config)
-        self.device = device
-        self._units = MappingProxyType(full_network_units(self.network.config))
+    def __init__(self, env: EnvSpec, config: ModularNetConfig | None = None) -> None:
+        self.network = SoftModularActor(env.obs_dim, env.action_dim, config)
+        config = self.network.config
+        self._units = MappingProxyType(full_network_units(config))
+        self._executed = MappingProxyType({"module_mask": np.ones((config.layers, config.modules), dtype=bool)})
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
@@ -44,4 +51,22 @@ class StaticPolicy:
         action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(units=self._units, wall_ms={"base": wall_ms}, executed_fraction=1.0)
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace)
+        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=self._executed)
+
+
+class StaticBuilder:
+    """The ``static`` policy: full network, SAC on the core columns."""
+
+    name = "static"
+
+    def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
+        return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)])
+
+    def make_policy(self, env: EnvSpec, net: ModularNetConfig) -> StaticPolicy:
+        return StaticPolicy(env, net)
+
+    def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> SACLearner:
+        return SACLearner(SoftModularActor(env.obs_dim, env.action_dim, net), env, sac, seed)
+
+
+BUILDER = register(StaticBuilder())

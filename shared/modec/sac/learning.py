@@ -11,8 +11,6 @@ import copy
 import math
 from collections.abc import Sequence
 
-import safetensors
-import safetensors.torch
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -179,37 +177,3 @@ class SAC:
         self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])
-
-
-class WeightsMismatch(ValueError):
-    """Valid weights for another network: keys, shapes or dtypes differ from the actor's."""
-
-
-def policy_state_bytes(actor: nn.Module) -> bytes:
-    """The actor's weights as safetensors bytes: what the learner publishes to actors."""
-    return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
-
-
-def load_policy_state(actor: nn.Module, data: bytes) -> None:
-    """Load ``policy_state_bytes`` output into ``actor``; never unpickles.
-
-    Raises ValueError naming the first key, shape or dtype that does not match ``actor``.
-    """
-    try:
-        loaded = safetensors.torch.load(data)
-    except safetensors.SafetensorError as error:
-        raise ValueError(f"policy weights are not valid safetensors: {error}") from error
-    expected = actor.state_dict()
-    for name, tensor in expected.items():
-        if name not in loaded:
-            raise WeightsMismatch(f"policy weights lack {name!r}")
-        got = loaded[name]
-        if got.shape != tensor.shape or got.dtype != tensor.dtype:
-            raise WeightsMismatch(
-                f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
-                f"the actor needs {tensor.dtype}{list(tensor.shape)}"
-            )
-    unexpected = sorted(name for name in loaded if name not in expected)
-    if unexpected:
-        raise WeightsMismatch(f"policy weights have {unexpected[0]!r}, which the actor does not")
-    actor.load_state_dict(loaded)

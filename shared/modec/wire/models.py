@@ -44,74 +44,54 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
-# (field, dtype, trailing dims: None = 1-d, "obs"/"action" = 2-d with that width)
-_TRANSITION_FIELDS: tuple[tuple[str, str, str | None], ...] = (
-    ("env_step", "int64", None),
-    ("task_id", "int32", None),
-    ("obs", "float32", "obs"),
-    ("action", "float32", "action"),
-    ("reward", "float32", None),
-    ("next_obs", "float32", "obs"),
-    ("terminated", "bool", None),
-    ("truncated", "bool", None),
-    ("constraint_ms", "float32", None),
-    ("latency_ms", "float32", None),
-    ("deadline_miss", "bool", None),
-    ("executed_fraction", "float32", None),
-    ("policy_version", "int64", None),
-)
+NON_NEGATIVE_COLUMNS = ("env_step", "task_id", "policy_version")
+MAX_COLUMNS = 64
 
 
 class TransitionBatch(Message):
-    """Consecutive transitions of one actor, column-wise (row i of every array is one step)."""
+    """Consecutive transitions of one actor, column-wise (row i of every array is one step).
+
+    ``columns`` follow the policy's :class:`modec.transitions.TransitionSpec`; this model checks
+    what holds for every spec (same row count, finite floats, non-negative counters) and the
+    learner checks the names, dtypes and shapes against its spec.
+    """
 
     KIND: ClassVar[str] = "transition_batch"
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_BYTES: ClassVar[int] = 16 * MiB
 
+    schema_version: int = Field(default=2, strict=True)
     kind: Literal["transition_batch"] = "transition_batch"
     actor_id: str
     incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
+    policy: str = Field(min_length=1, max_length=64, description="the policy whose spec the columns follow")
     seq: int = Field(ge=0, description="batch sequence number per actor incarnation, from 0, no gaps")
     sent_at: float = Field(allow_inf_nan=False, description="unix time (s) at publication, for transport latency")
-    env_step: Array
-    task_id: Array
-    obs: Array
-    action: Array
-    reward: Array
-    next_obs: Array
-    terminated: Array
-    truncated: Array
-    constraint_ms: Array
-    latency_ms: Array
-    deadline_miss: Array
-    executed_fraction: Array
-    policy_version: Array
+    columns: dict[str, Array] = Field(description="one array per transition column, rows first")
 
     @property
     def size(self) -> int:
-        return int(self.reward.shape[0])
+        return int(self.columns["reward"].shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
 
     @model_validator(mode="after")
     def _consistent(self) -> TransitionBatch:
-        n = self.reward.shape[0] if self.reward.ndim == 1 else -1
-        if n < 1:
+        if not 0 < len(self.columns) <= MAX_COLUMNS:
+            raise ValueError(f"a batch has 1 to {MAX_COLUMNS} columns, got {len(self.columns)}")
+        reward = self.columns.get("reward")
+        if reward is None or reward.ndim != 1 or reward.shape[0] < 1:
             raise ValueError("reward must be a non-empty 1-d array")
-        widths = {
-            "obs": self.obs.shape[-1] if self.obs.ndim == 2 else -1,
-            "action": self.action.shape[-1] if self.action.ndim == 2 else -1,
-        }
-        for name, dtype, trailing in _TRANSITION_FIELDS:
-            array: np.ndarray = getattr(self, name)
-            if array.dtype.name != dtype:
-                raise ValueError(f"{name} must be {dtype}, got {array.dtype.name}")
-            shape = (n,) if trailing is None else (n, widths[trailing])
-            if array.shape != shape or (trailing is not None and widths[trailing] < 1):
-                raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+        n = reward.shape[0]
+        for name, array in self.columns.items():
+            if array.ndim < 1 or array.shape[0] != n:
+                raise ValueError(f"{name} has shape {array.shape}, expected {n} rows")
             if array.dtype.kind == "f" and not np.isfinite(array).all():
                 raise ValueError(f"{name} contains NaN or infinity")
-        if (self.policy_version < 0).any() or (self.env_step < 0).any() or (self.task_id < 0).any():
-            raise ValueError("policy_version, env_step and task_id must be >= 0")
+            if name in NON_NEGATIVE_COLUMNS and (array < 0).any():
+                raise ValueError(f"{name} must be >= 0")
         return self
 
 

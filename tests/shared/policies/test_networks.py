@@ -1,4 +1,4 @@
-"""Tests for modec.policies.networks.SoftModularActor and modec.policies.make_policy."""
+"""Tests for modec.policies.networks.SoftModularActor."""
 
 from __future__ import annotations
 
@@ -6,9 +6,6 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from modec.devices import get_profile
-from modec.errors import ConfigError
-from modec.policies import AVAILABLE, make_policy
 from modec.policies.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -173,30 +170,40 @@ def test_bad_config_is_rejected() -> None:
         ModularNetConfig(unknown=1)
 
 
-# --- make_policy ---------------------------------------------------------------------------------
+# --- per-row masks (the training path) -----------------------------------------------------------
 
 
-def test_make_static_policy() -> None:
-    assert AVAILABLE == ("static",)
-    policy = make_policy("static", OBS_DIM, ACTION_DIM, get_profile("orin"), SMALL)
-    assert policy.name == "static" and isinstance(policy.network, SoftModularActor)
-    assert policy.network.config == SMALL
-    obs = observations(1)[0].numpy()
-    out = policy.act(obs, constraint_ms=12.0)
-    assert out.action.shape == (ACTION_DIM,) and (abs(out.action) < 1).all()
-    assert out.trace.executed_fraction == 1.0 and out.trace.wall_ms["base"] > 0
-    det = [policy.act(obs, 12.0, deterministic=True).action for _ in range(2)]
-    assert (det[0] == det[1]).all()
+def random_masks(batch: int, layers: int, modules: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    masks = torch.rand(batch, layers, modules, generator=g) < 0.5
+    masks[:, :, 0] |= ~masks.any(dim=-1)  # at least one module per layer
+    return masks
 
 
-@pytest.mark.parametrize("name", ["modec", "dsnet", "d2nn", "drnet", "rlaa"])
-def test_planned_policies_raise_config_error(name: str) -> None:
-    with pytest.raises(ConfigError, match=f"{name}.*not built yet"):
-        make_policy(name, OBS_DIM, ACTION_DIM, get_profile("orin"))
+def test_each_row_of_a_minibatch_runs_its_own_mask(actor: SoftModularActor) -> None:
+    obs = observations()
+    masks = random_masks(BATCH, SMALL.layers, SMALL.modules, seed=1)
+    assert len({tuple(m.flatten().tolist()) for m in masks}) > 1  # rows really differ
+    mean, log_std = actor(obs, masks)
+    for row in range(BATCH):  # the same as the skip path run on that row alone
+        alone_mean, alone_log_std = actor(obs[row : row + 1], masks[row])
+        torch.testing.assert_close(mean[row], alone_mean[0])
+        torch.testing.assert_close(log_std[row], alone_log_std[0])
 
 
-@pytest.mark.parametrize("name", ["Static", "full", ""])
-def test_unknown_policy_raises_config_error(name: str) -> None:
-    with pytest.raises(ConfigError, match="unknown policy") as info:
-        make_policy(name, OBS_DIM, ACTION_DIM, get_profile("orin"))
-    assert "static" in str(info.value)
+def test_per_row_masks_give_unselected_modules_no_gradient(actor: SoftModularActor) -> None:
+    masks = torch.ones(BATCH, SMALL.layers, SMALL.modules, dtype=torch.bool)
+    masks[:, 1, 2] = False  # no row selects module 2 of layer 2
+    mean, log_std = actor(observations(), masks)
+    (mean.sum() + log_std.sum()).backward()
+    assert actor.module_weight[1].grad[2].abs().max() == 0
+    assert actor.module_weight[1].grad[1].abs().max() > 0
+
+
+def test_a_row_with_an_empty_layer_or_a_wrong_mask_shape_raises(actor: SoftModularActor) -> None:
+    masks = torch.ones(BATCH, SMALL.layers, SMALL.modules, dtype=torch.bool)
+    masks[3, 2] = False
+    with pytest.raises(ValueError, match="at least one"):
+        actor(observations(), masks)
+    with pytest.raises(ValueError, match="shape"):
+        actor(observations(), torch.ones(BATCH - 1, SMALL.layers, SMALL.modules, dtype=torch.bool))

@@ -1,5 +1,4 @@
 import math
-import pickle
 
 import pytest
 import torch
@@ -11,13 +10,7 @@ from modec.errors import ConfigError
 from modec.sac.bench import measure_updates_per_s, random_minibatch
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.config import PRESETS, SACConfig
-from modec.sac.learning import (
-    SAC,
-    TwinCritic,
-    load_policy_state,
-    policy_state_bytes,
-    sample_action,
-)
+from modec.sac.learning import SAC, TwinCritic, sample_action
 
 OBS_DIM, ACTION_DIM = 5, 2
 
@@ -259,41 +252,6 @@ def test_checkpoint_round_trip_restores_sac_exactly(tmp_path):
     assert expected.keys() == got.keys()
     for name in expected:
         assert torch.equal(expected[name], got[name]), name
-
-
-# --- policy weights -----------------------------------------------------------------------------
-
-
-def test_policy_state_bytes_round_trip():
-    torch.manual_seed(0)
-    source, target = TinyActor(OBS_DIM, ACTION_DIM), TinyActor(OBS_DIM, ACTION_DIM)
-    load_policy_state(target, policy_state_bytes(source))
-    obs = torch.randn(4, OBS_DIM)
-    for a, b in zip(source(obs), target(obs), strict=True):
-        assert torch.equal(a, b)
-
-
-def test_load_policy_state_names_the_first_mismatch():
-    actor = TinyActor(OBS_DIM, ACTION_DIM)
-    with pytest.raises(ValueError, match="'trunk.0.weight'.*\\[16, 5\\].*\\[32, 5\\]"):
-        load_policy_state(actor, policy_state_bytes(TinyActor(OBS_DIM, ACTION_DIM, hidden=16)))
-    with pytest.raises(ValueError, match="float64"):
-        load_policy_state(actor, policy_state_bytes(TinyActor(OBS_DIM, ACTION_DIM).double()))
-    bigger = TinyActor(OBS_DIM, ACTION_DIM)
-    bigger.extra = nn.Linear(2, 2)
-    with pytest.raises(ValueError, match="'extra.bias', which the actor does not"):
-        load_policy_state(actor, policy_state_bytes(bigger))
-    with pytest.raises(ValueError, match="lack 'extra.weight'"):
-        load_policy_state(bigger, policy_state_bytes(actor))
-
-
-def test_load_policy_state_never_unpickles():
-    actor = TinyActor(OBS_DIM, ACTION_DIM)
-    before = [p.detach().clone() for p in actor.parameters()]
-    for data in (b"garbage", pickle.dumps(actor.state_dict())):
-        with pytest.raises(ValueError, match="safetensors"):
-            load_policy_state(actor, data)
-    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
 
 
 # --- bench --------------------------------------------------------------------------------------

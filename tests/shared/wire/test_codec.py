@@ -15,6 +15,7 @@ from modec.errors import (
     SchemaVersionMismatch,
     WireError,
 )
+from modec.transitions import Column, TransitionSpec
 from modec.wire.arrays import pack_array, unpack_array
 from modec.wire.codec import decode, encode
 from modec.wire.models import (
@@ -31,15 +32,13 @@ from modec.wire.models import (
 N, OBS_DIM, ACTION_DIM = 32, 49, 4
 
 
-def transition_fields(n: int = N, seed: int = 0) -> dict[str, Any]:
-    """Keyword arguments of a realistic TransitionBatch (10 tasks: obs is 39 + 10 wide)."""
+SPEC = TransitionSpec.of(OBS_DIM, ACTION_DIM, executed=[Column("module_mask", "bool", (4, 4))])
+
+
+def transition_columns(n: int = N, seed: int = 0) -> dict[str, np.ndarray]:
+    """Realistic columns of a static-policy batch (10 tasks: obs is 39 + 10 wide)."""
     rng = np.random.default_rng(seed)
     return {
-        "actor_id": "orin-0",
-        "incarnation": "c0ffee",
-        "device": "orin",
-        "seq": 7,
-        "sent_at": 1_700_000_000.123456,
         "env_step": np.arange(100, 100 + n, dtype=np.int64),
         "task_id": rng.integers(0, 10, n).astype(np.int32),
         "obs": rng.standard_normal((n, OBS_DIM)).astype(np.float32),
@@ -49,17 +48,35 @@ def transition_fields(n: int = N, seed: int = 0) -> dict[str, Any]:
         "terminated": rng.random(n) < 0.1,
         "truncated": rng.random(n) < 0.1,
         "constraint_ms": rng.uniform(8, 16, n).astype(np.float32),
-        "latency_ms": rng.uniform(10, 14, n).astype(np.float32),
+        "encoder_ms": np.zeros(n, dtype=np.float32),
+        "selection_ms": rng.uniform(2, 3, n).astype(np.float32),
+        "adapter_ms": np.full(n, 0.5, dtype=np.float32),
+        "base_ms": rng.uniform(4, 12, n).astype(np.float32),
         "deadline_miss": rng.random(n) < 0.3,
         "executed_fraction": rng.uniform(0, 1, n).astype(np.float32),
         "policy_version": np.full(n, 3, dtype=np.int64),
+        "module_mask": rng.random((n, 4, 4)) < 0.5,
     }
 
 
-def transition_dict(**overrides: Any) -> dict[str, Any]:
-    """The msgpack-level dict of a valid TransitionBatch, with raw fields overridden."""
+def transition_fields(n: int = N, seed: int = 0, **columns: np.ndarray) -> dict[str, Any]:
+    """Keyword arguments of a realistic TransitionBatch, with ``columns`` replaced."""
+    return {
+        "actor_id": "orin-0",
+        "incarnation": "c0ffee",
+        "device": "orin",
+        "policy": "static",
+        "seq": 7,
+        "sent_at": 1_700_000_000.123456,
+        "columns": {**transition_columns(n, seed), **columns},
+    }
+
+
+def transition_dict(columns: dict[str, Any] | None = None, **overrides: Any) -> dict[str, Any]:
+    """The msgpack-level dict of a valid TransitionBatch, with raw header fields and raw columns overridden."""
     raw = TransitionBatch(**transition_fields()).model_dump(mode="python")
     raw.update(overrides)
+    raw["columns"].update(columns or {})
     return raw
 
 
@@ -73,7 +90,7 @@ def decode_raw(raw: Any, model: type[Message] = TransitionBatch) -> Message:
 def test_transition_batch_round_trip_is_bit_exact() -> None:
     fields = transition_fields()
     # values whose bits would change under any float conversion
-    fields["obs"][0, :4] = [
+    fields["columns"]["obs"][0, :4] = [
         np.float32(1e-45),
         np.float32(-0.0),
         np.float32(3.4e38),
@@ -82,22 +99,24 @@ def test_transition_batch_round_trip_is_bit_exact() -> None:
     batch = TransitionBatch(**fields)
     out = decode(encode(batch), TransitionBatch)
     assert out.size == N
-    assert (out.actor_id, out.device, out.seq, out.sent_at) == (
+    assert (out.actor_id, out.device, out.policy, out.seq, out.sent_at) == (
         "orin-0",
         "orin",
+        "static",
         7,
         1_700_000_000.123456,
     )
-    for name, expected in fields.items():
-        if isinstance(expected, np.ndarray):
-            got = getattr(out, name)
-            assert got.dtype == expected.dtype and got.shape == expected.shape, name
-            assert got.tobytes() == expected.tobytes(), name
+    assert list(out.columns) == list(fields["columns"])
+    for name, expected in fields["columns"].items():
+        got = out[name]
+        assert got.dtype == expected.dtype and got.shape == expected.shape, name
+        assert got.tobytes() == expected.tobytes(), name
+    assert SPEC.check(out.columns) == N
 
 
 def test_single_step_batch_round_trips() -> None:
     out = decode(encode(TransitionBatch(**transition_fields(n=1))), TransitionBatch)
-    assert out.size == 1 and out.obs.shape == (1, OBS_DIM)
+    assert out.size == 1 and out["obs"].shape == (1, OBS_DIM)
 
 
 def test_weights_round_trip() -> None:
@@ -166,9 +185,10 @@ def test_budget_chunk_round_trip_is_bit_exact() -> None:
 
 def test_encoded_arrays_are_plain_msgpack_not_pickles() -> None:
     raw = msgpack.unpackb(encode(TransitionBatch(**transition_fields())), raw=False)
-    assert raw["kind"] == "transition_batch" and raw["schema_version"] == 1
-    assert raw["obs"] == {"dtype": "<f4", "shape": [N, OBS_DIM], "data": raw["obs"]["data"]}
-    assert isinstance(raw["obs"]["data"], bytes) and len(raw["obs"]["data"]) == N * OBS_DIM * 4
+    assert raw["kind"] == "transition_batch" and raw["schema_version"] == 2
+    obs = raw["columns"]["obs"]
+    assert obs == {"dtype": "<f4", "shape": [N, OBS_DIM], "data": obs["data"]}
+    assert isinstance(obs["data"], bytes) and len(obs["data"]) == N * OBS_DIM * 4
 
 
 def test_numpy_scalars_are_converted_to_python_values() -> None:
@@ -275,42 +295,64 @@ def test_every_rejection_is_a_wire_error() -> None:
 
 
 def _with_array(name: str, array: np.ndarray) -> dict[str, Any]:
-    return transition_dict(**{name: pack_array(array)})
+    return transition_dict(columns={name: pack_array(array)})
 
 
-@pytest.mark.parametrize("name", ["obs", "next_obs", "reward", "constraint_ms", "latency_ms", "action"])
+@pytest.mark.parametrize("name", ["obs", "next_obs", "reward", "constraint_ms", "base_ms", "action"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_nan_and_infinity_are_invalid(name: str, bad: float) -> None:
-    array = transition_fields()[name].copy()
+    array = transition_columns()[name].copy()
     array.flat[len(array.flat) // 2] = bad
     with pytest.raises(InvalidMessage, match=name):
         decode_raw(_with_array(name, array))
     with pytest.raises(ValueError, match="NaN"):  # constructing it locally fails the same way
-        TransitionBatch(**{**transition_fields(), name: array})
+        TransitionBatch(**transition_fields(**{name: array}))
 
 
 @pytest.mark.parametrize(
     ("name", "shape"),
     [
         ("obs", (N - 1, OBS_DIM)),
-        ("next_obs", (N, OBS_DIM - 1)),
         ("action", (N + 1, ACTION_DIM)),
         ("terminated", (N - 1,)),
-        ("env_step", (N, 1)),
+        ("module_mask", (N - 1, 4, 4)),
         ("reward", (N, 1)),
-        ("obs", (N * OBS_DIM,)),
+        ("env_step", ()),
     ],
 )
-def test_inconsistent_lengths_are_invalid(name: str, shape: tuple[int, ...]) -> None:
-    dtype = transition_fields()[name].dtype
+def test_inconsistent_row_counts_are_invalid(name: str, shape: tuple[int, ...]) -> None:
+    dtype = transition_columns()[name].dtype
     with pytest.raises(InvalidMessage, match=name):
         decode_raw(_with_array(name, np.zeros(shape, dtype=dtype)))
 
 
+@pytest.mark.parametrize(
+    ("name", "shape"),
+    [("next_obs", (N, OBS_DIM - 1)), ("env_step", (N, 1)), ("obs", (N, OBS_DIM, 1)), ("module_mask", (N, 16))],
+)
+def test_a_row_shape_other_than_the_specs_is_refused_by_the_spec(name: str, shape: tuple[int, ...]) -> None:
+    # the wire model cannot know a policy's row shapes; the learner's spec check does
+    dtype = transition_columns()[name].dtype
+    decoded = decode_raw(_with_array(name, np.zeros(shape, dtype=dtype)))
+    with pytest.raises(ValueError, match=f"{name} has shape"):
+        SPEC.check(decoded.columns)
+
+
+def test_missing_and_unexpected_columns_are_refused_by_the_spec() -> None:
+    columns = transition_columns()
+    del columns["constraint_ms"]
+    columns["surprise"] = np.zeros(N, dtype=np.float32)
+    decoded = TransitionBatch(**transition_fields(**columns) | {"columns": columns})
+    with pytest.raises(ValueError, match=r"missing \['constraint_ms'\], unexpected \['surprise'\]"):
+        SPEC.check(decoded.columns)
+
+
 def test_empty_batch_is_invalid() -> None:
-    fields = {k: (v[:0] if isinstance(v, np.ndarray) else v) for k, v in transition_fields().items()}
+    columns = {k: v[:0] for k, v in transition_columns().items()}
     with pytest.raises(ValueError, match="non-empty"):
-        TransitionBatch(**fields)
+        TransitionBatch(**transition_fields() | {"columns": columns})
+    with pytest.raises(ValueError, match="columns"):
+        TransitionBatch(**transition_fields() | {"columns": {}})
 
 
 @pytest.mark.parametrize(
@@ -324,17 +366,17 @@ def test_empty_batch_is_invalid() -> None:
         ("reward", np.float64),
     ],
 )
-def test_wrong_dtype_is_invalid(name: str, dtype: type) -> None:
-    array = transition_fields()[name].astype(dtype)
-    with pytest.raises(InvalidMessage, match=f"{name} must be"):
-        decode_raw(_with_array(name, array))
+def test_wrong_dtype_is_refused_by_the_spec(name: str, dtype: type) -> None:
+    decoded = decode_raw(_with_array(name, transition_columns()[name].astype(dtype)))
+    with pytest.raises(ValueError, match=f"{name} must be"):
+        SPEC.check(decoded.columns)
 
 
 @pytest.mark.parametrize("dtype", ["|O", "<U4", "|S4", "|V4", "<M8[s]", "not-a-dtype", "", 5, 1.5, True])
 def test_object_and_unknown_dtypes_are_invalid(dtype: Any) -> None:
     obs = {"dtype": dtype, "shape": [N, OBS_DIM], "data": b"\0" * (N * OBS_DIM * 4)}
     with pytest.raises(InvalidMessage, match="obs"):
-        decode_raw(transition_dict(obs=obs))
+        decode_raw(transition_dict(columns={"obs": obs}))
 
 
 def test_pack_array_refuses_object_dtype() -> None:
@@ -344,10 +386,10 @@ def test_pack_array_refuses_object_dtype() -> None:
 
 @pytest.mark.parametrize("delta", [-4, -1, 1, 4])
 def test_byte_count_not_matching_shape_is_invalid(delta: int) -> None:
-    packed = pack_array(transition_fields()["obs"])
+    packed = pack_array(transition_columns()["obs"])
     packed["data"] = packed["data"][:delta] if delta < 0 else packed["data"] + b"\0" * delta
     with pytest.raises(InvalidMessage, match="bytes"):
-        decode_raw(transition_dict(obs=packed))
+        decode_raw(transition_dict(columns={"obs": packed}))
 
 
 @pytest.mark.parametrize(
@@ -365,7 +407,7 @@ def test_byte_count_not_matching_shape_is_invalid(delta: int) -> None:
 )
 def test_malformed_array_maps_are_invalid(array: Any) -> None:
     with pytest.raises(InvalidMessage, match="obs"):
-        decode_raw(transition_dict(obs=array))
+        decode_raw(transition_dict(columns={"obs": array}))
 
 
 def test_bool_in_array_shape_is_a_wire_error() -> None:
@@ -373,7 +415,7 @@ def test_bool_in_array_shape_is_a_wire_error() -> None:
     # TypeError, which pydantic does not turn into a ValidationError.
     obs = {"dtype": "<f4", "shape": [N, True], "data": b"\0" * (N * 4)}
     with pytest.raises(WireError):
-        decode_raw(transition_dict(obs=obs))
+        decode_raw(transition_dict(columns={"obs": obs}))
 
 
 def test_structured_dtype_with_out_of_range_offset_is_a_wire_error() -> None:
@@ -381,7 +423,7 @@ def test_structured_dtype_with_out_of_range_offset_is_a_wire_error() -> None:
     dtype = {"names": ["a"], "formats": ["<f4"], "offsets": [2**63]}
     obs = {"dtype": dtype, "shape": [N, OBS_DIM], "data": b"\0" * (N * OBS_DIM * 4)}
     with pytest.raises(WireError):
-        decode_raw(transition_dict(obs=obs))
+        decode_raw(transition_dict(columns={"obs": obs}))
 
 
 def test_unpack_array_checks_byte_count_and_shape() -> None:
@@ -411,9 +453,19 @@ def test_extra_unknown_field_is_invalid() -> None:
 
 def test_missing_field_is_invalid() -> None:
     raw = transition_dict()
-    del raw["reward"]
+    del raw["seq"]
+    with pytest.raises(InvalidMessage, match="seq"):
+        decode_raw(raw)
+    raw = transition_dict()
+    del raw["columns"]["reward"]
     with pytest.raises(InvalidMessage, match="reward"):
         decode_raw(raw)
+
+
+def test_too_many_columns_are_invalid() -> None:
+    extra = {f"c{i}": pack_array(np.zeros(N, dtype=np.float32)) for i in range(64)}
+    with pytest.raises(InvalidMessage, match="columns"):
+        decode_raw(transition_dict(columns=extra))
 
 
 @pytest.mark.parametrize(
@@ -487,13 +539,13 @@ def test_messages_are_frozen() -> None:
 
 def test_huge_shape_is_a_wire_error_not_a_crash() -> None:
     raw = msgpack.unpackb(encode(TransitionBatch(**transition_fields())), raw=False)
-    raw["reward"]["shape"] = [2**62, 2**62]
+    raw["columns"]["reward"]["shape"] = [2**62, 2**62]
     with pytest.raises(InvalidMessage):
         decode(msgpack.packb(raw, use_bin_type=True), TransitionBatch)
 
 
 def test_negative_policy_version_is_rejected() -> None:
     fields = transition_fields()
-    fields["policy_version"] = fields["policy_version"] - 5
+    fields["columns"]["policy_version"] = fields["columns"]["policy_version"] - 5
     with pytest.raises(InvalidMessage, match="policy_version"):
         decode(encode(TransitionBatch.model_construct(**fields)), TransitionBatch)

@@ -1,4 +1,6 @@
-"""Transitions arriving at the learner: decoded, checked for gaps, counted, measured."""
+"""Transitions arriving at the learner: decoded, checked against the policy's spec and for
+gaps and duplicates, counted, measured (transport latency, policy lag), and turned into the
+replay's rows. A bad message is counted and dropped with a log line naming the reason."""
 
 from __future__ import annotations
 
@@ -8,8 +10,10 @@ from collections import Counter, deque
 
 import numpy as np
 
-from modec.errors import WireError
+from modec.devices import device_index
+from modec.errors import ConfigError, WireError
 from modec.keys import actor_id_of
+from modec.transitions import TransitionSpec
 from modec.transport import Sample
 from modec.wire.codec import decode
 from modec.wire.models import TransitionBatch
@@ -25,8 +29,8 @@ def stream_of(actor_id: str, incarnation: str) -> str:
 class Ingest:
     """Accepts TransitionBatch payloads; a bad one is counted in ``rejected`` and dropped."""
 
-    def __init__(self, obs_dim: int, action_dim: int) -> None:
-        self.obs_dim, self.action_dim = obs_dim, action_dim
+    def __init__(self, spec: TransitionSpec, policy: str) -> None:
+        self.spec, self.policy = spec, policy
         self.received: Counter[str] = Counter()  # transitions per actor, every incarnation
         self.received_by_stream: Counter[str] = Counter()  # per "actor_id/incarnation"
         self.batches: Counter[str] = Counter()
@@ -41,18 +45,25 @@ class Ingest:
         self.first_at: float | None = None  # arrival of the first and the last batch
         self.last_at = 0.0
 
-    def accept(self, sample: Sample, policy_version: int) -> TransitionBatch | None:
+    def accept(self, sample: Sample, policy_version: int) -> dict[str, np.ndarray] | None:
+        """The batch's replay rows (every replay column of the spec), or None if it was dropped."""
         batch: TransitionBatch | None = None
         try:
             batch = decode(sample.payload, TransitionBatch)
             if batch.actor_id != actor_id_of(sample.key):
                 raise WireError(f"batch from {batch.actor_id!r} arrived on {sample.key!r}")
-            if batch.obs.shape[1] != self.obs_dim or batch.action.shape[1] != self.action_dim:
+            if batch.policy != self.policy:
                 raise WireError(
-                    f"batch from {batch.actor_id} has obs {batch.obs.shape[1]} / action "
-                    f"{batch.action.shape[1]} dims; the learner expects {self.obs_dim} / {self.action_dim} "
-                    "(do the actors and the learner use the same task set?)"
+                    f"batch of policy {batch.policy!r} from {batch.actor_id}; this learner trains {self.policy!r}"
                 )
+            try:
+                self.spec.check(batch.columns)
+                device_id = device_index(batch.device)
+            except (ValueError, ConfigError) as exc:
+                raise WireError(
+                    f"batch from {batch.actor_id} does not fit the learner's transitions: {exc} "
+                    "(do the actors and the learner use the same --tasks, --policy and --net?)"
+                ) from exc
             stream = stream_of(batch.actor_id, batch.incarnation)
             expected = self.next_seq.get(stream, 0)
             if batch.seq < expected:
@@ -78,11 +89,11 @@ class Ingest:
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)
         self.first_at = arrived if self.first_at is None else self.first_at
         self.last_at = arrived
-        lag = policy_version - batch.policy_version
+        lag = policy_version - batch["policy_version"]
         self.lag_sum += int(lag.sum())
         self.lag_max = max(self.lag_max, int(lag.max()))
         self.lag_count += batch.size
-        return batch
+        return {**batch.columns, "device_id": np.full(batch.size, device_id, dtype=np.int8)}
 
     @property
     def total(self) -> int:

@@ -1,0 +1,106 @@
+"""Weights between learner and actors: safetensors bytes, and the rule that orders versions.
+
+Versions increase within one learner process; a later-started learner outranks every earlier one
+(its version 0 included), so a late message from a replaced learner is never applied. The actor
+side (:class:`WeightsApplier`) applies only weights newer than what it runs, counts the ones it
+cannot use, and stops with a message if the very first weights do not fit its network.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+
+import safetensors
+import safetensors.torch
+from torch import nn
+
+from modec.errors import ConfigError
+from modec.wire.models import Weights
+
+log = logging.getLogger(__name__)
+
+Order = tuple[float, int]
+NONE: Order = (float("-inf"), -1)
+
+
+def order(weights: Weights) -> Order:
+    """Weights compare by (learner started at, version)."""
+    return (weights.learner_started_at, weights.version)
+
+
+class WeightsMismatch(ValueError):
+    """Valid weights for another network: keys, shapes or dtypes differ from the actor's."""
+
+
+def policy_state_bytes(actor: nn.Module) -> bytes:
+    """The actor's weights as safetensors bytes: what the learner publishes to actors."""
+    return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
+
+
+def load_policy_state(actor: nn.Module, data: bytes) -> None:
+    """Load ``policy_state_bytes`` output into ``actor``; never unpickles.
+
+    Raises ValueError naming the first key, shape or dtype that does not match ``actor``.
+    """
+    try:
+        loaded = safetensors.torch.load(data)
+    except safetensors.SafetensorError as error:
+        raise ValueError(f"policy weights are not valid safetensors: {error}") from error
+    expected = actor.state_dict()
+    for name, tensor in expected.items():
+        if name not in loaded:
+            raise WeightsMismatch(f"policy weights lack {name!r}")
+        got = loaded[name]
+        if got.shape != tensor.shape or got.dtype != tensor.dtype:
+            raise WeightsMismatch(
+                f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
+                f"the actor needs {tensor.dtype}{list(tensor.shape)}"
+            )
+    unexpected = sorted(name for name in loaded if name not in expected)
+    if unexpected:
+        raise WeightsMismatch(f"policy weights have {unexpected[0]!r}, which the actor does not")
+    actor.load_state_dict(loaded)
+
+
+class WeightsApplier:
+    """Loads into ``network`` only weights newer than those it holds."""
+
+    def __init__(self, network: nn.Module) -> None:
+        self.network = network
+        self.order: Order = NONE
+        self.applied = 0
+        self.rejected = 0
+
+    @property
+    def version(self) -> int:
+        """Version of the weights loaded now; -1 before the first."""
+        return self.order[1]
+
+    def offer(self, received: Iterable[Weights | None]) -> Weights | None:
+        """Apply the newest of ``received`` if it is newer than ours (None entries: undecodable,
+        counted as rejected). Returns the weights applied, if any."""
+        candidates = list(received)
+        self.rejected += candidates.count(None)
+        newest = max((w for w in candidates if w is not None), key=order, default=None)
+        if newest is not None and order(newest) > self.order and self.load(newest):
+            return newest
+        return None
+
+    def load(self, weights: Weights, first: bool = False) -> bool:
+        """Load ``weights``; False (counted) if they do not fit. On the ``first`` load, weights of
+        another network raise ConfigError: no later version would fit either."""
+        try:
+            load_policy_state(self.network, weights.tensors)
+        except ValueError as exc:
+            if first and isinstance(exc, WeightsMismatch):
+                raise ConfigError(
+                    f"the learner's weights do not fit this actor's network ({exc}); the actor and the "
+                    "learner must use the same --tasks, --policy and --net"
+                ) from exc
+            self.rejected += 1
+            log.warning("dropped weights version %d: %s", weights.version, exc)
+            return False
+        self.order = order(weights)
+        self.applied += 1
+        return True

@@ -1,0 +1,88 @@
+"""modec.ingest.Ingest without processes: the spec check, gaps, duplicates, lag, counts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from modec.devices import device_index
+from modec.ingest import Ingest, stream_of
+from modec.keys import Keys
+from modec.transitions import Column, TransitionSpec
+from modec.transport import Sample
+from modec.wire.codec import encode
+from modec.wire.models import TransitionBatch
+
+OBS_DIM, ACTION_DIM, ROWS = 41, 4, 5
+SPEC = TransitionSpec.of(OBS_DIM, ACTION_DIM, executed=[Column("module_mask", "bool", (2, 2))])
+KEYS = Keys("ingest")
+
+
+def sample(seq: int, actor_id: str = "orin-0", incarnation: str = "a", key_actor: str | None = None, **kw) -> Sample:
+    columns = SPEC.allocate(ROWS)
+    columns["policy_version"][:] = kw.pop("policy_version", 0)
+    columns.update(kw.pop("columns", {}))
+    batch = TransitionBatch(
+        actor_id=actor_id,
+        incarnation=incarnation,
+        device=kw.pop("device", "orin"),
+        policy=kw.pop("policy", "static"),
+        seq=seq,
+        sent_at=100.0,
+        columns=columns,
+    )
+    return Sample(KEYS.transitions(key_actor or actor_id), encode(batch), received_at=100.002)
+
+
+@pytest.fixture
+def ingest() -> Ingest:
+    return Ingest(SPEC, "static")
+
+
+def test_accepted_rows_carry_every_replay_column(ingest: Ingest) -> None:
+    rows = ingest.accept(sample(0, device="xavier"), policy_version=0)
+    assert rows is not None and set(rows) == {c.name for c in SPEC.replay}
+    assert rows["device_id"].tolist() == [device_index("xavier")] * ROWS
+    assert ingest.total == ROWS and ingest.received_by_stream[stream_of("orin-0", "a")] == ROWS
+    assert ingest.transport_percentiles()["p50"] == pytest.approx(2.0, abs=0.01)
+
+
+def test_gaps_are_counted_and_duplicates_dropped_per_stream(ingest: Ingest) -> None:
+    assert ingest.accept(sample(0), 0) is not None
+    assert ingest.accept(sample(3), 0) is not None  # 1 and 2 never arrived
+    assert ingest.gaps == 2
+    assert ingest.accept(sample(3), 0) is None  # a repeat is dropped, not stored twice
+    assert ingest.accept(sample(1), 0) is None  # a late one behind the stream too
+    assert (ingest.total, ingest.rejected, ingest.messages_rejected) == (2 * ROWS, 2 * ROWS, 2)
+    # a restarted actor is a new stream: its batch 0 is welcome
+    assert ingest.accept(sample(0, incarnation="b"), 0) is not None
+    assert ingest.received["orin-0"] == 3 * ROWS
+
+
+def test_lag_is_the_learners_version_less_the_actors(ingest: Ingest) -> None:
+    ingest.accept(sample(0, policy_version=3), policy_version=5)
+    ingest.accept(sample(1, policy_version=5), policy_version=5)
+    assert ingest.lag_max == 2 and ingest.lag_mean() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "reason"),
+    [
+        ({"key_actor": "xavier-0"}, "arrived on"),
+        ({"policy": "modec"}, "this learner trains 'static'"),
+        ({"device": "tpu"}, "unknown device"),
+        ({"columns": {"module_mask": np.ones((ROWS, 4, 4), dtype=bool)}}, "module_mask has shape"),
+        ({"columns": {"obs": np.zeros((ROWS, OBS_DIM + 1), dtype=np.float32)}}, "same --tasks"),
+    ],
+)
+def test_a_batch_that_does_not_fit_is_counted_and_dropped_with_its_reason(
+    ingest: Ingest, kwargs: dict, reason: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    assert ingest.accept(sample(0, **kwargs), 0) is None
+    assert (ingest.total, ingest.rejected, ingest.messages_rejected) == (0, ROWS, 1)
+    assert reason in caplog.text
+
+
+def test_undecodable_bytes_count_as_one(ingest: Ingest) -> None:
+    assert ingest.accept(Sample(KEYS.transitions("orin-0"), b"\x00garbage"), 0) is None
+    assert (ingest.rejected, ingest.messages_rejected) == (1, 1)

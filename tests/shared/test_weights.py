@@ -1,0 +1,106 @@
+"""Weights on the wire: safetensors round trips, mismatches named, version order, the actor's applier."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+import torch
+from torch import nn
+
+from modec.errors import ConfigError
+from modec.weights import WeightsApplier, load_policy_state, order, policy_state_bytes
+from modec.wire.models import Weights
+
+OBS_DIM, ACTION_DIM = 5, 2
+
+
+class TinyActor(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int = 32) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU())
+        self.mean = nn.Linear(hidden, action_dim)
+        self.log_std = nn.Linear(hidden, action_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.trunk(obs)
+        return self.mean(features), self.log_std(features).clamp(-5.0, 2.0)
+
+
+def weights(network: nn.Module, version: int, started_at: float = 100.0) -> Weights:
+    return Weights(
+        learner_started_at=started_at,
+        version=version,
+        learner_step=version * 10,
+        policy="static",
+        published_at=started_at + version,
+        tensors=policy_state_bytes(network),
+    )
+
+
+def test_policy_state_bytes_round_trip():
+    torch.manual_seed(0)
+    source, target = TinyActor(OBS_DIM, ACTION_DIM), TinyActor(OBS_DIM, ACTION_DIM)
+    load_policy_state(target, policy_state_bytes(source))
+    obs = torch.randn(4, OBS_DIM)
+    for a, b in zip(source(obs), target(obs), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_load_policy_state_names_the_first_mismatch():
+    actor = TinyActor(OBS_DIM, ACTION_DIM)
+    with pytest.raises(ValueError, match="'trunk.0.weight'.*\\[16, 5\\].*\\[32, 5\\]"):
+        load_policy_state(actor, policy_state_bytes(TinyActor(OBS_DIM, ACTION_DIM, hidden=16)))
+    with pytest.raises(ValueError, match="float64"):
+        load_policy_state(actor, policy_state_bytes(TinyActor(OBS_DIM, ACTION_DIM).double()))
+    bigger = TinyActor(OBS_DIM, ACTION_DIM)
+    bigger.extra = nn.Linear(2, 2)
+    with pytest.raises(ValueError, match="'extra.bias', which the actor does not"):
+        load_policy_state(actor, policy_state_bytes(bigger))
+    with pytest.raises(ValueError, match="lack 'extra.weight'"):
+        load_policy_state(bigger, policy_state_bytes(actor))
+
+
+def test_load_policy_state_never_unpickles():
+    actor = TinyActor(OBS_DIM, ACTION_DIM)
+    before = [p.detach().clone() for p in actor.parameters()]
+    for data in (b"garbage", pickle.dumps(actor.state_dict())):
+        with pytest.raises(ValueError, match="safetensors"):
+            load_policy_state(actor, data)
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
+
+
+def test_versions_order_within_a_learner_and_a_restarted_learner_outranks() -> None:
+    net = TinyActor(OBS_DIM, ACTION_DIM)
+    assert order(weights(net, 3)) > order(weights(net, 2))
+    assert order(weights(net, 0, started_at=200.0)) > order(weights(net, 99, started_at=100.0))
+
+
+def test_applier_takes_the_newest_newer_version_only() -> None:
+    torch.manual_seed(0)
+    actor = TinyActor(OBS_DIM, ACTION_DIM)
+    applier = WeightsApplier(actor)
+    assert applier.version == -1
+    sources = {v: TinyActor(OBS_DIM, ACTION_DIM) for v in (1, 2, 3)}
+    applied = applier.offer([weights(sources[2], 2), weights(sources[1], 1), None])
+    assert applied is not None and applied.version == 2 and applier.version == 2
+    assert torch.equal(actor.mean.weight, sources[2].mean.weight)
+    assert applier.rejected == 1  # the undecodable one
+    # an older version arriving late is ignored, and so is the same version again
+    assert applier.offer([weights(sources[1], 1), weights(sources[2], 2)]) is None
+    assert torch.equal(actor.mean.weight, sources[2].mean.weight)
+    assert applier.applied == 1
+    # a restarted learner's version 0 outranks the old learner's version 3
+    restarted = TinyActor(OBS_DIM, ACTION_DIM)
+    assert applier.offer([weights(sources[3], 3), weights(restarted, 0, started_at=500.0)]).version == 0
+    assert torch.equal(actor.mean.weight, restarted.mean.weight)
+    assert applier.order == (500.0, 0)
+
+
+def test_applier_counts_weights_that_do_not_fit_and_stops_on_a_first_mismatch() -> None:
+    applier = WeightsApplier(TinyActor(OBS_DIM, ACTION_DIM))
+    other = weights(TinyActor(OBS_DIM, ACTION_DIM, hidden=16), 1)
+    with pytest.raises(ConfigError, match="same --tasks, --policy and --net"):
+        applier.load(other, first=True)
+    assert applier.offer([other]) is None
+    assert applier.rejected == 1 and applier.version == -1
