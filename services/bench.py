@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from modec.devices import get_profile
 from modec.envs import STATE_DIM, MultiTaskEnv, resolve_tasks
@@ -30,13 +30,13 @@ from modec.policies.networks import ModularNetConfig
 from modec.rollout import Rollout
 from modec.sac.bench import measure_updates_per_s
 from modec.sac.config import SACConfig
-from modec.settings import PolicyName, SacPreset, TaskSet
+from modec.settings import CommandSettings, PolicyName, SacPreset, TaskSet
 
 
-class BenchSettings(BaseSettings):
+class BenchSettings(CommandSettings):
     """What to measure and for how long."""
 
-    model_config = SettingsConfigDict(env_prefix="MODEC_BENCH_", extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="MODEC_BENCH_")
 
     out: Path = Field(default=Path("runs/bench"), description="folder for bench.json and the fleet run")
     tasks: TaskSet = Field(default="seed10", description="task set")

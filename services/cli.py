@@ -1,18 +1,22 @@
-"""The ``modec`` command line: ``up``, ``actor``, ``learner``, ``budget`` and ``bench``.
+"""The ``modec`` command line: ``up``, ``actor``, ``learner``, ``budget``, ``bench``, ``summarize``.
 
-Every option is a settings field (``--help`` shows its one-line doc); every option can also be
-given as an environment variable (``MODEC_ACTOR_STEPS=100``; nested: ``MODEC_ACTOR_ZENOH__MODE``).
+Every option is a settings field (``--help`` shows its one-line doc and its default); every
+option can also be given as an environment variable (``MODEC_UP_STEPS=2000``; nested:
+``MODEC_UP_SAC__BATCH_SIZE=64``) or in a TOML file (``--config run.toml``). The command line
+wins over the environment, which wins over the file, which wins over a preset, which wins over
+the default (:mod:`modec.sources`).
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
-from pydantic import Field, ValidationError
-from pydantic_settings import BaseSettings, CliApp, CliSubCommand, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
 from modec.errors import ConfigError, ModecError
+from modec.sources import BadSettings, Loaded, load
 from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
@@ -20,108 +24,91 @@ from services.learner.settings import LearnerSettings
 from services.up import SummarizeSettings, UpSettings
 
 
-class UpCommand(UpSettings):
-    """Run the whole system on this machine: budget, learner and one actor per device."""
+def _up(loaded: Loaded) -> int:
+    from services.up import run_up
 
-    def cli_cmd(self) -> None:
-        from services.up import run_up
-
-        raise SystemExit(run_up(self))
+    return run_up(loaded.settings, loaded.sources)
 
 
-class ActorCommand(ActorSettings):
-    """Run one actor (one emulated device)."""
+def _actor(loaded: Loaded) -> int:
+    from services.actor.main import run
 
-    def cli_cmd(self) -> None:
-        from services.actor.main import run
-
-        raise SystemExit(run(self))
+    return run(loaded)
 
 
-class LearnerCommand(LearnerSettings):
-    """Run the learner (SAC over every actor's transitions)."""
+def _learner(loaded: Loaded) -> int:
+    from services.learner.main import run
 
-    def cli_cmd(self) -> None:
-        from services.learner.main import run
-
-        raise SystemExit(run(self))
+    return run(loaded)
 
 
-class BudgetCommand(BudgetSettings):
-    """Run the budget service (inference-time constraints per actor)."""
+def _budget(loaded: Loaded) -> int:
+    from services.budget.main import run
 
-    def cli_cmd(self) -> None:
-        from services.budget.main import run
-
-        raise SystemExit(run(self))
+    return run(loaded)
 
 
-class BenchCommand(BenchSettings):
-    """Benchmark: env steps/s, fleet steps/s, transport latency, weight sync, SAC updates/s."""
+def _bench(loaded: Loaded) -> int:
+    from services.bench import run_bench
 
-    def cli_cmd(self) -> None:
-        from services.bench import run_bench
-
-        raise SystemExit(run_bench(self))
+    return run_bench(loaded.settings)
 
 
-class SummarizeCommand(SummarizeSettings):
-    """Merge a run folder's per-process parts into summary.json and summary.md."""
+def _summarize(loaded: Loaded) -> int:
+    from services.up import run_summarize
 
-    def cli_cmd(self) -> None:
-        from services.up import run_summarize
-
-        raise SystemExit(run_summarize(self))
+    return run_summarize(loaded.settings)
 
 
-class Modec(BaseSettings):
-    """modec: deadline-aware robot-control policies, trained by a fleet of emulated embedded devices."""
-
-    model_config = SettingsConfigDict(
-        cli_prog_name="modec",
-        cli_kebab_case=True,
-        cli_implicit_flags=True,
-        cli_use_class_docs_for_groups=True,
-    )
-
-    up: CliSubCommand[UpCommand] = Field(description="run everything on this machine (the main job)")
-    actor: CliSubCommand[ActorCommand] = Field(description="run one actor")
-    learner: CliSubCommand[LearnerCommand] = Field(description="run the learner")
-    budget: CliSubCommand[BudgetCommand] = Field(description="run the budget service")
-    bench: CliSubCommand[BenchCommand] = Field(description="run the benchmark")
-    summarize: CliSubCommand[SummarizeCommand] = Field(description="merge a run folder's parts into its summary")
-
-    def cli_cmd(self) -> None:
-        CliApp.run_subcommand(self)
+@dataclass(frozen=True)
+class Command:
+    settings: type[BaseSettings]
+    run: Callable[[Loaded], int]
+    summary: str
 
 
-COMMANDS = ("up", "actor", "learner", "budget", "bench", "summarize")
-SETTINGS = {
-    "up": UpSettings,
-    "actor": ActorSettings,
-    "learner": LearnerSettings,
-    "budget": BudgetSettings,
-    "bench": BenchSettings,
-    "summarize": SummarizeSettings,
+COMMANDS: dict[str, Command] = {
+    "up": Command(UpSettings, _up, "run everything on this machine (the main job)"),
+    "actor": Command(ActorSettings, _actor, "run one actor (one emulated device)"),
+    "learner": Command(LearnerSettings, _learner, "run the learner"),
+    "budget": Command(BudgetSettings, _budget, "run the budget service"),
+    "bench": Command(BenchSettings, _bench, "run the benchmark"),
+    "summarize": Command(SummarizeSettings, _summarize, "merge a run folder's parts into its summary"),
 }
+SETTINGS = {name: command.settings for name, command in COMMANDS.items()}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = [
+        "usage: modec COMMAND [options]",
+        "",
+        "modec: deadline-aware robot-control policies, trained by a fleet of emulated embedded devices.",
+        "",
+        "commands:",
+        *(f"  {name:<{width}}  {command.summary}" for name, command in COMMANDS.items()),
+        "",
+        "'modec COMMAND --help' lists the command's options.",
+    ]
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``modec`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args:
-        args = ["--help"]
+    if not args or args[0] in ("-h", "--help"):
+        print(usage())
+        return 0
+    command = COMMANDS.get(args[0])
+    if command is None:
+        print(f"modec: unknown command {args[0]!r}\n\n{usage()}", file=sys.stderr)
+        return 2
     try:
-        CliApp.run(Modec, cli_args=args)
-    except ValidationError as exc:
-        if exc.title != Modec.__name__:
-            raise  # not a setting: a bug, keep its traceback
-        for error in exc.errors():
-            where = ".".join(str(p) for p in error["loc"][1:]) or str(error["loc"][0])
-            print(
-                f"modec: bad setting {where!r}: {error['msg']} (got {error.get('input')!r})",
-                file=sys.stderr,
-            )
+        loaded = load(command.settings, args[1:], prog=f"modec {args[0]}")
+        return command.run(loaded)
+    except BadSettings as exc:
+        for path, message, source in exc.problems:
+            print(f"modec: bad setting {path!r}: {message} (from {source})", file=sys.stderr)
         return 2
     except ConfigError as exc:
         print(f"modec: {exc}", file=sys.stderr)
@@ -129,7 +116,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModecError as exc:
         print(f"modec: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
-    return 0
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ Ctrl-C / SIGTERM; every child is reaped and the run folder gets summary.json and
 from __future__ import annotations
 
 import ctypes
-import json
 import logging
 import os
 import secrets
@@ -20,57 +19,93 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Literal
+from typing import IO
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec import summary as run_summary
 from modec.errors import ConfigError
+from modec.files import write_json_atomic
 from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
-from modec.settings import BudgetPresetName, DeviceName, PolicyName, RunSettings, SacPreset, TaskSet
+from modec.settings import (
+    DEVICE_CHOICES,
+    CommandSettings,
+    ConstraintSettings,
+    DeviceName,
+    ExperimentSettings,
+    FleetModeSettings,
+    RunLengthSettings,
+    RunSettings,
+    TrainingSettings,
+)
+from modec.sources import Loaded, record, to_argv
 from modec.telemetry import RerunTelemetry
 from modec.transport import Sample, Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode_or_none
 from modec.wire.models import ActorStats, LearnerStats
+from services.actor.settings import ActorSettings, ActorTuning
+from services.budget.settings import BudgetSettings, BudgetTuning
+from services.learner.settings import LearnerSettings, LearnerTuning
 
 log = logging.getLogger("modec.up")
 
 
-class UpSettings(RunSettings):
-    """Run budget service, learner and one actor per device on this machine."""
+class ServiceTunings(BaseModel):
+    """Settings only one service reads, under its name."""
+
+    actor: ActorTuning = Field(default_factory=ActorTuning, description="settings of every actor")
+    learner: LearnerTuning = Field(default_factory=LearnerTuning, description="settings of the learner")
+    budget: BudgetTuning = Field(default_factory=BudgetTuning, description="settings of the budget service")
+
+
+SERVICE_GROUPS: dict[str, type[BaseSettings]] = {
+    "actor": ActorSettings,
+    "learner": LearnerSettings,
+    "budget": BudgetSettings,
+}
+
+# Settings each child gets from `modec up` itself, and why (refused if a user sets them).
+WIRED = {
+    "actor_id": "one actor per --devices entry, named <device>-<n>",
+    "device": "set by --devices",
+    "actor_index": "the actor's position in --devices",
+    "n_actors": "the length of --devices",
+    "zenoh": "every process gets its own loopback endpoint",
+    "run_id": "set --run-id once at the top",
+    "out": "set --out once at the top",
+    "resume": "set --resume once at the top",
+    "config": "give --config to modec up itself",
+}
+
+
+class UpSettings(
+    ServiceTunings,
+    RunLengthSettings,
+    FleetModeSettings,
+    ConstraintSettings,
+    TrainingSettings,
+    ExperimentSettings,
+    RunSettings,
+):
+    """Run budget service, learner and one actor per device on this machine.
+
+    Settings shared by the services are given once at the top; a setting only one service reads
+    goes under its name (--actor.transition-batch 16, --learner.credit-chunk 256,
+    --budget.stats-every-s 5). Ids and endpoints are wired by modec up itself.
+    """
 
     model_config = SettingsConfigDict(env_prefix="MODEC_UP_")
 
-    run_id: str = Field(default="", description="run id (default: <date>-<time>-<random>)")
-    steps: int = Field(default=20000, ge=1, description="environment steps per actor, then stop")
+    run_id: str = Field(default="", description="run id; empty means <date>-<time>-<random>")
     devices: list[DeviceName] = Field(
         default=["nano", "xavier", "orin"],
-        description="one actor per entry: nano, xavier, orin, host",
+        description=f"one actor per entry: {DEVICE_CHOICES}",
     )
-    tasks: TaskSet = Field(
-        default="seed10",
-        description="task set: seed10, mt10, mt50 or a comma list; split over the actors",
-    )
-    policy: PolicyName = Field(default="static", description="policy the actors run and the learner trains")
-    sac_preset: SacPreset = Field(default="small", description="SAC hyper-parameters: paper, small or tiny")
-    resample: Literal["step", "episode"] = Field(
-        default="step", description="new constraint every step or every episode"
-    )
-    budget_presets: dict[str, BudgetPresetName] = Field(
-        default_factory=dict, description="budget preset per device or actor id"
-    )
-    realtime: bool = Field(default=False, description="pace actors to their emulated clock")
-    flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
-    resample_by: dict[str, Literal["step", "episode"]] = Field(
-        default_factory=dict, description='resampling per device or actor id, e.g. {"nano": "episode"}'
-    )
-    transition_batch: int = Field(default=64, ge=1, description="transitions per message")
-    transition_max_delay_ms: float = Field(default=50.0, gt=0, description="longest a transition waits to be sent")
     resume: bool = Field(
         default=False, description="continue the run in --out (the learner resumes from its checkpoint)"
     )
@@ -112,6 +147,27 @@ class UpSettings(RunSettings):
         if not value:
             raise ConfigError("--devices needs at least one device, e.g. nano,xavier,orin")
         return value
+
+    @classmethod
+    def refuse_keys(cls, data: dict, where: str) -> None:
+        """Stop a setting that modec up wires itself, or a shared one given under a service."""
+        for group, child in SERVICE_GROUPS.items():
+            for key in data.get(group) or {}:
+                name = key.replace("-", "_")
+                flag = f"--{group}.{name.replace('_', '-')}"
+                if name in WIRED:
+                    raise ConfigError(f"{flag} ({where}) is wired by modec up itself: {WIRED[name]}")
+                if name in cls.model_fields and name in child.model_fields:
+                    raise ConfigError(
+                        f"{flag} ({where}) is shared by the services: set --{name.replace('_', '-')} once at the top"
+                    )
+        for key in data:
+            name = key.replace("-", "_")
+            if "." in name:
+                group, rest = name.split(".", 1)
+                cls.refuse_keys({group: {rest: None}}, where)
+            elif name in WIRED and name not in cls.model_fields:
+                raise ConfigError(f"--{key} ({where}) is wired by modec up itself: {WIRED[name]}")
 
 
 def actor_ids(devices: list[str]) -> list[str]:
@@ -158,15 +214,6 @@ class Child:
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
 
 
-def _flag(name: str, value: object) -> list[str]:
-    flag = "--" + name.replace("_", "-")
-    if isinstance(value, bool):
-        return [flag if value else "--no-" + name.replace("_", "-")]
-    if isinstance(value, (dict, list)):
-        return [flag, json.dumps(value)]
-    return [flag, str(value)]
-
-
 def child_environment() -> dict[str, str]:
     """This process's environment, with the roots of the code it runs first on PYTHONPATH.
 
@@ -192,13 +239,16 @@ class Fleet:
         self.stop = threading.Event()
         self.actor_ids = actor_ids(s.devices)
 
-    def _common(self) -> list[str]:
+    def child_settings(self, cls: type[BaseSettings], group: str, **wired: object) -> BaseSettings:
+        """A child's settings: the shared ones from the top, its own group, and what up wires."""
         s = self.s
-        args = _flag("run_id", self.run_id) + _flag("out", str(self.folder)) + _flag("seed", s.seed)
-        args += _flag("log_level", s.log_level) + _flag("rerun", s.rerun)
-        if s.rerun_url:
-            args += _flag("rerun_url", s.rerun_url)
-        return args
+        shared = {
+            name: getattr(s, name)
+            for name in cls.model_fields
+            if name in type(s).model_fields and name not in WIRED and name not in SERVICE_GROUPS
+        }
+        wired = {"run_id": self.run_id, "out": self.folder, **wired}
+        return cls(**shared, **getattr(s, group).model_dump(), **wired)
 
     def _spawn(self, name: str, role: str, args: list[str]) -> None:
         log_path = self.folder / "logs" / f"{name}.log"
@@ -215,54 +265,37 @@ class Fleet:
         )
         self.children.append(Child(name, role, process, log_path, log_file))
 
-    def start(self, endpoints: list[str]) -> None:
-        s = self.s
-        (self.folder / "logs").mkdir(parents=True, exist_ok=True)
-        common = self._common()
+    def plan(self, endpoints: list[str]) -> list[tuple[str, str, BaseSettings]]:
+        """(name, role, settings) of every child, in start order, each validated here first."""
 
-        def zenoh(index: int) -> list[str]:
-            return _flag(
-                "zenoh",
-                {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]},
-            )
+        def zenoh(index: int) -> dict:
+            return {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]}
 
-        self._spawn(
-            "budget",
-            "budget",
-            common
-            + zenoh(1)
-            + _flag("resample", s.resample)
-            + _flag("resample_by", s.resample_by)
-            + _flag("presets", s.budget_presets),
-        )
-        self._spawn(
-            "learner",
-            "learner",
-            common
-            + zenoh(2)
-            + _flag("tasks", s.tasks)
-            + _flag("policy", s.policy)
-            + _flag("sac_preset", s.sac_preset)
-            + _flag("resume", s.resume),
-        )
-        for i, (actor_id, device) in enumerate(zip(self.actor_ids, s.devices, strict=True)):
-            self._spawn(
-                actor_id,
+        children: list[tuple[str, str, BaseSettings]] = [
+            ("budget", "budget", self.child_settings(BudgetSettings, "budget", zenoh=zenoh(1))),
+            (
+                "learner",
+                "learner",
+                self.child_settings(LearnerSettings, "learner", zenoh=zenoh(2), resume=self.s.resume),
+            ),
+        ]
+        for i, (actor_id, device) in enumerate(zip(self.actor_ids, self.s.devices, strict=True)):
+            settings = self.child_settings(
+                ActorSettings,
                 "actor",
-                common
-                + zenoh(3 + i)
-                + _flag("actor_id", actor_id)
-                + _flag("device", device)
-                + _flag("tasks", s.tasks)
-                + _flag("policy", s.policy)
-                + _flag("actor_index", i)
-                + _flag("n_actors", len(s.devices))
-                + _flag("steps", s.steps)
-                + _flag("realtime", s.realtime)
-                + _flag("flow_control", s.flow_control)
-                + _flag("transition_batch", s.transition_batch)
-                + _flag("transition_max_delay_ms", s.transition_max_delay_ms),
+                zenoh=zenoh(3 + i),
+                actor_id=actor_id,
+                device=device,
+                actor_index=i,
+                n_actors=len(self.s.devices),
             )
+            children.append((actor_id, "actor", settings))
+        return children
+
+    def start(self, children: list[tuple[str, str, BaseSettings]]) -> None:
+        (self.folder / "logs").mkdir(parents=True, exist_ok=True)
+        for name, role, settings in children:
+            self._spawn(name, role, to_argv(settings))
 
     def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
         targets = [c for c in self.children if c.role in roles and c.process.poll() is None]
@@ -320,7 +353,7 @@ class Progress:
         return sum(a.transitions_sent for a in self.actors.values())
 
 
-SESSION_FILES = ("parts", "logs", "rerun", "summary.json", "summary.md")
+SESSION_FILES = ("parts", "logs", "rerun", "summary.json", "summary.md", "settings.json")
 
 
 def archive_session(folder: Path) -> Path:
@@ -355,10 +388,13 @@ def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscript
     )
 
 
-def run_up(s: UpSettings) -> int:
-    """Run the whole system; return the exit code."""
+def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
+    """Run the whole system; return the exit code. ``sources``: where each setting came from."""
     configure_logging(s.log_level)
     fleet = Fleet(s)
+    ports = free_ports(s.host, 3 + len(s.devices))
+    endpoints = [f"tcp/{s.host}:{p}" for p in ports]
+    children = fleet.plan(endpoints)  # every child's settings validated before anything starts
     if (fleet.folder / "parts").exists() and not s.resume:
         raise ConfigError(
             f"{fleet.folder} already holds a run; choose another --out / --run-id, or pass --resume to continue it"
@@ -366,8 +402,9 @@ def run_up(s: UpSettings) -> int:
     if s.resume and (fleet.folder / "parts").exists():
         archive_session(fleet.folder)
     fleet.folder.mkdir(parents=True, exist_ok=True)
-    ports = free_ports(s.host, 3 + len(s.devices))
-    endpoints = [f"tcp/{s.host}:{p}" for p in ports]
+    settings_record = record("up", Loaded(s, sources or {}))
+    settings_record["processes"] = {name: record(role, Loaded(c))["settings"] for name, role, c in children}
+    write_json_atomic(fleet.folder / "settings.json", settings_record)
     signal.signal(signal.SIGINT, lambda *_: fleet.stop.set())
     signal.signal(signal.SIGTERM, lambda *_: fleet.stop.set())
     keys = Keys(fleet.run_id)
@@ -386,7 +423,7 @@ def run_up(s: UpSettings) -> int:
     with ZenohTransport(zenoh_config("peer", listen=[endpoints[0]])) as transport:
         actor_sub = transport.subscribe(keys.actor_stats_all())
         learner_sub = transport.subscribe(keys.learner_stats())
-        fleet.start(endpoints)
+        fleet.start(children)
         last_print = 0.0
         try:
             while not fleet.stop.wait(0.25):
@@ -442,13 +479,13 @@ def run_up(s: UpSettings) -> int:
     return code
 
 
-class SummarizeSettings(BaseSettings):
+class SummarizeSettings(CommandSettings):
     """Merge the per-process parts of a run folder into summary.json and summary.md."""
 
-    model_config = SettingsConfigDict(env_prefix="MODEC_SUMMARIZE_", extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="MODEC_SUMMARIZE_")
 
     out: Path = Field(description="the run folder (it holds parts/ from each process)")
-    run_id: str = Field(default="", description="run id to record (default: the folder's name)")
+    run_id: str = Field(default="", description="run id to record; empty means the folder's name")
 
 
 def run_summarize(s: SummarizeSettings) -> int:

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from modec.runtime import run_process
+from modec.sources import Loaded
 from services.budget.service import BudgetService
 from services.budget.settings import BudgetSettings
 
 
-def run(settings: BudgetSettings) -> int:
-    instance = "main"
-    return run_process(settings, "budget", instance, BudgetService)
+def run(loaded: Loaded[BudgetSettings] | BudgetSettings) -> int:
+    loaded = loaded if isinstance(loaded, Loaded) else Loaded(loaded)
+    return run_process(loaded, "budget", "main", BudgetService)

@@ -30,7 +30,7 @@ class BudgetService:
         self.requests_rejected = 0
 
     def preset_for(self, actor_id: str, device: str) -> str:
-        presets = self.settings.presets
+        presets = self.settings.budget_presets
         name = presets.get(actor_id) or presets.get(device) or DEFAULT_PRESET_BY_DEVICE.get(device)
         if name is None:
             raise WireError(f"no budget preset for device {device!r}")

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from modec.runtime import run_process
+from modec.sources import Loaded
 from services.learner.service import LearnerService
 from services.learner.settings import LearnerSettings
 
 
-def run(settings: LearnerSettings) -> int:
-    instance = "main"
-    return run_process(settings, "learner", instance, LearnerService)
+def run(loaded: Loaded[LearnerSettings] | LearnerSettings) -> int:
+    loaded = loaded if isinstance(loaded, Loaded) else Loaded(loaded)
+    return run_process(loaded, "learner", "main", LearnerService)

@@ -16,7 +16,6 @@ from modec.ingest import Ingest, stream_of
 from modec.keys import Keys, actor_id_of
 from modec.policies import EnvSpec, Schedule, get_builder
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
-from modec.sac.config import SACConfig
 from modec.sac.replay import ReplayBuffer
 from modec.telemetry import Telemetry, entity
 from modec.transport import Sample, Subscription, Transport
@@ -36,7 +35,7 @@ class LearnerService:
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed)
-        self.config = SACConfig.preset(settings.sac_preset)
+        self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks)
         builder = get_builder(settings.policy)
         self.spec = builder.spec(self.env, settings.net)
@@ -102,32 +101,37 @@ class LearnerService:
             "received_by_stream": dict(self.ingest.received_by_stream),
             "next_seq": dict(self.ingest.next_seq),
             "granted": dict(self.credits.granted),
-            "sac_preset": self.s.sac_preset,
-            "policy": self.s.policy,
-            "obs_dim": self.env.obs_dim,
-            "net": self.s.net.model_dump(mode="json"),
+            **self._identity(),
             "replay_total_added": self.replay.total_added,
         }
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self.replay.save(self.checkpoint_dir / "replay.npz")
         save_checkpoint(self.checkpoint_dir, tensors, meta)
 
+    def _identity(self) -> dict:
+        """What a checkpoint must agree on with the learner that resumes from it."""
+        return {
+            "policy": self.s.policy,
+            "obs_dim": self.env.obs_dim,
+            "net": self.s.net.model_dump(mode="json"),
+            "sac": self.config.model_dump(mode="json"),
+        }
+
     def _resume(self) -> None:
         loaded = load_checkpoint(self.checkpoint_dir)
         if loaded is None:
             return
         tensors, meta = loaded
-        ours = {
-            "obs_dim": self.env.obs_dim,
-            "policy": self.s.policy,
-            "sac_preset": self.s.sac_preset,
-            "net": self.s.net.model_dump(mode="json"),
-        }
-        for name, value in ours.items():
-            if meta.get(name) != value:
+        for name, value in self._identity().items():
+            theirs = meta.get(name)
+            if theirs != value:
+                if isinstance(value, dict) and isinstance(theirs, dict):  # name the fields that differ
+                    differ = sorted(k for k in value.keys() | theirs.keys() if value.get(k) != theirs.get(k))
+                    theirs = {k: theirs.get(k) for k in differ}
+                    value = {k: value.get(k) for k in differ}
                 raise ConfigError(
-                    f"the checkpoint in {self.checkpoint_dir} was made with {name}={meta.get(name)!r}, this learner "
-                    f"has {value!r}; use the same settings (tasks, policy, sac_preset, net), another --out, "
+                    f"the checkpoint in {self.checkpoint_dir} was made with {name}={theirs!r}, this learner "
+                    f"has {value!r}; use the same settings (tasks, policy, net, sac), another --out, "
                     "or --no-resume"
                 )
         if "learner" not in meta:

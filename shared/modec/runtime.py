@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 from modec.files import write_json_atomic
 from modec.settings import RunSettings, ServiceSettings
+from modec.sources import Loaded, record
 from modec.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
 from modec.transport import Transport, ZenohTransport, zenoh_config
 
@@ -49,16 +50,20 @@ class Service(Protocol):
 
 
 def run_process(
-    settings: ServiceSettings,
+    loaded: Loaded[ServiceSettings],
     service: str,
     instance: str,
     build: Callable[[Any, Transport, Telemetry], Service],
 ) -> int:
     """The process shell of a service: logging, signals, Zenoh, Rerun, run, summary part, exit code.
 
-    The summary part goes to ``<run folder>/parts/<service>-<instance>.json``.
+    The process's effective settings and their sources go to
+    ``<run folder>/settings/<service>-<instance>.json``, its summary part to
+    ``<run folder>/parts/<service>-<instance>.json``.
     """
+    settings = loaded.settings
     configure_logging(settings.log_level)
+    write_json_atomic(settings.folder / "settings" / f"{service}-{instance}.json", record(service, loaded))
     stop = threading.Event()
     stop_on_signals(stop)
     telemetry = open_telemetry(settings, service, instance)

@@ -1,57 +1,32 @@
-"""Settings shared by every service: run identity, output folder, Zenoh and Rerun."""
+"""Settings, each declared once, in groups that the commands compose.
+
+* :class:`RunSettings` (every process): run identity, output folder, seed, logging, Rerun;
+  :class:`ServiceSettings` adds the Zenoh session of a service process.
+* Mixins shared by several commands, declared here once: :class:`ExperimentSettings` (policy,
+  tasks, network: actor, learner and ``up``), :class:`TrainingSettings` (the SAC preset and its
+  hyper-parameters: learner and ``up``), :class:`ConstraintSettings` (budget specs: budget service
+  and ``up``), :class:`FleetModeSettings` (realtime, flow control: actor and ``up``),
+  :class:`RunLengthSettings` (steps per actor).
+* Service-only tunables live beside their service (``services/<name>/settings.py``); ``modec up``
+  nests them under the service's name (``--learner.credit-chunk``).
+
+Models never read the environment by themselves: :mod:`modec.sources` loads a command's settings
+from the command line, the environment and ``--config``, in that order of precedence.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from modec.keys import check_chunk
+from modec.policies import available
+from modec.policies.networks import ModularNetConfig
+from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
 from modec.transport import Mode
-
-
-class ZenohSettings(BaseModel):
-    """How this process joins the Zenoh network."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    mode: Mode = Field(default="peer", description="peer (embedded default), client (to a router) or router")
-    listen: list[str] = Field(default_factory=list, description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
-    connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
-
-
-class RunSettings(BaseSettings):
-    """Identity and outputs of the run a process belongs to."""
-
-    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", frozen=True)
-
-    run_id: str = Field(default="default", description="run id: Zenoh key prefix and Rerun recording id")
-    out: Path | None = Field(default=None, description="run folder (default runs/<run_id>)")
-    seed: int = Field(default=0, ge=0, description="master seed")
-    rerun_url: str | None = Field(
-        default=None,
-        description="stream to a Rerun viewer (rerun+http://host:9876/proxy) instead of .rrd files",
-    )
-    rerun: bool = Field(default=True, description="log to Rerun at all")
-
-    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
-
-    @field_validator("run_id")
-    @classmethod
-    def _run_id(cls, value: str) -> str:
-        return check_chunk(value, "run_id")
-
-    @property
-    def folder(self) -> Path:
-        return self.out if self.out is not None else Path("runs") / self.run_id
-
-
-class ServiceSettings(RunSettings):
-    """A service's run identity plus how it joins the Zenoh network (each service extends it)."""
-
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
 
 
 def check_tasks(value: str) -> str:
@@ -70,8 +45,6 @@ def check_policy(value: str) -> str:
 
 
 def check_sac_preset(value: str) -> str:
-    from modec.sac.config import SACConfig
-
     SACConfig.preset(value)
     return value
 
@@ -96,3 +69,126 @@ PolicyName = Annotated[str, AfterValidator(check_policy)]
 SacPreset = Annotated[str, AfterValidator(check_sac_preset)]
 DeviceName = Annotated[str, AfterValidator(check_device)]
 BudgetPresetName = Annotated[str, AfterValidator(check_budget_preset)]
+Resample = Literal["step", "episode"]
+
+DEVICE_CHOICES = "nano, xavier, orin, host"
+
+
+class ZenohSettings(BaseModel):
+    """How this process joins the Zenoh network."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Mode = Field(default="peer", description="peer (embedded default), client (to a router) or router")
+    listen: list[str] = Field(default=[], description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
+    connect: list[str] = Field(default=[], description="endpoints to connect to")
+
+
+class CommandSettings(BaseSettings):
+    """Base of every command's settings: frozen, unknown keys refused, no hidden sources."""
+
+    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", frozen=True)
+
+    config: Path | None = Field(
+        default=None, description="TOML file of settings, same keys as the options (the command line wins)"
+    )
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # modec.sources.load reads the command line, the environment and --config; a model built
+        # in code takes only what it is given
+        return (init_settings,)
+
+
+class RunSettings(CommandSettings):
+    """Identity and outputs of the run a process belongs to."""
+
+    run_id: str = Field(default="default", description="run id: Zenoh key prefix and Rerun recording id")
+    out: Path | None = Field(default=None, description="run folder; none means runs/<run_id>")
+    seed: int = Field(default=0, ge=0, description="master seed")
+    rerun_url: str | None = Field(
+        default=None,
+        description="stream to a Rerun viewer (rerun+http://host:9876/proxy) instead of .rrd files",
+    )
+    rerun: bool = Field(default=True, description="log to Rerun at all")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
+
+    @field_validator("run_id")
+    @classmethod
+    def _run_id(cls, value: str) -> str:
+        return check_chunk(value, "run_id")
+
+    @property
+    def folder(self) -> Path:
+        return self.out if self.out is not None else Path("runs") / self.run_id
+
+
+class ServiceSettings(RunSettings):
+    """A service's run identity plus how it joins the Zenoh network (each service extends it)."""
+
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
+
+
+class ExperimentSettings(BaseModel):
+    """What is trained on what: the same in the actors and the learner."""
+
+    policy: PolicyName = Field(default="static", description=f"policy: {', '.join(available())}")
+    tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
+    net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
+
+
+class TrainingSettings(BaseModel):
+    """How the learner trains: a SAC preset, and any of its hyper-parameters overridden."""
+
+    PRESET_GROUPS: ClassVar[dict[str, str]] = {"sac": "sac_preset"}
+
+    sac_preset: SacPreset = Field(
+        default=DEFAULT_PRESET,
+        description=f"SAC preset, the starting point of every --sac.* setting: {', '.join(PRESETS)}",
+    )
+    sac: SACConfig = Field(default_factory=SACConfig, description="SAC hyper-parameters (defaults: the preset's)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset_under_overrides(cls, data: Any) -> Any:
+        """``sac`` given as a (partial) mapping is laid over the chosen preset."""
+        if not isinstance(data, dict) or isinstance(data.get("sac"), SACConfig):
+            return data
+        preset = SACConfig.preset(str(data.get("sac_preset", DEFAULT_PRESET)))
+        overrides = data.get("sac") or {}
+        if not isinstance(overrides, dict):
+            return data  # let validation name the problem
+        return {**data, "sac": {**preset.model_dump(), **overrides}}
+
+
+class ConstraintSettings(BaseModel):
+    """The inference-time constraints each actor gets (DESIGN decision 5)."""
+
+    budget_presets: dict[str, BudgetPresetName] = Field(
+        default={},
+        description='budget preset per device or actor id, e.g. {"orin": "orin-10-2"}; unnamed actors: per device',
+    )
+    resample: Resample = Field(default="step", description="draw a new constraint every step or every episode")
+    resample_by: dict[str, Resample] = Field(
+        default={}, description='resampling per device or actor id, e.g. {"nano": "episode"}'
+    )
+
+
+class FleetModeSettings(BaseModel):
+    """How actors pace themselves."""
+
+    realtime: bool = Field(
+        default=False, description="pace actors to their emulated clock (one control period = the constraint)"
+    )
+    flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
+
+
+class RunLengthSettings(BaseModel):
+    steps: int = Field(default=20000, ge=1, description="environment steps per actor, then stop")

@@ -13,6 +13,7 @@ import pytest
 import yaml
 from pydantic import BaseModel
 
+from modec.sources import load
 from services.cli import COMMANDS, SETTINGS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,21 +51,22 @@ def test_compose_has_router_budget_learner_and_three_actors() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(MODEC_SERVICES))
-def test_service_runs_a_real_modec_command_with_real_settings(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_service_runs_a_real_modec_command_with_real_settings(name: str) -> None:
     svc = MODEC_SERVICES[name]
     command = svc["command"]
     assert command[0] == "modec" and command[1] in COMMANDS
     settings_cls = SETTINGS[command[1]]
     prefix = settings_cls.model_config["env_prefix"]
-    for var in list(__import__("os").environ):
-        if var.startswith("MODEC_"):
-            monkeypatch.delenv(var)
+    environ = {}
     for var, value in svc["environment"].items():
         assert var.startswith(prefix), f"{name}: {var} does not start with {prefix}"
         path = var[len(prefix) :].lower().split("__")
         assert setting_exists(settings_cls, path), f"{name}: {var} names no setting of {settings_cls.__name__}"
-        monkeypatch.setenv(var, resolve(value))
-    settings = settings_cls()  # validates every value
+        environ[var] = resolve(value)
+    loaded = load(settings_cls, [], environ=environ)  # validates every value, as `modec <command>` does
+    settings = loaded.settings
+    assert loaded.sources["zenoh.mode"] == f"env:{prefix}ZENOH__MODE"
+    assert loaded.sources["zenoh.listen"] == "default"
     assert settings.zenoh.mode == "client"
     assert settings.zenoh.connect == ["tcp/zenoh-router:7447"]
     assert settings.run_id == "compose"

@@ -39,7 +39,7 @@ def test_top_level_help_lists_every_command() -> None:
         (["actor", "--device", "tpu"], "unknown device 'tpu'"),
         (["actor", "--actor-id", "x y"], "actor_id 'x y'"),
         (["learner", "--zenoh.mode", "bogus"], "bad setting 'zenoh.mode'"),
-        (["budget", "--presets", '{"orin": "nope"}'], "unknown budget preset 'nope'"),
+        (["budget", "--budget-presets", '{"orin": "nope"}'], "unknown budget preset 'nope'"),
     ],
 )
 def test_bad_settings_stop_the_start_with_a_message(
@@ -64,3 +64,30 @@ def test_up_refuses_a_folder_that_holds_a_run(tmp_path, capsys) -> None:
 def test_up_checks_that_budget_preset_keys_name_devices(capsys) -> None:
     assert main(["up", "--devices", "orin", "--budget-presets", '{"nano": "nano-36-8"}']) == 2
     assert "neither a device nor an actor id" in capsys.readouterr().err
+
+
+def option_blocks(help_text: str) -> dict[str, str]:
+    """Each option's help, joined over its wrapped lines, by its first flag."""
+    blocks: dict[str, str] = {}
+    current = None
+    for line in help_text.splitlines():
+        if line.startswith("  --") or line.startswith("  -h"):
+            current = line.split()[0].rstrip(",")
+            blocks[current] = line
+        elif current and line.startswith("    "):
+            blocks[current] += " " + line.strip()
+        else:
+            current = None
+    return blocks
+
+
+def test_up_help_prints_each_default_once_and_lists_the_choices() -> None:
+    result = subprocess.run([*MODEC, "up", "--help"], capture_output=True, text=True, timeout=120)
+    blocks = option_blocks(result.stdout)
+    assert {"--sac.batch-size", "--learner.credit-chunk", "--actor.transition-batch", "--net.hidden"} <= set(blocks)
+    for flag, text in blocks.items():
+        words = " ".join(text.split()).replace(flag, "")
+        assert words.count("default") <= 1, f"{flag} states its default more than once: {text}"
+    assert "static" in blocks["--policy"]
+    assert "nano, xavier, orin, host" in blocks["--devices"]
+    assert "paper, small, tiny" in blocks["--sac-preset"]

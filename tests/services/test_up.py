@@ -13,7 +13,16 @@ from pathlib import Path
 from conftest import wait_until
 
 MODEC = [sys.executable, "-m", "services.cli"]
-SMALL = ["--tasks", "reach-v3,button-press-v3", "--sac-preset", "tiny", "--transition-batch", "16"]
+SMALL = [
+    "--tasks",
+    "reach-v3,button-press-v3",
+    "--sac-preset",
+    "tiny",
+    "--sac.batch-size",
+    "16",
+    "--actor.transition-batch",
+    "16",
+]
 
 
 def processes_of(run_id: str) -> list[int]:
@@ -71,6 +80,17 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert set(learner["policy_lag"]) == {"mean", "max"}
     assert summary["budget"]["samples_sent"] >= 300
     assert summary["transitions_lost"] == 0
+    # the learner trains with the preset and the settings laid over it
+    assert learner["sac"]["batch_size"] == 16 and learner["sac"]["replay_ratio"] == 0.5  # tiny's ratio
+    assert learner["schedules"]["sac"]["batch_size"] == 16
+    settings = json.loads((out / "settings.json").read_text())
+    assert settings["command"] == "up" and settings["settings"]["steps"] == 150
+    assert settings["sources"]["steps"] == "cli" and settings["sources"]["sac.batch_size"] == "cli"
+    assert settings["sources"]["sac.replay_ratio"] == "preset:tiny"
+    assert settings["sources"]["seed"] == "default"
+    assert settings["processes"]["orin-0"]["actor_id"] == "orin-0"
+    assert settings["processes"]["orin-0"]["transition_batch"] == 16
+    assert settings["processes"]["learner"]["sac"]["batch_size"] == 16
     assert "| orin-0 | orin | 150 |" in (out / "summary.md").read_text()
     assert "| orin-0 | orin | 150 |" in result.stdout  # the summary table is printed too
     rrds = sorted(p.name for p in (out / "rerun").glob("*.rrd"))

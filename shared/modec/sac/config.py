@@ -8,7 +8,11 @@ from modec.errors import ConfigError
 
 
 class SACConfig(BaseModel):
-    """Hyper-parameters of the SAC learner. Out-of-range values raise ConfigError."""
+    """Hyper-parameters of the SAC learner. Out-of-range values raise ConfigError.
+
+    The field defaults are the ``small`` preset, the default one: a preset is a starting point
+    that single settings (``--sac.batch-size 64``) override.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -19,15 +23,16 @@ class SACConfig(BaseModel):
     alpha_lr: float = Field(3e-4, description="Adam learning rate of the entropy temperature")
     init_alpha: float = Field(1.0, description="initial entropy temperature alpha (> 0)")
     target_entropy: float | None = Field(
-        None, description="entropy the temperature steers towards; None means -action_dim"
+        None, description="entropy the temperature steers towards; null means -action_dim"
     )
-    batch_size: int = Field(256, description="transitions per gradient update (the minibatch)")
-    buffer_size: int = Field(1_000_000, description="replay buffer capacity in transitions")
-    learning_starts: int = Field(5_000, description="env steps in the buffer before updates start")
-    replay_ratio: float = Field(1.0, description="gradient updates per collected env step (> 0; 1/12 in the seed)")
+    batch_size: int = Field(128, description="transitions per gradient update (the minibatch)")
+    buffer_size: int = Field(100_000, description="replay buffer capacity in transitions")
+    learning_starts: int = Field(1_000, description="env steps in the buffer before updates start")
+    replay_ratio: float = Field(0.25, description="gradient updates per collected env step (> 0; 1/12 in the seed)")
     critic_hidden: tuple[int, ...] = Field((256, 256), description="hidden widths of each critic")
-    weights_every: int = Field(1, description="publish actor weights every K updates")
-    checkpoint_every: int = Field(10_000, description="write a checkpoint every K updates; 0 = only at the end")
+    # ~2 versions/s at this CPU's update rate; each is ~1.7 MB
+    weights_every: int = Field(25, description="publish actor weights every K updates")
+    checkpoint_every: int = Field(5_000, description="write a checkpoint every K updates; 0 = only at the end")
 
     @model_validator(mode="after")
     def _check(self) -> SACConfig:
@@ -81,25 +86,13 @@ PRESETS: dict[str, SACConfig] = {
         critic_lr=1e-4,
         alpha_lr=1e-4,
         batch_size=60,
-        buffer_size=100_000,
         learning_starts=5_000,
         replay_ratio=1 / 12,
-        critic_hidden=(256, 256),
         weights_every=100,
+        checkpoint_every=10_000,
     ),
     # Sized for a 2-core CPU: one update costs several actor steps, so update less than once a step.
-    "small": SACConfig(
-        actor_lr=3e-4,
-        critic_lr=3e-4,
-        alpha_lr=3e-4,
-        batch_size=128,
-        buffer_size=100_000,
-        learning_starts=1_000,
-        replay_ratio=0.25,
-        critic_hidden=(256, 256),
-        weights_every=25,  # ~2 versions/s at this CPU's update rate; each is ~1.7 MB
-        checkpoint_every=5_000,
-    ),
+    "small": SACConfig(),
     # For tests: everything small and frequent.
     "tiny": SACConfig(
         actor_lr=1e-3,
@@ -114,3 +107,5 @@ PRESETS: dict[str, SACConfig] = {
         checkpoint_every=0,
     ),
 }
+
+DEFAULT_PRESET = "small"
