@@ -6,7 +6,7 @@ import logging
 import threading
 from collections import Counter
 
-from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, get_preset
+from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, parse_spec
 from modec.errors import WireError
 from modec.keys import Keys
 from modec.telemetry import Telemetry, entity
@@ -28,6 +28,9 @@ class BudgetService:
         self._lock = threading.Lock()
         self.samples_sent: Counter[str] = Counter()
         self.requests_rejected = 0
+        # every spec parsed once, at start (a trace file is read here, not per request)
+        specs = {**DEFAULT_PRESET_BY_DEVICE, **settings.budget_presets}
+        self._constraints = {spec: parse_spec(spec) for spec in specs.values()}
 
     def preset_for(self, actor_id: str, device: str) -> str:
         presets = self.settings.budget_presets
@@ -49,10 +52,10 @@ class BudgetService:
             with self._lock:
                 if request.actor_id not in self._streams:
                     name = self.preset_for(request.actor_id, request.device)
-                    stream = ConstraintStream(get_preset(name), self.settings.seed, request.actor_id)
+                    stream = ConstraintStream(self._constraints[name], self.settings.seed, request.actor_id)
                     mode = self.resample_for(request.actor_id, request.device)
                     self._streams[request.actor_id] = (name, stream, mode)
-                    log.info("actor %s (%s) gets preset %s", request.actor_id, request.device, name)
+                    log.info("actor %s (%s) gets budget spec %s", request.actor_id, request.device, name)
                 name, stream, mode = self._streams[request.actor_id]
             values = stream.take(request.start_seq, request.count, request.full_latency_ms)
             with self._lock:

@@ -56,10 +56,10 @@ def check_device(value: str) -> str:
     return value
 
 
-def check_budget_preset(value: str) -> str:
-    from modec.budget import get_preset
+def check_budget_spec(value: str) -> str:
+    from modec.budget import parse_spec
 
-    get_preset(value)
+    parse_spec(value)
     return value
 
 
@@ -68,7 +68,7 @@ TaskSet = Annotated[str, AfterValidator(check_tasks)]
 PolicyName = Annotated[str, AfterValidator(check_policy)]
 SacPreset = Annotated[str, AfterValidator(check_sac_preset)]
 DeviceName = Annotated[str, AfterValidator(check_device)]
-BudgetPresetName = Annotated[str, AfterValidator(check_budget_preset)]
+BudgetSpec = Annotated[str, AfterValidator(check_budget_spec)]
 Resample = Literal["step", "episode"]
 
 DEVICE_CHOICES = "nano, xavier, orin, host"
@@ -171,9 +171,13 @@ class TrainingSettings(BaseModel):
 class ConstraintSettings(BaseModel):
     """The inference-time constraints each actor gets (DESIGN decision 5)."""
 
-    budget_presets: dict[str, BudgetPresetName] = Field(
+    budget_presets: dict[str, BudgetSpec] = Field(
         default={},
-        description='budget preset per device or actor id, e.g. {"orin": "orin-10-2"}; unnamed actors: per device',
+        description=(
+            "budget spec per device or actor id: a Table A.13 preset, normal:MEAN:STD[:LOW:HIGH] (clipped to "
+            "LOW..HIGH, else to MEAN +/- 2 STD), fixed:MS, uniform:LOW:HIGH or trace:PATH, in ms or with x "
+            'for fractions of the full latency; e.g. {"orin": "normal:9:3", "xavier": "fixed:16"}'
+        ),
     )
     resample: Resample = Field(default="step", description="draw a new constraint every step or every episode")
     resample_by: dict[str, Resample] = Field(

@@ -34,12 +34,13 @@ def test_top_level_help_lists_every_command() -> None:
         (["up", "--sac-preset", "huge"], "unknown SAC preset 'huge'"),
         (["up", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
         (["up", "--policy", "dsnet"], "policy 'dsnet' is not built yet"),
-        (["up", "--budget-presets", '{"orin": "orin-99"}'], "unknown budget preset 'orin-99'"),
+        (["up", "--budget-presets", '{"orin": "orin-99"}'], "unknown budget spec 'orin-99'"),
+        (["up", "--budget-presets", '{"orin": "normal:9"}'], "normal takes MEAN:STD[:LOW:HIGH]"),
         (["up", "--run-id", "a/b"], "run_id 'a/b'"),
         (["actor", "--device", "tpu"], "unknown device 'tpu'"),
         (["actor", "--actor-id", "x y"], "actor_id 'x y'"),
         (["learner", "--zenoh.mode", "bogus"], "bad setting 'zenoh.mode'"),
-        (["budget", "--budget-presets", '{"orin": "nope"}'], "unknown budget preset 'nope'"),
+        (["budget", "--budget-presets", '{"orin": "nope"}'], "unknown budget spec 'nope'"),
     ],
 )
 def test_bad_settings_stop_the_start_with_a_message(

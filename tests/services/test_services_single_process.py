@@ -253,3 +253,35 @@ def test_learner_clamps_a_wild_progress_report(tmp_path: Path) -> None:
         service._grant()
     grants = [decode(s.payload, Credits).granted_env_steps for s in credits_sub.drain()]
     assert grants and max(grants) <= 2 * service.s.credit_chunk
+
+
+def test_a_trace_is_replayed_per_episode_and_a_fixed_spec_every_step(tmp_path: Path) -> None:
+    trace = tmp_path / "trace.txt"
+    trace.write_text("# recorded constraints, ms\n8\n30\n")
+    bus = MemoryBus()
+    budget = BudgetSettings(
+        **settings(tmp_path),
+        budget_presets={"orin-0": f"trace:{trace}", "xavier": "fixed:16"},
+        resample_by={"orin-0": "episode"},
+    )
+    running_budget = Running(BudgetService(budget, MemoryTransport(bus), RecordingTelemetry()))
+    running_learner = Running(learner(tmp_path, bus))
+    orin, orin_telemetry = actor(tmp_path, bus, steps=150)  # three 50-step episodes
+    orin_summary = run_actor(orin)
+    xavier = ActorSettings(
+        **settings(tmp_path), actor_id="xavier-1", device="xavier", tasks=TASKS, steps=20, transition_batch=8, net=NET
+    )
+    xavier_telemetry = RecordingTelemetry()
+    xavier_summary = run_actor(ActorService(xavier, MemoryTransport(bus), xavier_telemetry))
+    running_learner.finish()
+    budget_summary = running_budget.finish()
+    constraints = [v for _, v in orin_telemetry.series["actor/orin-0/budget/constraint_ms"]]
+    assert constraints == [8.0] * 50 + [30.0] * 50 + [8.0] * 50  # one trace line per episode, looping
+    assert orin_summary["budget_default_steps"] == 0 and orin_summary["budget_preset"] == f"trace:{trace}"
+    # Orin's full network (12 ms) misses every 8 ms step and meets every 30 ms one
+    assert orin_summary["deadline_misses"] == 100
+    assert {v for _, v in xavier_telemetry.series["actor/xavier-1/budget/constraint_ms"]} == {16.0}
+    # a miss is a step whose charged latency exceeded its constraint (Xavier's full network: ~18 ms)
+    totals = [v for _, v in xavier_telemetry.series["actor/xavier-1/latency/total_ms"]]
+    assert xavier_summary["deadline_misses"] == sum(t > 16.0 for t in totals) >= 15
+    assert budget_summary["presets"] == {"orin-0": f"trace:{trace}", "xavier-1": "fixed:16"}

@@ -14,6 +14,7 @@ from modec.budget import (
     ConstraintDistribution,
     ConstraintStream,
     get_preset,
+    parse_spec,
 )
 from modec.errors import ConfigError
 
@@ -221,3 +222,80 @@ def test_stream_statistics_follow_the_preset() -> None:
 def test_relative_stream_scales_with_full_latency() -> None:
     stream = _stream(preset="host-0.8-0.1")
     assert (stream.take(0, 300, 20.0) == 2 * stream.take(0, 300, 10.0)).all()
+
+
+# --- budget specs: any constraint, not only the presets -------------------------------------------
+
+
+def stream_of(spec: str, full_latency_ms: float = 1.0, n: int = N_SAMPLES) -> np.ndarray:
+    return ConstraintStream(parse_spec(spec), seed=0, actor_id="orin-0").take(0, n, full_latency_ms)
+
+
+def test_a_preset_name_is_a_spec() -> None:
+    assert parse_spec("orin-10-2") is get_preset("orin-10-2")
+
+
+def test_normal_spec_clips_to_two_std_unless_told_and_can_be_set() -> None:
+    values = stream_of("normal:9:3")
+    assert values.min() == pytest.approx(3.0) and values.max() == pytest.approx(15.0)
+    assert values.mean() == pytest.approx(9.0, abs=0.1)
+    values = stream_of("normal:9:3:6:10")
+    assert values.min() == pytest.approx(6.0) and values.max() == pytest.approx(10.0)
+
+
+def test_fixed_and_uniform_specs() -> None:
+    assert set(stream_of("fixed:8", n=300).tolist()) == {8.0}
+    values = stream_of("uniform:8:16")
+    assert 8 <= values.min() < 8.05 and 15.95 < values.max() <= 16 and values.mean() == pytest.approx(12, abs=0.1)
+
+
+def test_relative_specs_scale_with_the_devices_full_latency() -> None:
+    assert set(stream_of("fixed:0.8x", full_latency_ms=12.5, n=10).tolist()) == {10.0}
+    values = stream_of("normal:0.9x:0.1x", full_latency_ms=20.0)
+    assert values.mean() == pytest.approx(18.0, abs=0.1) and values.max() == pytest.approx(22.0)
+    assert stream_of("uniform:0.5X:1x", full_latency_ms=10.0).max() <= 10.0
+
+
+def test_a_trace_is_replayed_in_order_and_loops(tmp_path) -> None:
+    path = tmp_path / "trace.txt"
+    path.write_text("# ms\n8\n\n10  # Table A.12\n12.5\n")
+    stream = ConstraintStream(parse_spec(f"trace:{path}"), seed=0, actor_id="a")
+    assert stream.take(0, 7, 1.0).tolist() == [8, 10, 12.5, 8, 10, 12.5, 8]
+    # any range, across the stream's internal blocks, is the trace at those positions
+    assert stream.take(254, 4, 1.0).tolist() == [[8, 10, 12.5][i % 3] for i in range(254, 258)]
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("normal:9", "normal takes MEAN:STD[:LOW:HIGH]"),
+        ("normal:9:3:1", "normal takes MEAN:STD[:LOW:HIGH]"),
+        ("normal:9:-3", "greater than or equal to 0"),
+        ("normal:9:3:12:6", "above high"),
+        ("normal:9x:3", "mixes ms and fractions"),
+        ("fixed:abc", "not one"),
+        ("fixed:0", "must be > 0"),
+        ("fixed:inf", "finite"),
+        ("uniform:16:8", "0 < LOW <= HIGH"),
+        ("gamma:2:3", "unknown budget spec"),
+        ("orin-99-1", "unknown budget spec"),
+        ("trace:/no/such/file.txt", "cannot read the trace"),
+    ],
+)
+def test_a_bad_spec_names_the_problem_and_the_accepted_forms(spec: str, message: str) -> None:
+    with pytest.raises(ConfigError, match="budget spec") as info:
+        parse_spec(spec)
+    assert message in str(info.value)
+    if "unknown" in message or "takes" in message:
+        assert "fixed:MS" in str(info.value) and "trace:PATH" in str(info.value) and "orin-10-2" in str(info.value)
+
+
+@pytest.mark.parametrize(("content", "line"), [("8\nfast\n", 2), ("8\n-1\n", 2), ("nan\n", 1)])
+def test_a_bad_trace_line_is_named(tmp_path, content: str, line: int) -> None:
+    path = tmp_path / "trace.txt"
+    path.write_text(content)
+    with pytest.raises(ConfigError, match=f"line {line} of"):
+        parse_spec(f"trace:{path}")
+    path.write_text("# nothing\n")
+    with pytest.raises(ConfigError, match="holds no constraint"):
+        parse_spec(f"trace:{path}")
