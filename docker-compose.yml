@@ -19,6 +19,7 @@ x-actor-env: &actor-env
   MODEC_ACTOR_N_ACTORS: "3"
   MODEC_ACTOR_STEPS: ${MODEC_STEPS:-4000}
   MODEC_ACTOR_TASKS: seed10
+  MODEC_ACTOR_RUN_ACTORS: &run-actors '["nano-0", "xavier-0", "orin-0"]'
 
 services:
   zenoh-router:
@@ -37,6 +38,7 @@ services:
       MODEC_BUDGET_ZENOH__MODE: client
       MODEC_BUDGET_ZENOH__CONNECT: '["tcp/zenoh-router:7447"]'
       MODEC_BUDGET_RESAMPLE: step
+      MODEC_BUDGET_RUN_ACTORS: *run-actors
     restart: unless-stopped
 
   learner:
@@ -50,6 +52,7 @@ services:
       MODEC_LEARNER_TASKS: seed10
       MODEC_LEARNER_SAC_PRESET: small
       MODEC_LEARNER_RESUME: "true"
+      MODEC_LEARNER_RUN_ACTORS: *run-actors
     restart: unless-stopped
 
   actor-nano:

@@ -1,4 +1,5 @@
-"""The ``modec`` command line: ``up``, ``actor``, ``learner``, ``budget``, ``bench``, ``summarize``.
+"""The ``modec`` command line: ``up``, ``actor``, ``learner``, ``budget``, ``bench``, ``summarize``,
+``view``.
 
 Every option is a settings field (``--help`` shows its one-line doc and its default); every
 option can also be given as an environment variable (``MODEC_UP_STEPS=2000``; nested:
@@ -22,6 +23,7 @@ from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
 from services.learner.settings import LearnerSettings
 from services.up import SummarizeSettings, UpSettings
+from services.view import ViewSettings
 
 
 def _up(loaded: Loaded) -> int:
@@ -54,6 +56,12 @@ def _bench(loaded: Loaded) -> int:
     return run_bench(loaded.settings)
 
 
+def _view(loaded: Loaded) -> int:
+    from services.view import run_view
+
+    return run_view(loaded.settings)
+
+
 def _summarize(loaded: Loaded) -> int:
     from services.up import run_summarize
 
@@ -74,6 +82,7 @@ COMMANDS: dict[str, Command] = {
     "budget": Command(BudgetSettings, _budget, "run the budget service"),
     "bench": Command(BenchSettings, _bench, "run the benchmark"),
     "summarize": Command(SummarizeSettings, _summarize, "merge a run folder's parts into its summary"),
+    "view": Command(ViewSettings, _view, "open a run's recording in the Rerun viewer"),
 }
 SETTINGS = {name: command.settings for name, command in COMMANDS.items()}
 

@@ -44,7 +44,6 @@ from modec.settings import (
     TrainingSettings,
 )
 from modec.sources import Loaded, record, to_argv
-from modec.telemetry import RerunTelemetry
 from modec.transport import Sample, Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode_or_none
 from modec.wire.models import ActorStats, LearnerStats
@@ -77,10 +76,14 @@ WIRED = {
     "n_actors": "the length of --devices",
     "zenoh": "every process gets its own loopback endpoint",
     "run_id": "set --run-id once at the top",
+    "run_actors": "the actor ids of --devices",
     "out": "set --out once at the top",
     "resume": "set --resume once at the top",
     "config": "give --config to modec up itself",
 }
+
+
+UP_OWN = frozenset({"run_id", "out", "resume", "config"})  # wired into the children from up's own
 
 
 class UpSettings(
@@ -166,7 +169,7 @@ class UpSettings(
             if "." in name:
                 group, rest = name.split(".", 1)
                 cls.refuse_keys({group: {rest: None}}, where)
-            elif name in WIRED and name not in cls.model_fields:
+            elif name in WIRED and name not in UP_OWN:
                 raise ConfigError(f"--{key} ({where}) is wired by modec up itself: {WIRED[name]}")
 
 
@@ -247,7 +250,7 @@ class Fleet:
             for name in cls.model_fields
             if name in type(s).model_fields and name not in WIRED and name not in SERVICE_GROUPS
         }
-        wired = {"run_id": self.run_id, "out": self.folder, **wired}
+        wired = {"run_id": self.run_id, "out": self.folder, "run_actors": self.actor_ids, **wired}
         return cls(**shared, **getattr(s, group).model_dump(), **wired)
 
     def _spawn(self, name: str, role: str, args: list[str]) -> None:
@@ -408,10 +411,11 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: fleet.stop.set())
     signal.signal(signal.SIGTERM, lambda *_: fleet.stop.set())
     keys = Keys(fleet.run_id)
-    settings_for_telemetry = s.model_copy(update={"run_id": fleet.run_id, "out": fleet.folder})
+    # up's own file carries the same blueprint as every child's
+    settings_for_telemetry = s.model_copy(
+        update={"run_id": fleet.run_id, "out": fleet.folder, "run_actors": fleet.actor_ids}
+    )
     telemetry = open_telemetry(settings_for_telemetry, "up", "main")
-    if isinstance(telemetry, RerunTelemetry):
-        telemetry.send_blueprint(fleet.actor_ids)
     print(
         f"modec up: run {fleet.run_id} -> {fleet.folder} ({len(s.devices)} actors x {s.steps} steps)",
         flush=True,

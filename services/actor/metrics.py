@@ -1,13 +1,16 @@
-"""Per-step actor metrics, buffered and sent to telemetry as columns."""
+"""Per-step actor metrics, buffered and sent to telemetry as columns (paths: modec.dashboard)."""
 
 from __future__ import annotations
 
-from collections import defaultdict
+import time
+from collections import defaultdict, deque
 
 import numpy as np
 
+from modec.dashboard import MISS_RATE_WINDOW, actor_paths, actor_styles
+from modec.devices import COMPONENTS
 from modec.rollout import StepRecord
-from modec.telemetry import Telemetry, entity
+from modec.telemetry import Telemetry
 
 
 class ActorMetrics:
@@ -15,37 +18,51 @@ class ActorMetrics:
 
     def __init__(self, telemetry: Telemetry, actor_id: str) -> None:
         self.telemetry, self.actor_id = telemetry, actor_id
-        self._columns: dict[str, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
+        self.paths = actor_paths(actor_id)
+        telemetry.style(actor_styles(actor_id))
+        # path -> (env steps, values, wall times)
+        self._columns: dict[str, tuple[list[int], list[float], list[float]]] = defaultdict(lambda: ([], [], []))
+        self._recent_misses: deque[bool] = deque(maxlen=MISS_RATE_WINDOW)
         self.total_latency_ms: list[float] = []
         self.weight_apply_ms: dict[int, float] = {}  # pushed version -> publish-to-apply delay
         self.weight_applied_at: dict[int, float] = {}  # pushed version -> unix time applied
 
-    def _add(self, group: str, metric: str, step: int, value: float) -> None:
-        steps, values = self._columns[entity("actor", self.actor_id, group, metric)]
+    def _add(self, metric: str, step: int, value: float, now: float) -> None:
+        steps, values, times = self._columns[self.paths[metric]]
         steps.append(step)
         values.append(value)
+        times.append(now)
 
     def record(self, r: StepRecord) -> None:
-        for component, value in r.latency.as_dict().items():
-            self._add("latency", f"{component}_ms", r.env_step, value)
-        self._add("budget", "constraint_ms", r.env_step, r.constraint_ms)
-        self._add("budget", "deadline_miss", r.env_step, float(r.deadline_miss))
-        self._add("budget", "executed_fraction", r.env_step, r.executed_fraction)
+        now = time.time()
+        latency = r.latency.as_dict()
+        stacked = 0.0
+        for component in COMPONENTS:
+            stacked += latency[component]
+            self._add(f"stack_{component}", r.env_step, stacked, now)
+            self._add(f"{component}_ms", r.env_step, latency[component], now)
+        self._add("constraint_ms", r.env_step, r.constraint_ms, now)
+        if r.deadline_miss:  # marked where it happens: at the latency that missed
+            self._add("deadline_miss", r.env_step, r.latency.total_ms, now)
+        self._recent_misses.append(r.deadline_miss)
+        self._add("miss_rate", r.env_step, sum(self._recent_misses) / len(self._recent_misses), now)
+        self._add("executed_fraction", r.env_step, r.executed_fraction, now)
         self.total_latency_ms.append(r.latency.total_ms)
 
     def episode_end(self, env_step: int, episode_return: float, success: bool) -> None:
-        self._add("episode", "return", env_step, episode_return)
-        self._add("episode", "success", env_step, float(success))
+        now = time.time()
+        self._add("episode_return", env_step, episode_return, now)
+        self._add("success", env_step, float(success), now)
 
     def weights_applied(self, env_step: int, version: int, delay_ms: float, applied_at: float) -> None:
-        self._add("weights", "policy_version", env_step, version)
-        self._add("weights", "apply_delay_ms", env_step, delay_ms)
+        self._add("weights_version", env_step, version, applied_at)
+        self._add("weights_apply_delay_ms", env_step, delay_ms, applied_at)
         self.weight_apply_ms[version] = delay_ms
         self.weight_applied_at[version] = applied_at
 
     def flush(self) -> None:
-        for path, (steps, values) in self._columns.items():
-            self.telemetry.columns(path, "env_step", steps, values)
+        for path, (steps, values, times) in self._columns.items():
+            self.telemetry.columns(path, "env_step", steps, values, times)
         self._columns.clear()
 
     def latency_percentiles(self) -> dict[str, float]:

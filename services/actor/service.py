@@ -140,6 +140,8 @@ class ActorService:
         batch = self.batcher.take()
         if batch is not None:
             self.transport.put(self.keys.transitions(self.s.actor_id), encode(batch))
+            if not self.transitions_sent:
+                log.info("actor %s sent its first %d transitions", self.s.actor_id, batch.size)
             self.transitions_sent += batch.size
 
     def _publish_stats(self, done: bool) -> None:

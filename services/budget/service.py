@@ -7,9 +7,10 @@ import threading
 from collections import Counter
 
 from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, parse_spec
+from modec.dashboard import Style, actor_color, budget_samples_path
 from modec.errors import WireError
 from modec.keys import Keys
-from modec.telemetry import Telemetry, entity
+from modec.telemetry import Telemetry
 from modec.transport import Transport
 from modec.wire.codec import decode, encode
 from modec.wire.models import BudgetChunk, BudgetRequest
@@ -28,6 +29,7 @@ class BudgetService:
         self._lock = threading.Lock()
         self.samples_sent: Counter[str] = Counter()
         self.requests_rejected = 0
+        self._styled: set[str] = set()
         # every spec parsed once, at start (a trace file is read here, not per request)
         specs = {**DEFAULT_PRESET_BY_DEVICE, **settings.budget_presets}
         self._constraints = {spec: parse_spec(spec) for spec in specs.values()}
@@ -83,7 +85,11 @@ class BudgetService:
             while not stop.wait(self.settings.stats_every_s):
                 tick += 1
                 for actor_id, count in list(self.samples_sent.items()):
-                    self.telemetry.scalar(entity("budget", "main", "samples", actor_id), count, {"budget_tick": tick})
+                    path = budget_samples_path(actor_id)
+                    if path not in self._styled:
+                        self.telemetry.style({path: Style(f"{actor_id} (samples)", actor_color(actor_id))})
+                        self._styled.add(path)
+                    self.telemetry.scalar(path, count, {"budget_tick": tick})
         finally:
             token.close()
             queryable.close()

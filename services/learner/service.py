@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from modec.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
 from modec.errors import ConfigError
 from modec.flow_control import CreditController, TrainingPlan, progress_of
 from modec.ingest import Ingest, stream_of
@@ -17,7 +18,7 @@ from modec.keys import Keys, actor_id_of
 from modec.policies import EnvSpec, Schedule, get_builder
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.replay import ReplayBuffer
-from modec.telemetry import Telemetry, entity
+from modec.telemetry import Telemetry
 from modec.transport import Sample, Subscription, Transport
 from modec.weights import policy_state_bytes
 from modec.wire.codec import decode_or_none, encode
@@ -38,6 +39,8 @@ class LearnerService:
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks)
         builder = get_builder(settings.policy)
+        self.figures = builder.figures
+        telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
         # the learner owns its copy of the acting network (what gets trained and published)
         self.learner = builder.make_learner(self.env, settings.net, self.config, settings.seed)
@@ -82,6 +85,8 @@ class LearnerService:
         )
         payload = encode(weights)
         self.published_at[self.version] = weights.published_at
+        times = {"learner_step": self.updates, "policy_version": self.version}
+        self.telemetry.scalar(LEARNER_WEIGHTS_VERSION, self.version, times)
         with self._weights_lock:
             self._weights_payload = payload
         self.transport.put(self.keys.weights(), payload)
@@ -205,9 +210,10 @@ class LearnerService:
         self._update_seconds += time.perf_counter() - started
         if self.learner.done(schedule.name) % log_every == 0:
             times = {"learner_step": self.updates, "policy_version": self.version}
+            plots = self.figures.get(schedule.name, {})
             for name, value in info.items():
-                group = "loss" if name.endswith("_loss") else "train"
-                self.telemetry.scalar(entity("learner", "main", f"{schedule.name}/{group}", name), value, times)
+                plot, _unit = plots.get(name, ("other", ""))
+                self.telemetry.scalar(learner_figure_path(schedule.name, plot, name), value, times)
         if self.updates % self.learner.weights_every == 0:
             self.version += 1
             self._publish_weights()
@@ -267,10 +273,10 @@ class LearnerService:
     def _log_system(self, seconds: float, updates: int) -> None:
         rate = updates / seconds if seconds > 0 else 0.0
         times = {"learner_step": self.updates, "policy_version": self.version}
-        self.telemetry.scalar(entity("learner", "main", "system", "updates_per_s"), rate, times)
-        self.telemetry.scalar(entity("learner", "main", "system", "policy_lag_mean"), self.ingest.lag_mean(), times)
-        self.telemetry.scalar(entity("learner", "main", "system", "replay_size"), len(self.replay), times)
-        self.telemetry.scalar(entity("learner", "main", "system", "transitions_received"), self.ingest.total, times)
+        self.telemetry.scalar(learner_system_path("updates_per_s"), rate, times)
+        self.telemetry.scalar(learner_system_path("policy_lag_mean"), self.ingest.lag_mean(), times)
+        self.telemetry.scalar(learner_system_path("replay_size"), len(self.replay), times)
+        self.telemetry.scalar(learner_system_path("transitions_received"), self.ingest.total, times)
         stats = LearnerStats(
             learner_step=self.updates,
             transitions_received=self.ingest.total,

@@ -8,7 +8,9 @@ import threading
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from modec.dashboard import Tab, layout
 from modec.files import write_json_atomic
+from modec.policies import get_builder
 from modec.settings import RunSettings, ServiceSettings
 from modec.sources import Loaded, record
 from modec.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
@@ -22,12 +24,23 @@ def open_transport(settings: ServiceSettings) -> ZenohTransport:
     return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect))
 
 
+def run_layout(settings: RunSettings, service: str, instance: str) -> list[Tab]:
+    """The run's dashboard, the same in every process of the run: tabs for ``run_actors``."""
+    actors = settings.run_actors or ([instance] if service == "actor" else [])
+    return layout(actors, get_builder(settings.policy).figures)
+
+
 def open_telemetry(settings: RunSettings, service: str, instance: str) -> Telemetry:
-    """Rerun to the viewer at ``rerun_url``, else to ``<run folder>/rerun/<service>-<instance>.rrd``."""
+    """Rerun to the viewer at ``rerun_url``, else to ``<run folder>/rerun/<service>-<instance>.rrd``.
+
+    Every process sends the run's blueprint, so the layout applies however the files are opened.
+    """
     if not settings.rerun:
         return RecordingTelemetry()
     path = settings.folder / "rerun" / f"{service}-{instance}.rrd"
-    return RerunTelemetry(settings.run_id, rrd_path=path, url=settings.rerun_url)
+    telemetry = RerunTelemetry(settings.run_id, rrd_path=path, url=settings.rerun_url)
+    telemetry.send_blueprint(run_layout(settings, service, instance))
+    return telemetry
 
 
 def stop_on_signals(stop: threading.Event) -> None:

@@ -111,6 +111,11 @@ class RunSettings(CommandSettings):
     """Identity and outputs of the run a process belongs to."""
 
     run_id: str = Field(default="default", description="run id: Zenoh key prefix and Rerun recording id")
+    policy: PolicyName = Field(default="static", description=f"policy the run trains: {', '.join(available())}")
+    run_actors: list[str] = Field(
+        default=[],
+        description="actor ids of the whole run, for the dashboard's tabs; empty means this process's own",
+    )
     out: Path | None = Field(default=None, description="run folder; none means runs/<run_id>")
     seed: int = Field(default=0, ge=0, description="master seed")
     rerun_url: str | None = Field(
@@ -137,9 +142,8 @@ class ServiceSettings(RunSettings):
 
 
 class ExperimentSettings(BaseModel):
-    """What is trained on what: the same in the actors and the learner."""
+    """What is trained on what: the same in the actors and the learner (the policy is the run's)."""
 
-    policy: PolicyName = Field(default="static", description=f"policy: {', '.join(available())}")
     tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
     net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
 

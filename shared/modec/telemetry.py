@@ -1,13 +1,15 @@
 """Metrics boundary (DESIGN decision 9): Rerun for real, an in-memory recording for tests.
 
 Entity paths are ``<service>/<instance>/<group>/<metric>``; timelines are ``env_step``,
-``learner_step`` and ``policy_version``. Every process of a run logs into one recording: the same
-application id and recording id = run id.
+``learner_step`` and ``policy_version``, and every value is also logged on the shared
+``wall_time`` timeline. Every process of a run logs into one recording: the same application id
+and recording id = run id. What is logged where, and the layout, is :mod:`modec.dashboard`.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -15,25 +17,36 @@ from typing import Protocol
 
 import numpy as np
 
+from modec.dashboard import WALL_TIME, Style, Tab, blueprint, entity
+
 log = logging.getLogger(__name__)
 
 APPLICATION_ID = "modec"
+__all__ = ["APPLICATION_ID", "RecordingTelemetry", "RerunTelemetry", "Telemetry", "entity"]
 TIMELINES = ("env_step", "learner_step", "policy_version")
 
 
 class Telemetry(Protocol):
     def scalar(self, path: str, value: float, times: Mapping[str, int]) -> None:
-        """One value at the given timeline positions."""
+        """One value at the given timeline positions (and now, on the wall-clock timeline)."""
 
-    def columns(self, path: str, timeline: str, steps: Sequence[int], values: Sequence[float]) -> None:
-        """Many values of one metric at once (cheap per step)."""
+    def columns(
+        self,
+        path: str,
+        timeline: str,
+        steps: Sequence[int],
+        values: Sequence[float],
+        wall_times: Sequence[float] | None = None,
+    ) -> None:
+        """Many values of one metric at once (cheap per step); ``wall_times`` in unix seconds."""
+
+    def style(self, styles: Mapping[str, Style]) -> None:
+        """Name, colour and kind (line or points) of each series, logged once."""
+
+    def send_blueprint(self, tabs: Sequence[Tab]) -> None:
+        """The dashboard layout (every process sends the same one)."""
 
     def close(self) -> None: ...
-
-
-def entity(service: str, instance: str, group: str, metric: str) -> str:
-    """The one entity-path builder."""
-    return f"{service}/{instance}/{group}/{metric}"
 
 
 class RerunTelemetry:
@@ -53,43 +66,44 @@ class RerunTelemetry:
     def scalar(self, path: str, value: float, times: Mapping[str, int]) -> None:
         for timeline, position in times.items():
             self.rec.set_time(timeline, sequence=int(position))
+        self.rec.set_time(WALL_TIME, timestamp=time.time())
         self.rec.log(path, self._rr.Scalars(float(value)))
 
-    def columns(self, path: str, timeline: str, steps: Sequence[int], values: Sequence[float]) -> None:
+    def columns(
+        self,
+        path: str,
+        timeline: str,
+        steps: Sequence[int],
+        values: Sequence[float],
+        wall_times: Sequence[float] | None = None,
+    ) -> None:
         if len(steps) == 0:
             return
+        rr = self._rr
+        indexes = [rr.TimeColumn(timeline, sequence=np.asarray(steps, dtype=np.int64))]
+        if wall_times is not None:
+            indexes.append(rr.TimeColumn(WALL_TIME, timestamp=np.asarray(wall_times, dtype=np.float64)))
         self.rec.send_columns(
-            path,
-            indexes=[self._rr.TimeColumn(timeline, sequence=np.asarray(steps, dtype=np.int64))],
-            columns=self._rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+            path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
         )
 
-    def send_blueprint(self, actor_ids: Sequence[str]) -> None:
-        self.rec.send_blueprint(default_blueprint(actor_ids))
+    def style(self, styles: Mapping[str, Style]) -> None:
+        rr = self._rr
+        for path, style in styles.items():
+            if style.points:
+                series = rr.SeriesPoints(
+                    colors=[style.color], names=[style.name], markers=["circle"], marker_sizes=[style.width]
+                )
+            else:
+                series = rr.SeriesLines(colors=[style.color], names=[style.name], widths=[style.width])
+            self.rec.log(path, series, static=True)
+
+    def send_blueprint(self, tabs: Sequence[Tab]) -> None:
+        self.rec.send_blueprint(blueprint(tabs))
 
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
-
-
-def default_blueprint(actor_ids: Sequence[str]):  # -> rerun.blueprint.Blueprint
-    """Latency and deadlines per actor on the left, learning on the right."""
-    import rerun.blueprint as rrb
-
-    actor_views = [
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin=f"/actor/{a}/latency", name=f"{a} latency (ms)"),
-            rrb.TimeSeriesView(origin=f"/actor/{a}/budget", name=f"{a} constraint & misses"),
-            rrb.TimeSeriesView(origin=f"/actor/{a}/episode", name=f"{a} return & success"),
-        )
-        for a in actor_ids
-    ]
-    learner = rrb.Vertical(
-        rrb.TimeSeriesView(origin="/learner/main/loss", name="losses"),
-        rrb.TimeSeriesView(origin="/learner/main/train", name="entropy, alpha, Q"),
-        rrb.TimeSeriesView(origin="/learner/main/system", name="updates/s, policy lag"),
-    )
-    return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(*actor_views) if actor_views else rrb.Spatial2DView(), learner))
 
 
 class RecordingTelemetry:
@@ -97,14 +111,29 @@ class RecordingTelemetry:
 
     def __init__(self) -> None:
         self.series: dict[str, list[tuple[dict[str, int], float]]] = defaultdict(list)
+        self.styles: dict[str, Style] = {}
+        self.tabs: list[Tab] = []
         self.closed = False
 
     def scalar(self, path: str, value: float, times: Mapping[str, int]) -> None:
         self.series[path].append((dict(times), float(value)))
 
-    def columns(self, path: str, timeline: str, steps: Sequence[int], values: Sequence[float]) -> None:
+    def columns(
+        self,
+        path: str,
+        timeline: str,
+        steps: Sequence[int],
+        values: Sequence[float],
+        wall_times: Sequence[float] | None = None,
+    ) -> None:
         for step, value in zip(steps, values, strict=True):
             self.series[path].append(({timeline: int(step)}, float(value)))
+
+    def style(self, styles: Mapping[str, Style]) -> None:
+        self.styles.update(styles)
+
+    def send_blueprint(self, tabs: Sequence[Tab]) -> None:
+        self.tabs = list(tabs)
 
     def close(self) -> None:
         self.closed = True

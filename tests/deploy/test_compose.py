@@ -76,3 +76,18 @@ def test_setting_check_catches_a_wrong_name() -> None:
     assert not setting_exists(SETTINGS["actor"], ["stepz"])
     assert not setting_exists(SETTINGS["actor"], ["zenoh", "modee"])
     assert setting_exists(SETTINGS["actor"], ["zenoh", "mode"])
+
+
+def test_every_service_draws_the_same_dashboard() -> None:
+    # each process sends the run's blueprint: they must all name the same actors, the ones that run
+    actor_ids = sorted(
+        svc["environment"]["MODEC_ACTOR_ACTOR_ID"]
+        for svc in MODEC_SERVICES.values()
+        if "MODEC_ACTOR_ACTOR_ID" in svc["environment"]
+    )
+    for name, svc in MODEC_SERVICES.items():
+        prefix = SETTINGS[svc["command"][1]].model_config["env_prefix"]
+        settings = load(
+            SETTINGS[svc["command"][1]], [], environ={k: resolve(v) for k, v in svc["environment"].items()}
+        ).settings
+        assert sorted(settings.run_actors) == actor_ids, f"{name} ({prefix}RUN_ACTORS) names other actors"

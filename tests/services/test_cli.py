@@ -92,3 +92,24 @@ def test_up_help_prints_each_default_once_and_lists_the_choices() -> None:
     assert "static" in blocks["--policy"]
     assert "nano, xavier, orin, host" in blocks["--devices"]
     assert "paper, small, tiny" in blocks["--sac-preset"]
+
+
+def test_view_opens_every_recording_of_a_run(tmp_path) -> None:
+    (tmp_path / "rerun").mkdir()
+    for name in ("actor-orin-0.rrd", "learner-main.rrd"):
+        (tmp_path / "rerun" / name).write_bytes(b"")
+    result = subprocess.run(
+        [*MODEC, "view", str(tmp_path), "--print-only"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    command = result.stdout.split()
+    assert command[0].endswith("rerun")
+    assert command[1:] == [str(tmp_path / "rerun" / "actor-orin-0.rrd"), str(tmp_path / "rerun" / "learner-main.rrd")]
+
+
+def test_view_names_a_folder_without_recordings(tmp_path, capsys) -> None:
+    assert main(["view", str(tmp_path / "nothing")]) == 2
+    assert "neither a run folder nor a run id" in capsys.readouterr().err
+    (tmp_path / "rerun").mkdir()
+    assert main(["view", str(tmp_path)]) == 2
+    assert "holds no .rrd file" in capsys.readouterr().err

@@ -87,7 +87,7 @@ def test_fleet_trains_end_to_end(fleet) -> None:
         assert s["budget_default_steps"] == 0
         preset = budget_summary["presets"][actor_id]
         expected = ConstraintStream(get_preset(preset), seed=3, actor_id=actor_id).take(0, STEPS, 1.0)
-        logged = [v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/budget/constraint_ms"]]
+        logged = [v for _, v in telemetry[actor_id].series[f"actor/{actor_id}/latency/constraint_ms"]]
         np.testing.assert_allclose(logged, expected, rtol=1e-6)
     assert budget_summary["samples_sent"] >= 2 * STEPS
     assert budget_summary["presets"] == {"orin-0": "orin-12-2", "nano-1": "nano-36-8"}
@@ -95,8 +95,15 @@ def test_fleet_trains_end_to_end(fleet) -> None:
     # every component of the latency breakdown and the episode curves were logged per step
     for actor_id in ("orin-0", "nano-1"):
         series = telemetry[actor_id].series
-        for component in ("encoder", "selection", "adapter", "base", "total"):
-            assert len(series[f"actor/{actor_id}/latency/{component}_ms"]) == STEPS
+        for component in ("encoder", "selection", "adapter", "base"):
+            assert len(series[f"actor/{actor_id}/components/{component}_ms"]) == STEPS
+        # the stack's top is the total, drawn with the constraint and the misses
+        totals = [v for _, v in series[f"actor/{actor_id}/latency/total_ms"]]
+        assert len(totals) == STEPS
+        misses = series[f"actor/{actor_id}/latency/deadline_miss"]
+        constraints = [v for _, v in series[f"actor/{actor_id}/latency/constraint_ms"]]
+        assert len(misses) == sum(t > c for t, c in zip(totals, constraints, strict=True))
+        assert telemetry[actor_id].styles[f"actor/{actor_id}/latency/total_ms"].name == "+ base = total (ms)"
         assert len(series[f"actor/{actor_id}/episode/return"]) == STEPS // 100
     # the learner's transitions carry lag information and it was measured
     assert learner_summary["policy_lag"]["max"] >= 0

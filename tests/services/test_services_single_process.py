@@ -61,7 +61,7 @@ def test_actor_without_budget_service_uses_its_default_and_counts_the_steps(tmp_
     running_learner.finish()
     assert summary["budget_default_steps"] == 40
     assert summary["budget_samples_received"] == 0
-    assert {v for _, v in telemetry.series["actor/orin-0/budget/constraint_ms"]} == {11.0}
+    assert {v for _, v in telemetry.series["actor/orin-0/latency/constraint_ms"]} == {11.0}
     # Orin's full network is 12 ms: with an 11 ms constraint nearly every step misses
     assert summary["deadline_misses"] >= 35
 
@@ -76,7 +76,7 @@ def test_realtime_paces_the_actor_to_its_emulated_clock(tmp_path: Path) -> None:
     summary = run_actor(service)
     running_learner.finish()
     running_budget.finish()
-    constraints = [v for _, v in telemetry.series["actor/orin-0/budget/constraint_ms"]]
+    constraints = [v for _, v in telemetry.series["actor/orin-0/latency/constraint_ms"]]
     assert summary["budget_default_steps"] == 0
     # one control period (the step's constraint) per step: at least their sum of wall time
     assert summary["stepping_s"] >= 0.98 * sum(constraints) / 1e3
@@ -275,12 +275,12 @@ def test_a_trace_is_replayed_per_episode_and_a_fixed_spec_every_step(tmp_path: P
     xavier_summary = run_actor(ActorService(xavier, MemoryTransport(bus), xavier_telemetry))
     running_learner.finish()
     budget_summary = running_budget.finish()
-    constraints = [v for _, v in orin_telemetry.series["actor/orin-0/budget/constraint_ms"]]
+    constraints = [v for _, v in orin_telemetry.series["actor/orin-0/latency/constraint_ms"]]
     assert constraints == [8.0] * 50 + [30.0] * 50 + [8.0] * 50  # one trace line per episode, looping
     assert orin_summary["budget_default_steps"] == 0 and orin_summary["budget_preset"] == f"trace:{trace}"
     # Orin's full network (12 ms) misses every 8 ms step and meets every 30 ms one
     assert orin_summary["deadline_misses"] == 100
-    assert {v for _, v in xavier_telemetry.series["actor/xavier-1/budget/constraint_ms"]} == {16.0}
+    assert {v for _, v in xavier_telemetry.series["actor/xavier-1/latency/constraint_ms"]} == {16.0}
     # a miss is a step whose charged latency exceeded its constraint (Xavier's full network: ~18 ms)
     totals = [v for _, v in xavier_telemetry.series["actor/xavier-1/latency/total_ms"]]
     assert xavier_summary["deadline_misses"] == sum(t > 16.0 for t in totals) >= 15

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -39,6 +40,53 @@ def processes_of(run_id: str) -> list[int]:
     return pids
 
 
+BLUEPRINT_BOOKKEEPING = {"rerun.controls.RowId", "blueprint", "log_time"}
+UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
+
+
+def recorded(folder: Path) -> tuple[dict[str, set[str]], list[str]]:
+    """Entity paths with data (not only static styling) -> their timelines; each file's blueprint."""
+    from rerun.chunk import RrdReader
+
+    entities: dict[str, set[str]] = {}
+    blueprints = []
+    for path in sorted(folder.glob("*.rrd")):
+        reader = RrdReader(path)
+        for chunk in reader.stream(store=reader.recordings()[0]).to_chunks():
+            if not chunk.is_static and chunk.num_rows > 0:
+                entities.setdefault(str(chunk.entity_path).lstrip("/"), set()).update(chunk.timeline_names)
+        (store,) = reader.blueprints()
+        rows = []
+        for chunk in reader.stream(store=store).to_chunks():
+            batch = chunk.to_record_batch()
+            values = {n: batch.column(n).to_pylist() for n in batch.schema.names if n not in BLUEPRINT_BOOKKEEPING}
+            rows.append(UUID.sub("<id>", f"{chunk.entity_path} {values}"))  # ids differ per process
+        blueprints.append("\n".join(sorted(rows)))
+    return entities, blueprints
+
+
+def check_dashboard(folder: Path, actor_ids: list[str]) -> None:
+    """Every view's entities exist, on the shared wall-clock timeline, and every file carries the same
+    blueprint (so the layout applies however the files are opened)."""
+    from modec.dashboard import WALL_TIME, layout
+    from modec.policies import get_builder
+
+    entities, blueprints = recorded(folder)
+    tabs = layout(actor_ids, get_builder("static").figures)
+    assert [t.name for t in tabs] == [*actor_ids, "learner", "weights", "budget"]
+    for tab in tabs:
+        for plot in tab.plots:
+            for pattern in plot.contents:
+                if pattern.endswith("/deadline_miss") and "host" in pattern:
+                    continue  # the host may meet every deadline of a short run
+                assert "*" not in pattern.removesuffix("/**"), f"the viewer cannot match {pattern}"
+                prefix = pattern.removesuffix("/**")
+                matches = [e for e in entities if e == prefix or (pattern.endswith("/**") and e.startswith(prefix))]
+                assert matches, f"{tab.name} / {plot.title}: nothing logged at {pattern}"
+                assert all(WALL_TIME in entities[e] for e in matches), f"{pattern} is not on {WALL_TIME}"
+    assert len(blueprints) == 5 and len(set(blueprints)) == 1, "the files carry different blueprints"
+
+
 def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = subprocess.run(
@@ -47,6 +95,8 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
             "up",
             "--steps",
             "150",
+            "--actor.max-episode-steps",
+            "50",
             "--devices",
             "orin,host",
             "--run-id",
@@ -109,6 +159,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
         timeout=120,
     )
     assert verify.returncode == 0, verify.stderr
+    check_dashboard(out / "rerun", ["host-0", "orin-0"])
     assert processes_of("up-test") == []  # every child reaped
 
     # `modec summarize` rebuilds the same summary from the parts (for runs started service by service)
@@ -162,8 +213,9 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
         # wait until the learner has received transitions, i.e. the whole system is running
         log = out / "logs" / "learner.log"
         assert wait_until(lambda: processes_of("up-sigterm") and log.exists(), timeout=60)
-        rrd = out / "rerun" / "actor-orin-0.rrd"
-        assert wait_until(lambda: rrd.exists() and rrd.stat().st_size > 2000, timeout=120)
+        # the actor is stepping once it has sent transitions
+        actor_log = out / "logs" / "orin-0.log"
+        assert wait_until(lambda: actor_log.exists() and "sent its first" in actor_log.read_text(), timeout=120)
         process.send_signal(signal.SIGTERM)
         output, _ = process.communicate(timeout=120)
     finally:

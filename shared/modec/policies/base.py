@@ -145,6 +145,7 @@ class PolicyBuilder(Protocol):
     """Everything one policy is, behind its name."""
 
     name: str
+    figures: Mapping[str, Mapping[str, tuple[str, str]]]  # schedule -> figure -> (plot, unit), for the dashboard
 
     def spec(self, env: EnvSpec, net: Any) -> TransitionSpec:
         """The transition columns (wire and replay) of this policy."""

@@ -17,7 +17,7 @@ from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.networks import ModularNetConfig, SoftModularActor
 from modec.sac.config import SACConfig
-from modec.sac.learner import SACLearner
+from modec.sac.learner import SAC_FIGURES, SACLearner
 from modec.sac.learning import sample_action
 from modec.transitions import Column, TransitionSpec
 
@@ -58,6 +58,7 @@ class StaticBuilder:
     """The ``static`` policy: full network, SAC on the core columns."""
 
     name = "static"
+    figures = {"sac": SAC_FIGURES}  # what its learner reports, per schedule: figure -> (plot, unit)
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)])

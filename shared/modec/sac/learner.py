@@ -17,6 +17,17 @@ from modec.sac.learning import SAC
 
 SAC_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated")
 
+SAC_FIGURES: dict[str, tuple[str, str]] = {
+    # figure -> (plot, unit): one unit per dashboard plot
+    "critic_loss": ("critic loss", "TD error^2"),
+    "q_mean": ("Q", "return"),
+    "actor_loss": ("actor loss", "alpha*log pi - Q"),
+    "entropy": ("entropy", "nats"),
+    "alpha": ("temperature", "alpha"),
+    "alpha_loss": ("temperature loss", "-alpha*[log pi + target]"),
+}
+"""What a SAC schedule reports per update, for telemetry and the dashboard."""
+
 
 class SACLearner:
     """Plain SAC on the core columns, at ``config.replay_ratio`` updates per env step."""
