@@ -34,7 +34,8 @@ UNLIMITED_MS = 1e9
 def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
     """The device's latency for the full network: nominal for a model, median of 30 runs on host."""
     if not device.measured:
-        return device.nominal_ms(policy.act(obs, UNLIMITED_MS).trace.units)
+        trace = policy.act(obs, UNLIMITED_MS).trace
+        return device.nominal_ms(trace.units, trace.catalog)
     runs = [device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
     return float(np.median(runs))
 

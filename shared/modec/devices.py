@@ -1,26 +1,38 @@
 """Device emulation (DESIGN decision 3): how long would what just ran take on this device?
 
 The actor really runs the policy on the host CPU; a profile then charges latency for exactly the
-units the policy executed, from a calibrated cost table, plus per-inference overhead and seeded
-heavy-tailed jitter. The ``host`` profile charges the real measured wall time instead.
+units the policy executed, each priced from its shape by the device's cost model
+(:mod:`modec.costs`: per-invocation overhead, per-op launch time, time per multiply-accumulate),
+plus seeded heavy-tailed jitter. The ``host`` profile charges the real measured wall time instead.
 
-Calibration (Jetson AGX Orin is the reference, factor 1.0), from the seed's Table A.12 and A.13,
-for the seed's *pixel* network whichever observation configuration runs on the host:
+Calibration, on Jetson AGX Orin (factor 1.0), from the seed's Table A.12, for the seed's *pixel*
+network at 64 x 64 whichever observation configuration runs on the host
+(:func:`orin_cost_model`; the twins are :mod:`modec.policies.twins`):
 
-* module selection network 2.45 ms and device adapter 0.50 ms (A.12: 2.43-2.50 ms and 0.50 ms);
-* base network 12.0 ms with all 16 modules executed (A.12 tops out at 11.64 ms at a 16 ms
-  constraint, where the selector still leaves a module or so out). It splits into 0.30 ms
-  per-inference overhead (launch, copies), 1.90 ms that always runs (state encoder 0.90, task
-  encoder 0.10, routing network 0.60, actor head 0.30) and 9.80 ms of modules. Each module costs
-  0.30 ms of kernel-launch-bound time plus a share of 5.0 ms proportional to its conv FLOPs
-  (layer 1 at ~30x30x64->128, layer 2 ~15x15x128->128, layer 3 ~7x7x128->256, layer 4
-  ~3x3x256->256: FLOP ratio 7.4 : 3.7 : 1.6 : 0.6), so 0.995 / 0.648 / 0.451 / 0.356 ms a module.
-  With this table 4.9 ms (A.12 at 8 ms) buys the fixed part and 4 to 5 modules, and 11.64 ms
-  (A.12 at 16 ms) is exactly the full network less one layer-4 module.
+* the full base network (4 x 4 modules, 58 ops, 153 MMAC) costs 11.64 ms. A.12's 16 ms row reads
+  as the full network: below it the base grows about 1.9 ms per 2 ms of constraint, so a selector
+  that had anything left to add would have used the 1.36 ms the 16 ms row leaves unspent;
+* A.12's base column is met by a nearly arithmetic-bound network: each op pays 0.008 ms of launch
+  time, an invocation 0.10 ms, and the rest is 0.072 ms per MMAC (fitted: with these the most
+  expensive module set that fits each row's constraint less selection and adapter is within
+  0.15 ms of A.12's base column; launch-heavier models cannot fit the 8 ms row, whose 4.91 ms must
+  still buy one module per layer). Module costs are then 1.38 / 0.71 / 0.37 / 0.20 ms for layers
+  1 to 4 and the fixed part (overhead, encoders, routing, head) 1.02 ms. So at 8 ms the base's
+  4.9 ms buys the one-module-per-layer minimum (3.68 ms) and at most five more of the cheap deep
+  modules: the best set is 1, 1, 3, 4 modules (9 in all, 5.00 ms). The earlier hand table's note
+  ("4 to 5 modules" for 4.9 ms, when its 5 modules cost at least 5.01 ms) no longer applies;
+* Table A.3's selection network computes only 1.7 MMAC yet costs 2.45 ms: its cost is not its
+  arithmetic. We charge it as an invocation whose mask must come back to the host before the base
+  network can launch (``readback_ms``, the rest of the 2.45 ms): any selector run as a separate
+  network on the accelerator pays it;
+* the device adapter (a tiny MLP) runs on the device's CPU: 0.50 ms a call.
+
+Xavier is 1.5x Orin (Table A.13's constraint ranges), Nano 3x Orin (see its profile's reason).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -28,42 +40,51 @@ from types import MappingProxyType
 
 import numpy as np
 
+from modec.costs import CostModel, UnitCatalog
 from modec.errors import ConfigError
 
 COMPONENTS = ("encoder", "selection", "adapter", "base")
 """Components of decision latency (DESIGN decision 4), in the order they run."""
 
-# Orin milliseconds per executed unit. A unit is one call of a topology element.
-ORIN_UNIT_MS: Mapping[str, float] = MappingProxyType(
-    {
-        "overhead": 0.30,
-        "state_encoder": 0.90,
-        "task_encoder": 0.10,
-        "routing": 0.60,
-        "actor_head": 0.30,
-        "module.l1": 0.995,
-        "module.l2": 0.648,
-        "module.l3": 0.451,
-        "module.l4": 0.356,
-        "selection_network": 2.45,
-        "device_adapter": 0.50,
-        # Seed-002 style frozen pixel encoder run on the device (conv 6x6/2 64, conv 6x6/2 128, fc).
-        "pixel_encoder": 1.40,
-    }
-)
+A12_FULL_BASE_MS = 11.64
+A12_SELECTION_MS = 2.45
+A12_ADAPTER_MS = 0.50
+ORIN_LAUNCH_MS = 0.008
+ORIN_CALL_MS = 0.10
+CPU_MS_PER_MMAC = 0.1  # an Arm core on small fc layers: ~10 GMAC/s; the adapter's 1k MACs are 0.1 us
+
+
+@functools.cache
+def orin_cost_model() -> CostModel:
+    """Orin's cost model, fitted once on the seed's default pixel network (module doc)."""
+    from modec.policies.networks import ModularNetConfig
+    from modec.policies.twins import adapter_unit, full_network_units, modular_base_units, selector_unit
+
+    config = ModularNetConfig()
+    units = modular_base_units(config, n_tasks=10, action_dim=4)
+    counts = full_network_units(config)["base"]
+    n_ops = sum(len(units[u].ops) * n for u, n in counts.items())
+    macs = sum(units[u].macs * n for u, n in counts.items()) / 1e6
+    ms_per_mmac = (A12_FULL_BASE_MS - ORIN_CALL_MS - n_ops * ORIN_LAUNCH_MS) / macs
+    partial = CostModel(ORIN_LAUNCH_MS, ms_per_mmac, ORIN_CALL_MS, readback_ms=0.0, cpu_call_ms=0.0)
+    readback = A12_SELECTION_MS - partial.unit_ms(selector_unit(config))
+    adapter = adapter_unit()
+    cpu_call = A12_ADAPTER_MS - adapter.macs * CPU_MS_PER_MMAC / 1e6
+    return CostModel(ORIN_LAUNCH_MS, ms_per_mmac, ORIN_CALL_MS, readback, cpu_call, CPU_MS_PER_MMAC)
 
 
 @dataclass(frozen=True)
 class ExecutionTrace:
     """What a policy executed for one decision.
 
-    ``units[component][unit]`` counts executed topology units per latency component;
+    ``units[component][unit]`` counts executed units (names of ``catalog``) per latency component;
     ``wall_ms[component]`` is the measured host wall time of that component;
     ``executed_fraction`` is the share of the optional network that ran (1.0 = full network).
     """
 
     units: Mapping[str, Mapping[str, int]]
     wall_ms: Mapping[str, float]
+    catalog: UnitCatalog
     executed_fraction: float = 1.0
 
 
@@ -115,29 +136,37 @@ class DeviceProfile:
     reason: str
     measured: bool = False
     jitter: Jitter = field(default_factory=Jitter)
-    unit_ms: Mapping[str, float] = field(default_factory=lambda: ORIN_UNIT_MS, hash=False)
 
-    def unit_cost_ms(self, unit: str) -> float:
+    @property
+    def cost_model(self) -> CostModel:
+        return orin_cost_model()
+
+    def unit_cost_ms(self, unit: str, catalog: UnitCatalog) -> float:
+        """Nominal ms of one ``unit`` of ``catalog`` on this device."""
         try:
-            return self.unit_ms[unit] * self.factor
+            return self.cost_model.prices(catalog)[unit] * self.factor
         except KeyError:
-            raise ConfigError(f"device {self.name!r} has no cost for unit {unit!r}") from None
+            raise ConfigError(f"device {self.name!r}: no unit {unit!r} in the policy's catalog") from None
+
+    def _component_ms(self, units: Mapping[str, int], prices: Mapping[str, float]) -> float:
+        try:
+            return sum(prices[unit] * count for unit, count in units.items())
+        except KeyError as exc:
+            raise ConfigError(f"device {self.name!r}: no unit {exc.args[0]!r} in the policy's catalog") from None
 
     def charge(self, trace: ExecutionTrace, rng: np.random.Generator) -> LatencyBreakdown:
         """The one latency charge: what ``trace`` would take on this device, in ms."""
         if self.measured:
             return LatencyBreakdown(**{f"{c}_ms": float(trace.wall_ms.get(c, 0.0)) for c in COMPONENTS})
-        noise = self.jitter.factor(rng)
-        charged = {
-            f"{component}_ms": noise
-            * sum(self.unit_cost_ms(unit) * count for unit, count in trace.units.get(component, {}).items())
-            for component in COMPONENTS
-        }
+        noise = self.jitter.factor(rng) * self.factor
+        prices = self.cost_model.prices(trace.catalog)
+        charged = {f"{c}_ms": noise * self._component_ms(trace.units.get(c, {}), prices) for c in COMPONENTS}
         return LatencyBreakdown(**charged)
 
-    def nominal_ms(self, units: Mapping[str, Mapping[str, int]]) -> float:
+    def nominal_ms(self, units: Mapping[str, Mapping[str, int]], catalog: UnitCatalog) -> float:
         """Noise-free latency of a unit count (used to calibrate budgets and adapters)."""
-        return sum(self.unit_cost_ms(u) * n for comp in units.values() for u, n in comp.items())
+        prices = self.cost_model.prices(catalog)
+        return self.factor * sum(self._component_ms(comp, prices) for comp in units.values())
 
 
 PROFILES: Mapping[str, DeviceProfile] = MappingProxyType(

@@ -21,6 +21,14 @@ from services.learner.settings import LearnerSettings
 TASKS = "reach-v3,button-press-v3"
 
 
+def orin_full_ms() -> float:
+    """What Orin charges for NET's full network (the charge follows the network that runs)."""
+    from modec.devices import get_profile
+    from modec.policies.twins import full_network_units, modular_base_units
+
+    return get_profile("orin").nominal_ms(full_network_units(NET), modular_base_units(NET, 2, 4))
+
+
 def settings(tmp_path: Path) -> dict:
     return {"run_id": "mem", "out": tmp_path, "seed": 1, "rerun": False}
 
@@ -56,13 +64,15 @@ def run_actor(service: ActorService) -> dict:
 def test_actor_without_budget_service_uses_its_default_and_counts_the_steps(tmp_path: Path) -> None:
     bus = MemoryBus()
     running_learner = Running(learner(tmp_path, bus))
-    service, telemetry = actor(tmp_path, bus, steps=40, default_constraint_ms=11.0)
+    default = round(0.9 * orin_full_ms(), 3)
+    service, telemetry = actor(tmp_path, bus, steps=40, default_constraint_ms=default)
     summary = run_actor(service)
     running_learner.finish()
     assert summary["budget_default_steps"] == 40
     assert summary["budget_samples_received"] == 0
-    assert {v for _, v in telemetry.series["actor/orin-0/latency/constraint_ms"]} == {11.0}
-    # Orin's full network is 12 ms: with an 11 ms constraint nearly every step misses
+    constraints = [v for _, v in telemetry.series["actor/orin-0/latency/constraint_ms"]]
+    assert constraints == pytest.approx([default] * 40)
+    # 10% below the full network's charge: nearly every step misses
     assert summary["deadline_misses"] >= 35
 
 
@@ -257,11 +267,12 @@ def test_learner_clamps_a_wild_progress_report(tmp_path: Path) -> None:
 
 def test_a_trace_is_replayed_per_episode_and_a_fixed_spec_every_step(tmp_path: Path) -> None:
     trace = tmp_path / "trace.txt"
-    trace.write_text("# recorded constraints, ms\n8\n30\n")
+    short, long = round(0.5 * orin_full_ms(), 3), round(3 * orin_full_ms(), 3)
+    trace.write_text(f"# recorded constraints, ms\n{short}\n{long}\n")
     bus = MemoryBus()
     budget = BudgetSettings(
         **settings(tmp_path),
-        budget_presets={"orin-0": f"trace:{trace}", "xavier": "fixed:16"},
+        budget_presets={"orin-0": f"trace:{trace}", "xavier": "fixed:0.95x"},
         resample_by={"orin-0": "episode"},
     )
     running_budget = Running(BudgetService(budget, MemoryTransport(bus), RecordingTelemetry()))
@@ -276,12 +287,14 @@ def test_a_trace_is_replayed_per_episode_and_a_fixed_spec_every_step(tmp_path: P
     running_learner.finish()
     budget_summary = running_budget.finish()
     constraints = [v for _, v in orin_telemetry.series["actor/orin-0/latency/constraint_ms"]]
-    assert constraints == [8.0] * 50 + [30.0] * 50 + [8.0] * 50  # one trace line per episode, looping
+    assert constraints == pytest.approx([short] * 50 + [long] * 50 + [short] * 50)  # a line per episode, looping
     assert orin_summary["budget_default_steps"] == 0 and orin_summary["budget_preset"] == f"trace:{trace}"
-    # Orin's full network (12 ms) misses every 8 ms step and meets every 30 ms one
+    # Orin's full network misses every step at half its charge and meets every one at three times it
     assert orin_summary["deadline_misses"] == 100
-    assert {v for _, v in xavier_telemetry.series["actor/xavier-1/latency/constraint_ms"]} == {16.0}
-    # a miss is a step whose charged latency exceeded its constraint (Xavier's full network: ~18 ms)
+    xavier_full = 1.5 * orin_full_ms()
+    xavier_constraints = [v for _, v in xavier_telemetry.series["actor/xavier-1/latency/constraint_ms"]]
+    assert xavier_constraints == pytest.approx([0.95 * xavier_full] * 20, rel=1e-6)
+    # a miss is a step whose charged latency exceeded its constraint
     totals = [v for _, v in xavier_telemetry.series["actor/xavier-1/latency/total_ms"]]
-    assert xavier_summary["deadline_misses"] == sum(t > 16.0 for t in totals) >= 15
-    assert budget_summary["presets"] == {"orin-0": f"trace:{trace}", "xavier-1": "fixed:16"}
+    assert xavier_summary["deadline_misses"] == sum(t > 0.95 * xavier_full for t in totals) >= 12
+    assert budget_summary["presets"] == {"orin-0": f"trace:{trace}", "xavier-1": "fixed:0.95x"}

@@ -2,29 +2,37 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
+from modec.costs import catalog
 from modec.devices import (
+    A12_ADAPTER_MS,
+    A12_SELECTION_MS,
     COMPONENTS,
-    ORIN_UNIT_MS,
     ExecutionTrace,
     Jitter,
     LatencyBreakdown,
     apply_deadline,
     get_profile,
+    orin_cost_model,
 )
 from modec.errors import ConfigError
 from modec.policies.networks import ModularNetConfig
-from modec.policies.static import full_network_units
+from modec.policies.twins import adapter_unit, full_network_units, modular_base_units, selector_unit
 
-FULL = full_network_units(ModularNetConfig())
+CONFIG = ModularNetConfig()
+CATALOG = catalog([*modular_base_units(CONFIG, 10, 4).values(), selector_unit(CONFIG), adapter_unit()])
+FULL = full_network_units(CONFIG)
 FIXED = {"overhead": 1, "state_encoder": 1, "task_encoder": 1, "routing": 1, "actor_head": 1}
 NO_JITTER = Jitter(sigma=0.0, spike_probability=0.0)
+TABLE_A12 = {8: 4.91, 10: 6.93, 12: 8.84, 14: 10.80, 16: 11.64}  # constraint -> base network (ms), Orin
 
 
 def _quiet(name: str):
-    """The profile with jitter off, so charges equal the nominal cost table."""
+    """The profile with jitter off, so charges equal the nominal costs."""
     from dataclasses import replace
 
     return replace(get_profile(name), jitter=NO_JITTER)
@@ -34,60 +42,100 @@ def _modules(per_layer: dict[int, int]) -> dict[str, int]:
     return {f"module.l{layer}": n for layer, n in per_layer.items() if n}
 
 
-def _trace(units: dict[str, dict[str, int]], wall_ms: dict[str, float] | None = None) -> ExecutionTrace:
-    return ExecutionTrace(units=units, wall_ms=wall_ms or {})
+def _trace(
+    units: dict[str, dict[str, int]], wall_ms: dict[str, float] | None = None, units_of=CATALOG
+) -> ExecutionTrace:
+    return ExecutionTrace(units=units, wall_ms=wall_ms or {}, catalog=units_of)
 
 
-# --- calibration -------------------------------------------------------------------------------
+def _base(per_layer: tuple[int, ...]) -> dict[str, dict[str, int]]:
+    return {"base": {**FIXED, **_modules(dict(enumerate(per_layer, 1)))}}
+
+
+# --- calibration: the seed's pixel network on Orin, Table A.12 --------------------------------------
 
 
 def test_full_network_units_are_the_whole_4x4_network() -> None:
     assert FULL == {"base": {**FIXED, "module.l1": 4, "module.l2": 4, "module.l3": 4, "module.l4": 4}}
 
 
-def test_orin_full_network_is_12_ms_nominal() -> None:
-    assert get_profile("orin").nominal_ms(FULL) == pytest.approx(12.0, abs=1e-9)
-    assert _quiet("orin").charge(_trace(FULL), np.random.default_rng(0)).total_ms == pytest.approx(12.0)
+def test_the_full_base_network_is_a12s_16_ms_row_on_orin() -> None:
+    assert get_profile("orin").nominal_ms(FULL, CATALOG) == pytest.approx(11.64, abs=1e-9)
+    assert _quiet("orin").charge(_trace(FULL), np.random.default_rng(0)).total_ms == pytest.approx(11.64)
 
 
 @pytest.mark.parametrize(("name", "factor"), [("orin", 1.0), ("xavier", 1.5), ("nano", 3.0)])
 def test_device_factors(name: str, factor: float) -> None:
     profile = get_profile(name)
     assert profile.factor == factor and not profile.measured and profile.reason
-    assert profile.nominal_ms(FULL) == pytest.approx(12.0 * factor)
-    for unit, ms in ORIN_UNIT_MS.items():
-        assert profile.unit_cost_ms(unit) == pytest.approx(ms * factor)
+    assert profile.nominal_ms(FULL, CATALOG) == pytest.approx(11.64 * factor)
+    for unit in CATALOG:
+        assert profile.unit_cost_ms(unit, CATALOG) == pytest.approx(
+            get_profile("orin").unit_cost_ms(unit, CATALOG) * factor
+        )
 
 
-def test_table_a12_selection_and_adapter() -> None:
+def test_selection_and_adapter_cost_a12s_columns_from_their_own_shapes() -> None:
     orin = get_profile("orin")
-    assert orin.unit_cost_ms("selection_network") == pytest.approx(2.45)
-    assert orin.unit_cost_ms("device_adapter") == pytest.approx(0.50)
+    assert orin.unit_cost_ms("selection_network", CATALOG) == pytest.approx(A12_SELECTION_MS)
+    assert orin.unit_cost_ms("device_adapter", CATALOG) == pytest.approx(A12_ADAPTER_MS)
+    # the selector's arithmetic is a small part of it: the rest is waiting for its mask on the host
+    model = orin_cost_model()
+    assert model.readback_ms > 10 * selector_unit(CONFIG).macs * model.ms_per_mmac / 1e6
 
 
-def test_table_a12_base_network_at_8_ms_buys_the_fixed_part_and_about_5_modules() -> None:
+@pytest.mark.parametrize("constraint", sorted(TABLE_A12))
+def test_the_most_expensive_module_set_that_fits_each_a12_row_is_its_base_column(constraint: int) -> None:
     orin = get_profile("orin")
-    fixed = orin.nominal_ms({"base": FIXED})
-    assert fixed == pytest.approx(2.2)
-    one_per_layer = orin.nominal_ms({"base": {**FIXED, **_modules({1: 1, 2: 1, 3: 1, 4: 1})}})
-    assert one_per_layer <= 4.91  # the smallest valid network (4 modules) fits
-    # the cheapest 6-module network does not; at the average module cost 4.91 ms buys ~4.4
-    cheapest_six = orin.nominal_ms({"base": {**FIXED, **_modules({1: 1, 2: 1, 3: 1, 4: 3})}})
-    assert cheapest_six > 4.91
-    average_module = (orin.nominal_ms(FULL) - fixed) / 16
-    assert 4 <= (4.91 - fixed) / average_module <= 5
+    budget = constraint - orin.unit_cost_ms("selection_network", CATALOG) - orin.unit_cost_ms("device_adapter", CATALOG)
+    costs = [orin.nominal_ms(_base(ks), CATALOG) for ks in itertools.product(range(1, 5), repeat=4)]
+    best = max(c for c in costs if c <= budget)
+    assert best == pytest.approx(TABLE_A12[constraint], abs=0.2)
 
 
-def test_table_a12_at_16_ms_is_the_full_network_less_a_module() -> None:
-    # A.12 tops out at 11.64 ms at a 16 ms constraint: all but the cheapest module
-    fifteen = {"base": {**FIXED, **_modules({1: 4, 2: 4, 3: 4, 4: 3})}}
-    assert get_profile("orin").nominal_ms(fifteen) == pytest.approx(11.64, abs=0.01)
+def test_at_8_ms_the_base_keeps_one_expensive_module_and_fills_up_with_deep_ones() -> None:
+    orin = get_profile("orin")
+    budget = 8 - A12_SELECTION_MS - A12_ADAPTER_MS
+    assert orin.nominal_ms({"base": FIXED}, CATALOG) == pytest.approx(1.02, abs=0.01)
+    assert orin.nominal_ms(_base((1, 1, 1, 1)), CATALOG) == pytest.approx(3.68, abs=0.01)  # fits with room
+    fitting = [ks for ks in itertools.product(range(1, 5), repeat=4) if orin.nominal_ms(_base(ks), CATALOG) <= budget]
+    best = max(fitting, key=lambda ks: orin.nominal_ms(_base(ks), CATALOG))
+    assert best == (1, 1, 3, 4) and orin.nominal_ms(_base(best), CATALOG) == pytest.approx(5.00, abs=0.01)
+    assert not any(ks[0] > 1 and ks[1] > 1 for ks in fitting)  # layers 1 and 2 cannot both grow
 
 
-def test_module_costs_fall_with_depth() -> None:
-    costs = [ORIN_UNIT_MS[f"module.l{i}"] for i in (1, 2, 3, 4)]
-    assert costs == sorted(costs, reverse=True)
-    assert sum(costs) * 4 == pytest.approx(9.8)
+def test_module_costs_follow_their_arithmetic() -> None:
+    orin = get_profile("orin")
+    costs = [orin.unit_cost_ms(f"module.l{i}", CATALOG) for i in (1, 2, 3, 4)]
+    assert costs == sorted(costs, reverse=True)  # each layer halves the map, the channels double at most
+    convs = [next(op for op in CATALOG[f"module.l{i}"].ops if op.kind == "conv") for i in (1, 2, 3, 4)]
+    assert convs[0].macs == 16 * 16 * 128 * 64 * 9 and convs[3].macs == 2 * 2 * 256 * 256 * 9
+    assert [op.shape for op in convs] == [
+        "conv 3x3/1 64->128 @16x16",
+        "conv 3x3/1 128->128 @8x8",
+        "conv 3x3/1 128->256 @4x4",
+        "conv 3x3/1 256->256 @2x2",
+    ]
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"widths": (16, 16, 32, 32)},
+        {"widths": (512, 512, 512, 512)},
+        {"image_size": 128},
+        {"layers": 3, "widths": (128, 128, 256)},
+    ],
+)
+def test_the_charge_follows_the_network_that_runs(changes: dict) -> None:
+    orin = get_profile("orin")
+    other = ModularNetConfig(**changes)
+    units = modular_base_units(other, 10, 4)
+    charged = orin.nominal_ms(full_network_units(other), units)
+    assert charged != pytest.approx(11.64, abs=0.05)
+    reference_macs = sum(u.macs * n for u, n in ((CATALOG[k], v) for k, v in FULL["base"].items()))
+    other_macs = sum(units[k].macs * n for k, n in full_network_units(other)["base"].items())
+    assert (charged > 11.64) == (other_macs > reference_macs)
 
 
 # --- the charge --------------------------------------------------------------------------------
@@ -97,16 +145,19 @@ def test_charge_counts_only_executed_units_per_component() -> None:
     orin = _quiet("orin")
     rng = np.random.default_rng(0)
     units = {
-        "encoder": {"pixel_encoder": 1},
         "selection": {"selection_network": 1},
         "adapter": {"device_adapter": 1},
         "base": {**FIXED, **_modules({1: 2, 2: 1, 3: 1, 4: 1})},
     }
     charged = orin.charge(_trace(units), rng)
-    assert charged.encoder_ms == pytest.approx(1.40)
+    cost = {u: orin.unit_cost_ms(u, CATALOG) for u in CATALOG}
+    assert charged.encoder_ms == 0.0
     assert charged.selection_ms == pytest.approx(2.45)
     assert charged.adapter_ms == pytest.approx(0.50)
-    assert charged.base_ms == pytest.approx(2.2 + 2 * 0.995 + 0.648 + 0.451 + 0.356)
+    expected_base = (
+        sum(cost[u] for u in FIXED) + 2 * cost["module.l1"] + cost["module.l2"] + cost["module.l3"] + cost["module.l4"]
+    )
+    assert charged.base_ms == pytest.approx(expected_base)
     parts = charged.encoder_ms + charged.selection_ms + charged.adapter_ms + charged.base_ms
     assert charged.total_ms == pytest.approx(parts)
     assert charged.as_dict() == {
@@ -136,7 +187,7 @@ def test_jitter_is_one_factor_over_all_components() -> None:
     noisy = get_profile("orin").charge(_trace(units), np.random.default_rng(11))
     factor = noisy.selection_ms / 2.45
     assert factor != 1.0
-    assert noisy.base_ms == pytest.approx(12.0 * factor)
+    assert noisy.base_ms == pytest.approx(11.64 * factor)
 
 
 def test_charge_is_seeded() -> None:
@@ -184,7 +235,7 @@ def test_unknown_unit_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="module.l9"):
         get_profile("orin").charge(_trace({"base": {"module.l9": 1}}), np.random.default_rng(0))
     with pytest.raises(ConfigError, match="warp_drive"):
-        get_profile("xavier").unit_cost_ms("warp_drive")
+        get_profile("xavier").unit_cost_ms("warp_drive", CATALOG)
 
 
 def test_unknown_device_is_a_config_error() -> None:

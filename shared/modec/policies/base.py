@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from torch import Tensor, nn
 
+from modec.costs import UnitCatalog
 from modec.devices import ExecutionTrace
 from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
 from modec.transitions import TransitionSpec
@@ -63,6 +64,7 @@ class ActingPolicy(Protocol):
 
     name: str
     network: nn.Module
+    units: UnitCatalog  # what its traces count, each unit with the shape of its pixel twin
 
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...
 

@@ -10,7 +10,7 @@ modules that are selected.
 from __future__ import annotations
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torch.nn import functional as F
 
@@ -20,15 +20,43 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 class ModularNetConfig(BaseModel):
-    """Sizes of the soft-modular network (state configuration)."""
+    """The soft-modular topology, the same in both realisations: MLP modules over the state (the
+    default on this CPU) or conv modules over pixels; widths are units (state) or channels
+    (pixels). The cost model charges the pixel realisation at ``image_size`` (modec.policies.twins).
+    Defaults: the seed's Table A.2, "otherwise" column."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     layers: int = Field(default=4, ge=1, description="modular layers L")
     modules: int = Field(default=4, ge=1, description="modules per layer M")
-    hidden: int = Field(default=128, ge=8, description="width of embeddings and modules")
-    routing_hidden: int = Field(default=128, ge=8, description="width of the routing network")
-    head_hidden: tuple[int, ...] = Field(default=(256, 256), description="actor head widths")
+    hidden: int = Field(
+        default=128, ge=8, description="module width of the first half of the layers; the second half is twice it"
+    )
+    widths: tuple[int, ...] | None = Field(
+        default=None, description="module width of each layer instead (one per layer); none means from hidden"
+    )
+    encoder_width: int = Field(default=64, ge=1, description="state encoder width ([6x6, 2, 64] on pixels)")
+    routing_channels: tuple[int, ...] = Field(
+        default=(16, 128), description="routing network's stride-2 convs on pixels (fc widths on the state)"
+    )
+    routing_hidden: int = Field(default=128, ge=1, description="routing fc width and task embedding width")
+    head_hidden: tuple[int, ...] = Field(default=(256, 256), description="actor head fc widths")
+    image_size: int = Field(default=64, ge=8, description="pixel input size, square (and the cost model's)")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> ModularNetConfig:
+        if self.widths is not None and (len(self.widths) != self.layers or min(self.widths) < 1):
+            raise ValueError(f"widths {self.widths} must give one positive width per layer ({self.layers} layers)")
+        if not self.head_hidden or not self.routing_channels or min(self.head_hidden + self.routing_channels) < 1:
+            raise ValueError("head_hidden and routing_channels need at least one positive width")
+        return self
+
+    @property
+    def layer_widths(self) -> tuple[int, ...]:
+        """Module width per layer: ``widths``, or Table A.2's pattern (128, 128, 256, 256) from ``hidden``."""
+        if self.widths is not None:
+            return self.widths
+        return tuple(self.hidden if layer < self.layers / 2 else 2 * self.hidden for layer in range(self.layers))
 
     @property
     def routing_outputs(self) -> int:
@@ -51,24 +79,30 @@ class SoftModularActor(nn.Module):
         n_tasks = obs_dim - STATE_DIM
         if n_tasks < 1:
             raise ValueError(f"obs_dim {obs_dim} must be 39 state dims plus a task one-hot")
-        h, m, n_layers = config.hidden, config.modules, config.layers
-        self.state_encoder = nn.Linear(STATE_DIM, h)
-        self.task_encoder = nn.Linear(n_tasks, h)
-        self.routing = nn.Sequential(
-            nn.Linear(h, config.routing_hidden),
-            nn.SiLU(),
-            nn.Linear(config.routing_hidden, config.routing_hidden),
-            nn.SiLU(),
-            nn.Linear(config.routing_hidden, config.routing_outputs),
-        )
+        m, rh = config.modules, config.routing_hidden
+        self.state_encoder = nn.Linear(STATE_DIM, config.encoder_width)
+        self.task_encoder = nn.Linear(n_tasks, rh)
+        routing: list[nn.Module] = []
+        width = config.encoder_width
+        for out in (*config.routing_channels, rh):
+            routing += [nn.Linear(width, out), nn.SiLU()]
+            width = out
+        self.routing_trunk = nn.Sequential(*routing)  # the convs' stand-in, then the first 128-d fc
+        self.routing = nn.Sequential(nn.Linear(rh, rh), nn.SiLU(), nn.Linear(rh, config.routing_outputs))
         # Module weights of a layer stacked on a leading module axis: (M, in, out).
-        self.module_weight = nn.ParameterList([nn.Parameter(torch.empty(m, h, h)) for _ in range(n_layers)])
-        self.module_bias = nn.ParameterList([nn.Parameter(torch.zeros(m, h)) for _ in range(n_layers)])
+        sizes = [config.encoder_width, *config.layer_widths]
+        self.module_weight = nn.ParameterList(
+            [
+                nn.Parameter(torch.empty(m, fan_in, fan_out))
+                for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)
+            ]
+        )
+        self.module_bias = nn.ParameterList([nn.Parameter(torch.zeros(m, w)) for w in config.layer_widths])
         for weight in self.module_weight:
             for i in range(m):
                 nn.init.kaiming_uniform_(weight.data[i].T, a=5**0.5)
         head: list[nn.Module] = []
-        width = h
+        width = config.layer_widths[-1]
         for out in config.head_hidden:
             head += [nn.Linear(width, out), nn.SiLU()]
             width = out
@@ -79,9 +113,7 @@ class SoftModularActor(nn.Module):
 
     def forward(self, obs: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         cfg = self.config
-        state = F.silu(self.state_encoder(obs[:, :STATE_DIM]))
-        task = F.silu(self.task_encoder(obs[:, STATE_DIM:]))
-        logits = self.routing(state * task)
+        state, logits = self.encode(obs)
         if mask is not None and not bool(mask.any(dim=-1).all()):
             raise ValueError("every modular layer needs at least one selected module")
         if mask is not None and mask.dim() == 3:
@@ -109,6 +141,12 @@ class SoftModularActor(nn.Module):
             active = nxt
         weights = torch.softmax(final[:, active], dim=-1).unsqueeze(1)  # (B, 1, k)
         return self._head(torch.bmm(weights, out).squeeze(1))
+
+    def encode(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """The state embedding the first modules read, and the routing logits."""
+        state = F.silu(self.state_encoder(obs[:, :STATE_DIM]))
+        task = F.silu(self.task_encoder(obs[:, STATE_DIM:]))
+        return state, self.routing(self.routing_trunk(state) * task)
 
     def _per_row(self, state: Tensor, logits: Tensor, mask: Tensor) -> Tensor:
         """Features of each row's own masked network; ``mask`` is (B, L, M)."""

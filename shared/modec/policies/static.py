@@ -16,17 +16,11 @@ from modec.devices import ExecutionTrace
 from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.networks import ModularNetConfig, SoftModularActor
+from modec.policies.twins import full_network_units, modular_base_units
 from modec.sac.config import SACConfig
 from modec.sac.learner import SAC_FIGURES, SACLearner
 from modec.sac.learning import sample_action
 from modec.transitions import Column, TransitionSpec
-
-
-def full_network_units(config: ModularNetConfig) -> dict[str, dict[str, int]]:
-    """Topology units the full base network executes for one decision."""
-    base = {"overhead": 1, "state_encoder": 1, "task_encoder": 1, "routing": 1, "actor_head": 1}
-    base.update({f"module.l{layer + 1}": config.modules for layer in range(config.layers)})
-    return {"base": base}
 
 
 def mask_column(config: ModularNetConfig) -> Column:
@@ -41,6 +35,7 @@ class StaticPolicy:
     def __init__(self, env: EnvSpec, config: ModularNetConfig | None = None) -> None:
         self.network = SoftModularActor(env.obs_dim, env.action_dim, config)
         config = self.network.config
+        self.units = modular_base_units(config, env.n_tasks, env.action_dim)  # what the device charges
         self._units = MappingProxyType(full_network_units(config))
         self._executed = MappingProxyType({"module_mask": np.ones((config.layers, config.modules), dtype=bool)})
 
@@ -50,7 +45,7 @@ class StaticPolicy:
         mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0))
         action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
         wall_ms = (time.perf_counter() - start) * 1e3
-        trace = ExecutionTrace(units=self._units, wall_ms={"base": wall_ms}, executed_fraction=1.0)
+        trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=self._executed)
 
 

@@ -43,7 +43,8 @@ def test_output_shapes_with_the_default_config() -> None:
     assert mean.shape == log_std.shape == (BATCH, ACTION_DIM)
     assert mean.dtype == torch.float32 and torch.isfinite(mean).all()
     assert actor.routing[-1].out_features == 52
-    assert [tuple(w.shape) for w in actor.module_weight] == [(4, 128, 128)] * 4
+    # the seed's widths: encoder 64, modules 128, 128, 256, 256 (Table A.2)
+    assert [tuple(w.shape) for w in actor.module_weight] == [(4, 64, 128), (4, 128, 128), (4, 128, 256), (4, 256, 256)]
 
 
 @pytest.mark.parametrize(("layers", "modules", "outputs"), [(4, 4, 52), (2, 3, 12), (1, 5, 5), (3, 2, 10)])
@@ -125,9 +126,8 @@ def test_routing_renormalises_over_the_selected_modules(actor: SoftModularActor)
     mask = mask_of([[1, 0, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0], [0, 1, 0, 1]])
     mean, _ = actor(obs, mask)
     with torch.no_grad():
-        state = F.silu(actor.state_encoder(obs[:, :STATE_DIM]))
-        task = F.silu(actor.task_encoder(obs[:, STATE_DIM:]))
-        final = actor.routing(state * task)[:, -SMALL.modules :]
+        state, logits = actor.encode(obs)
+        final = logits[:, -SMALL.modules :]
         x = state
         for layer in range(3):
             x = F.silu(x @ actor.module_weight[layer][0] + actor.module_bias[layer][0])
