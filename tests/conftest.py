@@ -7,6 +7,8 @@ import threading
 from collections.abc import Callable, Iterator
 
 import pytest
+import torch
+from torch import nn
 
 from modec.transport import ZenohTransport, zenoh_config
 from services.up import free_ports as up_free_ports
@@ -52,6 +54,20 @@ def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 
             return True
         time.sleep(interval)
     return predicate()
+
+
+class TinyActor(nn.Module):
+    """A minimal ``obs -> (mean, log_std)`` actor for SAC and weights tests."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int = 32) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU())
+        self.mean = nn.Linear(hidden, action_dim)
+        self.log_std = nn.Linear(hidden, action_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.trunk(obs)
+        return self.mean(features), self.log_std(features).clamp(-5.0, 2.0)
 
 
 class Running:

@@ -22,6 +22,7 @@ from typing import Any, Generic, TypeVar, get_args, get_origin
 from pydantic import BaseModel, SecretStr, ValidationError
 from pydantic_settings import BaseSettings, CliSettingsSource, EnvSettingsSource
 from pydantic_settings.exceptions import SettingsError
+from pydantic_settings.sources.utils import parse_env_vars
 
 from modec.errors import ConfigError
 
@@ -146,19 +147,22 @@ def _all_paths(model: type[BaseModel], prefix: str = "") -> set[str]:
     return paths
 
 
+class _Environment(EnvSettingsSource):
+    """pydantic-settings' environment source, over a given mapping instead of ``os.environ``."""
+
+    def __init__(self, cls: type[BaseSettings], environ: Mapping[str, str]) -> None:
+        self._given = environ
+        super().__init__(cls, env_prefix=cls.model_config.get("env_prefix", ""), env_nested_delimiter="__")
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        return parse_env_vars(self._given, self.case_sensitive, self.env_ignore_empty, self.env_parse_none_str)
+
+
 def _environment(cls: type[BaseSettings], environ: Mapping[str, str]) -> dict[str, Any]:
-    prefix = cls.model_config.get("env_prefix", "")
-    ours = {k: v for k, v in environ.items() if k.upper().startswith(prefix.upper())}
-    saved = dict(os.environ)
-    try:  # EnvSettingsSource reads os.environ: give it exactly ``environ``'s variables of this command
-        os.environ.clear()
-        os.environ.update(ours)
-        return dict(EnvSettingsSource(cls, env_prefix=prefix, env_nested_delimiter="__")())
+    try:
+        return dict(_Environment(cls, environ)())
     except SettingsError as exc:
         raise ConfigError(f"environment: {exc}") from exc
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
 
 
 def _command_line(cls: type[BaseSettings], argv: Sequence[str], prog: str) -> dict[str, Any]:

@@ -6,6 +6,7 @@ import pickle
 
 import pytest
 import torch
+from conftest import TinyActor
 from torch import nn
 
 from modec.errors import ConfigError
@@ -13,18 +14,6 @@ from modec.weights import WeightsApplier, load_policy_state, order, policy_state
 from modec.wire.models import Weights
 
 OBS_DIM, ACTION_DIM = 5, 2
-
-
-class TinyActor(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int = 32) -> None:
-        super().__init__()
-        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU())
-        self.mean = nn.Linear(hidden, action_dim)
-        self.log_std = nn.Linear(hidden, action_dim)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.trunk(obs)
-        return self.mean(features), self.log_std(features).clamp(-5.0, 2.0)
 
 
 def weights(network: nn.Module, version: int, started_at: float = 100.0) -> Weights:

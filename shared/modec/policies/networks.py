@@ -37,7 +37,7 @@ class ModularNetConfig(BaseModel):
     )
     encoder_width: int = Field(default=64, ge=1, description="state encoder width ([6x6, 2, 64] on pixels)")
     routing_channels: tuple[int, ...] = Field(
-        default=(16, 128), description="routing network's stride-2 convs on pixels (fc widths on the state)"
+        default=(16, 128), description="routing network's stride-2 convs on pixels (one fc stands in on the state)"
     )
     routing_hidden: int = Field(default=128, ge=1, description="routing fc width and task embedding width")
     head_hidden: tuple[int, ...] = Field(default=(256, 256), description="actor head fc widths")
@@ -82,12 +82,9 @@ class SoftModularActor(nn.Module):
         m, rh = config.modules, config.routing_hidden
         self.state_encoder = nn.Linear(STATE_DIM, config.encoder_width)
         self.task_encoder = nn.Linear(n_tasks, rh)
-        routing: list[nn.Module] = []
-        width = config.encoder_width
-        for out in (*config.routing_channels, rh):
-            routing += [nn.Linear(width, out), nn.SiLU()]
-            width = out
-        self.routing_trunk = nn.Sequential(*routing)  # the convs' stand-in, then the first 128-d fc
+        # on the state, one fc stands in for the pixel routing network's convs (routing_channels):
+        # each added layer would cost the batch-1 forward more than it computes
+        self.routing_trunk = nn.Sequential(nn.Linear(config.encoder_width, rh), nn.SiLU())
         self.routing = nn.Sequential(nn.Linear(rh, rh), nn.SiLU(), nn.Linear(rh, config.routing_outputs))
         # Module weights of a layer stacked on a leading module axis: (M, in, out).
         sizes = [config.encoder_width, *config.layer_widths]

@@ -2,8 +2,8 @@ import math
 
 import pytest
 import torch
+from conftest import TinyActor
 from pydantic import ValidationError
-from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
 from modec.errors import ConfigError
@@ -23,18 +23,6 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-class TinyActor(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int = 32) -> None:
-        super().__init__()
-        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU())
-        self.mean = nn.Linear(hidden, action_dim)
-        self.log_std = nn.Linear(hidden, action_dim)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.trunk(obs)
-        return self.mean(features), self.log_std(features).clamp(-5.0, 2.0)
 
 
 def make_sac(config: SACConfig, seed: int = 0, obs_dim: int = OBS_DIM, action_dim: int = 2):
