@@ -213,7 +213,8 @@ class Child:
     log_file: IO[str]
 
     def tail(self, lines: int = 20) -> str:
-        self.log_file.flush()
+        if not self.log_file.closed:
+            self.log_file.flush()
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
 
 
@@ -347,6 +348,8 @@ class Progress:
         if self.learner:
             ln = self.learner
             parts.append(f"learner {ln.updates} upd ({ln.updates_per_s:.0f}/s) v{ln.policy_version}")
+            if ln.phase:
+                parts.append(ln.phase)
         return " | ".join(parts)
 
     def sent_total(self) -> int | None:
@@ -465,6 +468,11 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
             actor_sub.close()
             learner_sub.close()
             telemetry.close()
+    failed_late = [c for c in fleet.children if c.process.returncode not in (0, None)]
+    if code == 0 and failed_late:  # e.g. the learner failed writing its last checkpoint
+        child = failed_late[0]
+        code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
+        print(f"modec up: {reason}; last lines of {child.log_path}:\n{child.tail()}", file=sys.stderr)
     summary = run_summary.collect(
         fleet.folder,
         fleet.run_id,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import secrets
 import threading
 import time
@@ -28,7 +29,7 @@ from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
 
-UNLIMITED_MS = 1e9
+UNLIMITED_MS = math.inf  # no deadline: every policy runs its full network
 
 
 def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
@@ -59,9 +60,9 @@ class ActorService:
         )
         self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
         self.device = get_profile(settings.device)
-        builder = get_builder(settings.policy)
+        builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec(self.env.obs_dim, self.env.action_dim)
-        self.policy = builder.make_policy(env_spec, settings.net)
+        self.policy = builder.make_policy(env_spec, settings.net, settings.device, seed)
         self.weights = WeightsApplier(self.policy.network)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
         self.full_latency_ms = full_latency_ms(self.policy, self.device, self.rollout.obs, np.random.default_rng(0))

@@ -38,7 +38,7 @@ class LearnerService:
         torch.manual_seed(settings.seed)
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks)
-        builder = get_builder(settings.policy)
+        builder = get_builder(settings.policy).configure(settings)
         self.figures = builder.figures
         telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
@@ -120,6 +120,7 @@ class LearnerService:
             "obs_dim": self.env.obs_dim,
             "net": self.s.net.model_dump(mode="json"),
             "sac": self.config.model_dump(mode="json"),
+            **({"modec": self.s.modec.model_dump(mode="json")} if self.s.policy == "modec" else {}),
         }
 
     def _resume(self) -> None:
@@ -220,6 +221,25 @@ class LearnerService:
         if self.learner.checkpoint_every and self.updates % self.learner.checkpoint_every == 0:
             self._checkpoint()
 
+    def _maintain(self) -> None:
+        """The learner's own upkeep between updates (MoDeC fits device adapters here)."""
+        maintain = getattr(self.learner, "maintain", None)
+        if maintain is None:
+            return
+        figures = maintain(self.replay, dict(self.ingest.received_by_device))
+        if figures:
+            times = {"learner_step": self.updates, "policy_version": self.version}
+            plots = self.figures.get("adapter", {})
+            for name, value in figures.items():
+                plot, _unit = plots.get(name, ("other", ""))
+                self.telemetry.scalar(learner_figure_path("adapter", plot, name), value, times)
+            self.version += 1  # the adapters are part of what the actors run
+            self._publish_weights()
+
+    def phase(self) -> str:
+        phase = getattr(self.learner, "phase", None)
+        return phase(self.ingest.total) if phase is not None else "train"
+
     def _train(self) -> bool:
         """Do due updates, at most ``max_updates_per_loop`` per schedule; True if still behind."""
         due = self.plan.due(self.ingest.total, len(self.replay))
@@ -237,7 +257,7 @@ class LearnerService:
         queryable = self.transport.serve(self.keys.weights(), self._serve_weights)
         token = self.transport.announce(self.keys.alive("learner", "main"))
         self._publish_weights()
-        started = last_stats = time.monotonic()
+        started = last_stats = last_maintain = time.monotonic()
         updates_at_last = self.updates
         try:
             while not stop.is_set():
@@ -246,6 +266,9 @@ class LearnerService:
                 behind = self._train()
                 self._grant()
                 now = time.monotonic()
+                if now - last_maintain >= 0.5:
+                    self._maintain()
+                    last_maintain = now
                 if now - last_stats >= self.s.stats_every_s:
                     self._grant(resend=True)
                     self._log_system(now - last_stats, self.updates - updates_at_last)
@@ -286,8 +309,13 @@ class LearnerService:
             updates_due=self._updates_due(),
             policy_version=self.version,
             updates_per_s=rate,
+            phase=self.phase(),
         )
         self.transport.put(self.keys.learner_stats(), encode(stats))
+
+    def _ratio(self, schedule: Schedule, received: int) -> dict[str, float]:
+        done = self.learner.done(schedule.name)
+        return {"configured": schedule.ratio, "achieved": round(done / received, 4) if received else 0.0}
 
     def summary(self, elapsed_s: float) -> dict:
         received = self.ingest.total
@@ -301,10 +329,9 @@ class LearnerService:
             "batches_missing": self.ingest.gaps,
             "updates": self.updates,
             "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,
-            "replay_ratio": {
-                "configured": self.config.replay_ratio,
-                "achieved": round(self.updates / received, 4) if received else 0.0,
-            },
+            # the first schedule's (SAC's, for every policy); each schedule's below
+            "replay_ratio": self._ratio(self.plan.schedules[0], received),
+            "replay_ratio_by_schedule": {s.name: self._ratio(s, received) for s in self.plan.schedules},
             "weight_versions_published": len(self.published_at),
             "final_policy_version": self.version,
             "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
@@ -316,6 +343,7 @@ class LearnerService:
             "policy": self.s.policy,
             **self.learner.describe(),
             "updates_by_schedule": self._done(),
+            "phase": self.phase(),
             "resumed_from_updates": self.resumed_from,
             "checkpoint": str(Path(self.checkpoint_dir) / "checkpoint.json"),
             "elapsed_s": round(elapsed_s, 3),

@@ -33,6 +33,7 @@ class Ingest:
         self.spec, self.policy = spec, policy
         self.received: Counter[str] = Counter()  # transitions per actor, every incarnation
         self.received_by_stream: Counter[str] = Counter()  # per "actor_id/incarnation"
+        self.received_by_device: Counter[str] = Counter()
         self.batches: Counter[str] = Counter()
         self.rejected = 0  # transitions refused (an undecodable message counts as one)
         self.messages_rejected = 0
@@ -84,6 +85,7 @@ class Ingest:
         self.next_seq[stream] = batch.seq + 1
         self.received[batch.actor_id] += batch.size
         self.received_by_stream[stream] += batch.size
+        self.received_by_device[batch.device] += batch.size
         self.batches[batch.actor_id] += 1
         arrived = sample.received_at or time.time()
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)

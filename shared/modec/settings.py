@@ -24,6 +24,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from modec.keys import check_chunk
 from modec.policies import available
+from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
 from modec.policies.networks import ModularNetConfig
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
 from modec.transport import Mode
@@ -72,6 +73,17 @@ BudgetSpec = Annotated[str, AfterValidator(check_budget_spec)]
 Resample = Literal["step", "episode"]
 
 DEVICE_CHOICES = "nano, xavier, orin, host"
+
+
+def _lay_over_preset(data: Any, group: str, setting: str, model: type, default: str) -> Any:
+    """``data[group]`` given as a (partial) mapping is laid over the preset ``data[setting]`` names."""
+    if not isinstance(data, dict) or isinstance(data.get(group), model):
+        return data
+    preset = model.preset(str(data.get(setting, default)))
+    overrides = data.get(group) or {}
+    if not isinstance(overrides, dict):
+        return data  # let validation name the problem
+    return {**data, group: {**preset.model_dump(), **overrides}}
 
 
 class ZenohSettings(BaseModel):
@@ -144,8 +156,22 @@ class ServiceSettings(RunSettings):
 class ExperimentSettings(BaseModel):
     """What is trained on what: the same in the actors and the learner (the policy is the run's)."""
 
+    PRESET_GROUPS: ClassVar[dict[str, str]] = {"modec": "modec_preset"}
+
     tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
     net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
+    modec_preset: str = Field(
+        default="small",
+        description=f"modec policy preset, the starting point of --modec.*: {', '.join(MODEC_PRESETS)}",
+    )
+    modec: ModecConfig = Field(
+        default_factory=ModecConfig, description="the modec policy's selector and adapter (defaults: the preset's)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _modec_preset_under_overrides(cls, data: Any) -> Any:
+        return _lay_over_preset(data, "modec", "modec_preset", ModecConfig, "small")
 
 
 class TrainingSettings(BaseModel):
@@ -162,14 +188,7 @@ class TrainingSettings(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _preset_under_overrides(cls, data: Any) -> Any:
-        """``sac`` given as a (partial) mapping is laid over the chosen preset."""
-        if not isinstance(data, dict) or isinstance(data.get("sac"), SACConfig):
-            return data
-        preset = SACConfig.preset(str(data.get("sac_preset", DEFAULT_PRESET)))
-        overrides = data.get("sac") or {}
-        if not isinstance(overrides, dict):
-            return data  # let validation name the problem
-        return {**data, "sac": {**preset.model_dump(), **overrides}}
+        return _lay_over_preset(data, "sac", "sac_preset", SACConfig, DEFAULT_PRESET)
 
 
 class ConstraintSettings(BaseModel):

@@ -197,7 +197,9 @@ def load(
     and endpoints itself). Raises ConfigError (a :class:`BadSettings` for validation errors)
     naming each bad value and where it came from.
     """
-    presets: Mapping[str, str] = getattr(cls, "PRESET_GROUPS", {})
+    presets: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):  # every settings group's presets (sac, modec, ...)
+        presets.update(vars(klass).get("PRESET_GROUPS", {}) or {})
     environ = os.environ if environ is None else environ
     refuse = getattr(cls, "refuse_keys", None)
     try:

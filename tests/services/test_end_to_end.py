@@ -23,11 +23,12 @@ NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))
 STEPS = 300
 
 
-@pytest.fixture
-def fleet(zenoh_mesh, tmp_path: Path):
+def make_fleet(zenoh_mesh, tmp_path: Path, steps: int = STEPS, **policy):
     budget_t, learner_t, actor_a_t, actor_b_t = zenoh_mesh(4)
-    common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False}
-    budget = BudgetService(BudgetSettings(**common), budget_t, RecordingTelemetry())
+    common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False, **policy}
+    budget = BudgetService(
+        BudgetSettings(**{k: v for k, v in common.items() if k != "modec"}), budget_t, RecordingTelemetry()
+    )
     learner_settings = LearnerSettings(**common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64)
     learner = LearnerService(learner_settings, learner_t, RecordingTelemetry())
     actors, telemetry = [], {}
@@ -41,7 +42,7 @@ def fleet(zenoh_mesh, tmp_path: Path):
             tasks=TASKS,
             actor_index=index,
             n_actors=2,
-            steps=STEPS,
+            steps=steps,
             max_episode_steps=100,
             transition_batch=16,
             net=NET,
@@ -49,6 +50,47 @@ def fleet(zenoh_mesh, tmp_path: Path):
         )
         actors.append(ActorService(settings, transport, telemetry[actor_id]))
     return budget, learner, actors, telemetry
+
+
+@pytest.fixture
+def fleet(zenoh_mesh, tmp_path: Path):
+    return make_fleet(zenoh_mesh, tmp_path)
+
+
+def run_fleet(budget, learner, actors) -> tuple[list[dict], dict, dict]:
+    running_budget, running_learner = Running(budget), Running(learner)
+    running_actors = [Running(a) for a in actors]
+    for r in running_actors:
+        r.thread.join(240)
+        assert not r.thread.is_alive(), "actor did not finish its steps"
+    summaries = [r.finish() for r in running_actors]
+    sent = sum(s["transitions_sent"] for s in summaries)
+    assert wait_until(lambda: learner.ingest.total >= sent, timeout=30)
+    assert wait_until(lambda: learner.updates >= learner._updates_due(), timeout=60)
+    return summaries, running_learner.finish(), running_budget.finish()
+
+
+def test_modec_trains_end_to_end_adapters_selector_and_distillation(zenoh_mesh, tmp_path: Path) -> None:
+    modec = {"adapter_samples": 100, "adapter_epochs": 20, "distill_start": 64, "selector_batch": 64,
+             "selector_ratio": 0.05, "distill_ratio": 0.05, "distill_batch": 16}  # fmt: skip
+    budget, learner, actors, telemetry = make_fleet(zenoh_mesh, tmp_path, steps=400, policy="modec", modec=modec)
+    summaries, learner_summary, _ = run_fleet(budget, learner, actors)
+    assert learner_summary["transitions_received"] == 800 and learner_summary["transitions_rejected"] == 0
+    updates = learner_summary["updates_by_schedule"]
+    assert updates["base"] > 0 and updates["selector"] > 0 and updates["distill"] > 0
+    # each device's adapter was fitted from that device's own samples
+    assert set(learner_summary["adapters"]) == {"orin", "nano"}
+    assert all(a["samples"] == 100 and a["fits"] == 1 for a in learner_summary["adapters"].values())
+    for actor_id, summary in zip(["orin-0", "nano-1"], summaries, strict=True):
+        series = telemetry[actor_id].series
+        # selection and adapter are charged now
+        assert min(v for _, v in series[f"actor/{actor_id}/components/selection_ms"]) > 0
+        assert min(v for _, v in series[f"actor/{actor_id}/components/adapter_ms"]) > 0
+        # once the adapter is fitted, budgets follow the constraint and deadlines are met
+        misses = {int(t["env_step"]) for t, _ in series[f"actor/{actor_id}/latency/deadline_miss"]}
+        late = [step for step in range(250, 400)]
+        assert sum(step in misses for step in late) <= 0.1 * len(late), summary["deadline_miss_rate"]
+        assert summary["weight_versions_applied"] >= 3
 
 
 def test_fleet_trains_end_to_end(fleet) -> None:

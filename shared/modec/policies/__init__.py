@@ -9,7 +9,7 @@ from __future__ import annotations
 from modec.errors import ConfigError
 from modec.policies.base import ActingPolicy, EnvSpec, PolicyBuilder, PolicyLearner, PolicyOutput, Schedule
 
-PLANNED = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
+PLANNED = ("dsnet", "d2nn", "drnet", "rlaa")
 _BUILDERS: dict[str, PolicyBuilder] = {}
 
 
@@ -35,7 +35,8 @@ def get_builder(name: str) -> PolicyBuilder:
         raise ConfigError(f"policy {name!r} {state}; available: {', '.join(available())}") from None
 
 
-from modec.policies import static  # noqa: E402  (registers itself)
+from modec.policies import static  # noqa: E402, I001  (registers itself, first)
+from modec.policies import modec  # noqa: E402  (registers itself)
 
 __all__ = [
     "PLANNED",
@@ -47,6 +48,7 @@ __all__ = [
     "Schedule",
     "available",
     "get_builder",
+    "modec",
     "register",
     "static",
 ]

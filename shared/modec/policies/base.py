@@ -149,11 +149,14 @@ class PolicyBuilder(Protocol):
     name: str
     figures: Mapping[str, Mapping[str, tuple[str, str]]]  # schedule -> figure -> (plot, unit), for the dashboard
 
+    def configure(self, settings: Any) -> PolicyBuilder:
+        """This builder bound to the policy's own settings in a run's settings (``--modec.*``)."""
+
     def spec(self, env: EnvSpec, net: Any) -> TransitionSpec:
         """The transition columns (wire and replay) of this policy."""
 
-    def make_policy(self, env: EnvSpec, net: Any) -> ActingPolicy:
-        """The acting policy an actor runs."""
+    def make_policy(self, env: EnvSpec, net: Any, device: str = "orin", seed: int = 0) -> ActingPolicy:
+        """The acting policy an actor runs on ``device`` (a name: the policy never reads its profile)."""
 
     def make_learner(self, env: EnvSpec, net: Any, sac: Any, seed: int) -> PolicyLearner:
         """The learner; it builds its own copy of the acting network."""

@@ -55,10 +55,13 @@ class StaticBuilder:
     name = "static"
     figures = {"sac": SAC_FIGURES}  # what its learner reports, per schedule: figure -> (plot, unit)
 
+    def configure(self, settings: object) -> StaticBuilder:
+        return self  # static has no settings of its own
+
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)])
 
-    def make_policy(self, env: EnvSpec, net: ModularNetConfig) -> StaticPolicy:
+    def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> StaticPolicy:
         return StaticPolicy(env, net)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> SACLearner:

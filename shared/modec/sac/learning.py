@@ -76,8 +76,18 @@ class SAC:
     SAC only optimises it.
     """
 
-    def __init__(self, actor: nn.Module, obs_dim: int, action_dim: int, config: SACConfig, seed: int) -> None:
+    def __init__(
+        self,
+        actor: nn.Module,
+        obs_dim: int,
+        action_dim: int,
+        config: SACConfig,
+        seed: int,
+        condition: str | None = None,
+    ) -> None:
         self.actor = actor
+        # a minibatch column the actor takes as its second input, e.g. each row's module mask
+        self.condition = condition
         self.config = config
         self.target_entropy = config.entropy_target(action_dim)
         self.generator = torch.Generator().manual_seed(seed)  # critic init and action noise
@@ -100,19 +110,22 @@ class SAC:
         """One gradient step of critic, actor and temperature, then the soft target update.
 
         ``minibatch``: obs (B, obs_dim), action (B, action_dim), reward (B,), next_obs, and
-        terminated (B,) bool. Only ``terminated`` cuts bootstrapping; truncation must not.
+        terminated (B,) bool, plus the ``condition`` column when there is one. Only
+        ``terminated`` cuts bootstrapping; truncation must not.
         Returns critic_loss, actor_loss, alpha_loss, alpha (the value this update used),
         entropy (-mean log pi of the fresh actions) and q_mean.
         """
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
+        extra = () if self.condition is None else (minibatch[self.condition],)
         if reward.dim() != 1 or terminated.shape != reward.shape:
             raise ValueError(f"reward {reward.shape} and terminated {terminated.shape} must be (B,)")
         alpha = self.log_alpha.detach().exp()
 
         # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
         with torch.no_grad():
-            next_action, next_log_prob = sample_action(*self.actor(next_obs), self.generator)
+            # the next step's own condition is unknown here: its row's (a mask changes slowly)
+            next_action, next_log_prob = sample_action(*self.actor(next_obs, *extra), self.generator)
             next_q = torch.amin(self.critic_target(next_obs, next_action), dim=0)
             next_value = (next_q - alpha * next_log_prob).masked_fill_(terminated, 0.0)
             q_target = reward + self.config.gamma * next_value
@@ -124,7 +137,7 @@ class SAC:
         self.critic_optimizer.step()
 
         # Actor: maximise min Q - alpha log pi at a fresh action, with the critic held fixed.
-        mean, log_std = self.actor(obs)
+        mean, log_std = self.actor(obs, *extra)
         new_action, log_prob = sample_action(mean, log_std, self.generator)
         self.critic.requires_grad_(False)  # no critic weight gradients: fewer ops in backward
         q_new = torch.amin(self.critic(obs, new_action), dim=0)

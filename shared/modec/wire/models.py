@@ -198,3 +198,4 @@ class LearnerStats(Message):
     updates_due: int = Field(ge=0, description="updates the replay ratio asks for, given what was received")
     policy_version: int = Field(ge=0)
     updates_per_s: float
+    phase: str = Field(default="", max_length=256, description="what the policy's learner is learning now")

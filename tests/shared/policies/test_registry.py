@@ -18,14 +18,14 @@ ENV = EnvSpec(STATE_DIM + N_TASKS, ACTION_DIM)
 SMALL = ModularNetConfig(hidden=16, routing_hidden=16, head_hidden=(32,))
 
 
-def test_registry_lists_static_and_refuses_planned_and_unknown_names() -> None:
-    assert available() == ("static",)
-    assert get_builder("static").name == "static"
-    for name in ("modec", "dsnet", "d2nn", "drnet", "rlaa"):
-        with pytest.raises(ConfigError, match=f"{name}.*not built yet.*static"):
+def test_registry_lists_the_built_policies_and_refuses_planned_and_unknown_names() -> None:
+    assert available() == ("static", "modec")
+    assert get_builder("static").name == "static" and get_builder("modec").name == "modec"
+    for name in ("dsnet", "d2nn", "drnet", "rlaa"):
+        with pytest.raises(ConfigError, match=f"{name}.*not built yet.*static, modec"):
             get_builder(name)
     for name in ("Static", "full", ""):
-        with pytest.raises(ConfigError, match="is unknown; available: static"):
+        with pytest.raises(ConfigError, match="is unknown; available: static, modec"):
             get_builder(name)
 
 

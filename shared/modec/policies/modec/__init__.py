@@ -1,0 +1,51 @@
+"""``modec``: the deadline-aware soft-modular policy (seed 000; DESIGN, "MoDeC, as we implement it").
+
+On the device: a per-device adapter turns the step's constraint into a module budget, the module
+selection network pi_ms picks the modules, the base network runs only those. On the learner: the
+base network by SAC under each row's mask, the iterative selector pi_ims by RL on R_ims, pi_ms by
+distillation from pi_ims, and each adapter from its device's latency samples
+(:mod:`modec.policies.modec.learning`).
+"""
+
+from __future__ import annotations
+
+from modec.policies import register
+from modec.policies.base import EnvSpec
+from modec.policies.modec.acting import ModecPolicy, modec_units
+from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
+from modec.policies.modec.learning import FIGURES, ModecLearner
+from modec.policies.networks import ModularNetConfig
+from modec.sac.config import SACConfig
+from modec.transitions import Column, TransitionSpec
+
+
+class ModecBuilder:
+    name = "modec"
+    figures = FIGURES
+
+    def __init__(self, modec: ModecConfig | None = None) -> None:
+        self.modec = modec or ModecConfig()
+
+    def configure(self, settings: object) -> ModecBuilder:
+        modec = getattr(settings, "modec", None)
+        return self if modec is None else ModecBuilder(modec)
+
+    def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
+        return TransitionSpec.of(
+            env.obs_dim,
+            env.action_dim,
+            executed=[
+                Column("module_mask", "bool", (net.layers, net.modules), "modules that ran, per layer"),
+                Column("module_budget", "int16", doc="modules the adapter allowed (k)"),
+            ],
+        )
+
+    def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ModecPolicy:
+        return ModecPolicy(env, net, self.modec, device, seed)
+
+    def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> ModecLearner:
+        return ModecLearner(env, net, sac, self.modec, seed)
+
+
+BUILDER = register(ModecBuilder())
+__all__ = ["BUILDER", "MODEC_PRESETS", "ModecBuilder", "ModecConfig", "ModecLearner", "ModecPolicy", "modec_units"]

@@ -1,0 +1,94 @@
+"""MoDeC on the device: adapter, then module selection, then the base network with that mask.
+
+Per step: pi_ms gives the mask for every module budget k in one forward; this device's adapter
+bounds each mask's decision latency from its modules per layer; the largest k whose bound fits
+the step's constraint runs (the smallest, k = L, if none does). Until the device's adapter is
+fitted (its first ``adapter_samples`` steps: the adapter-sampling phase) k is drawn uniformly, so
+the samples cover every utilisation. The policy never reads the device profile.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from types import MappingProxyType
+
+import numpy as np
+import torch
+
+from modec.costs import Unit, UnitCatalog, catalog, linear
+from modec.devices import ExecutionTrace
+from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.modec.config import ModecConfig
+from modec.policies.modec.networks import ModecNetwork, layer_counts
+from modec.policies.networks import ModularNetConfig
+from modec.policies.twins import adapter_unit, modular_base_units, module_unit, selector_unit
+from modec.sac.learning import sample_action
+
+
+def cpu_selector_unit(obs_dim: int, config: ModularNetConfig, hidden: int) -> Unit:
+    """pi_ms as it runs in the ``cpu`` variant: its own fc layers, on the device's CPU."""
+    n, k = config.layers * config.modules, config.layers * config.modules - config.layers + 1
+    ops = (linear(obs_dim, 64), linear(64, 128), linear(128, hidden), linear(hidden, hidden), linear(hidden, k * n))
+    return Unit("selection_network", ops, calls=1, engine="cpu")
+
+
+def modec_units(env: EnvSpec, net: ModularNetConfig, modec: ModecConfig) -> UnitCatalog:
+    """Base network, selector (its variant's twin) and adapter: what a MoDeC trace counts."""
+    selector = (
+        selector_unit(net) if modec.selector == "a3" else cpu_selector_unit(env.obs_dim, net, modec.selector_hidden)
+    )
+    return catalog(
+        [*modular_base_units(net, env.n_tasks, env.action_dim).values(), selector, adapter_unit(modec.adapter_hidden)]
+    )
+
+
+class ModecPolicy:
+    """The acting side of ``modec`` on one device (``device`` names its adapter, nothing else)."""
+
+    name = "modec"
+
+    def __init__(self, env: EnvSpec, net: ModularNetConfig, modec: ModecConfig, device: str, seed: int = 0) -> None:
+        self.network = ModecNetwork(env.obs_dim, env.action_dim, net, modec.selector_hidden, modec.adapter_hidden)
+        self.config, self.device = net, device
+        self.units = modec_units(env, net, modec)
+        self.rng = np.random.default_rng([seed, 0xADA])  # budgets drawn while the adapter samples
+        self._fixed = {"overhead": 1, "state_encoder": 1, "task_encoder": 1, "routing": 1, "actor_head": 1}
+        self._selection = MappingProxyType({"selection_network": 1})
+        self._adapter = MappingProxyType({"device_adapter": 1})
+
+    @property
+    def adapter(self):
+        return self.network.adapters[self.device]
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+        cfg = self.config
+        x = torch.from_numpy(obs).unsqueeze(0)
+        t0 = time.perf_counter()
+        masks = self.network.selector.masks(x)[0]  # (K, L*M)
+        t1 = time.perf_counter()
+        ks = self.network.selector.k
+        if math.isinf(constraint_ms):  # no deadline: the full network
+            choice = len(ks) - 1
+        elif bool(self.adapter.fitted):
+            bound = self.adapter.bound_ms(layer_counts(masks, cfg.layers, cfg.modules))
+            fits = (bound <= constraint_ms).nonzero()
+            choice = int(fits.max()) if len(fits) else 0
+        else:  # adapter sampling: every utilisation, so the adapter can learn them all
+            choice = int(self.rng.integers(0, len(ks)))
+        t2 = time.perf_counter()
+        mask = masks[choice].reshape(cfg.layers, cfg.modules)
+        mean, log_std = self.network.base(x, mask)
+        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        t3 = time.perf_counter()
+        counts = mask.sum(1).tolist()
+        base = {**self._fixed, **{module_unit(layer): int(n) for layer, n in enumerate(counts)}}
+        trace = ExecutionTrace(
+            units={"selection": self._selection, "adapter": self._adapter, "base": base},
+            wall_ms={"selection": (t1 - t0) * 1e3, "adapter": (t2 - t1) * 1e3, "base": (t3 - t2) * 1e3},
+            catalog=self.units,
+            executed_fraction=float(mask.sum()) / mask.numel(),
+        )
+        executed = {"module_mask": mask.numpy().copy(), "module_budget": np.int16(ks[choice])}
+        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)

@@ -1,0 +1,378 @@
+"""MoDeC's learner: the base network by SAC under each row's mask, pi_ims by discrete soft
+actor-critic, pi_ms by distillation, and one device adapter per device from its latency samples.
+
+Schedules (rates per env step received, Table A.4's alternation):
+
+* ``base``: SAC on obs, action, reward, next_obs, terminated, and each row's executed module
+  mask (the actor is trained as the device ran it). Rate and minibatch: ``--sac.*``.
+* ``selector``: pi_ims, an iterative choice of modules, one per step of a decision that ends
+  when k modules are picked. The executed mask of a transition is replayed as one such episode
+  (its modules in a random order; every order of a feasible mask obeys the picking rule). The
+  reward, paid when the k-th module is picked:
+
+      R_ims = r - miss_penalty * deadline_miss
+
+  where r is the task reward the environment paid for the step the mask decided and
+  deadline_miss whether that decision missed its deadline (the seed names R_ims without a
+  formula). Within a decision there is no discount. Table A.4's "temperature 1.0" for pi_ims is
+  read as the target-network update rate (``selector_tau``: a hard copy each update, as 0.005
+  is the base's soft-update rate); the entropy temperature is fixed (``selector_alpha``).
+* ``distill``: pi_ms learns to emit pi_ims's greedy masks for every budget k at once:
+  per-module binary cross-entropy between pi_ms's logits for k and pi_ims's final mask for k.
+
+Device adapters are fitted outside the schedules (:meth:`ModecLearner.maintain`): as soon as a
+device has ``adapter_samples`` rows in the replay (the adapter-sampling phase before that), and
+again after every ``adapter_refit_every`` new rows, on its latest samples: an MLP from modules
+per layer to decision latency, Adam, minibatch 16, 100 epochs, lr 1e-3 (Table A.4); its bound is
+the prediction times (1 + the ``adapter_quantile`` of the samples' relative residuals).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from modec.devices import PROFILES
+from modec.policies.base import EnvSpec, Schedule
+from modec.policies.modec.config import ModecConfig
+from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
+from modec.policies.networks import ModularNetConfig
+from modec.sac.config import SACConfig
+from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES
+from modec.sac.learning import SAC
+from modec.sac.replay import ReplayBuffer
+from modec.transitions import LATENCY_COLUMNS
+
+SELECTOR_FIGURES: dict[str, tuple[str, str]] = {
+    "critic_loss": ("selector critic loss", "R_ims^2"),
+    "actor_loss": ("selector actor loss", "alpha*log pi - Q"),
+    "entropy": ("selector entropy", "nats"),
+    "r_ims": ("selector reward", "R_ims"),
+}
+DISTILL_FIGURES: dict[str, tuple[str, str]] = {
+    "bce_loss": ("distillation loss", "BCE"),
+    "agreement": ("distillation agreement", "fraction of modules"),
+}
+ADAPTER_FIGURES: dict[str, tuple[str, str]] = {
+    **{f"{device}_abs_error_ms": ("adapter error, predicted vs charged", "ms") for device in PROFILES},
+    **{f"{device}_margin": ("adapter safety margin", "fraction of prediction") for device in PROFILES},
+}
+
+
+class ModecLearner:
+    """All of MoDeC's training, behind the PolicyLearner interface."""
+
+    def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, modec: ModecConfig, seed: int) -> None:
+        self.env, self.net, self.modec = env, net, modec
+        self.network = ModecNetwork(env.obs_dim, env.action_dim, net, modec.selector_hidden, modec.adapter_hidden)
+        self.sac = SAC(self.network.base, env.obs_dim, env.action_dim, sac, seed=seed, condition="module_mask")
+        self.ims = IterativeSelector(env.obs_dim, net, modec.selector_hidden)
+        self.ims_target = copy.deepcopy(self.ims).requires_grad_(False)
+        self.ims_critic_opt = torch.optim.Adam(
+            [*self.ims.extractor.parameters(), *self.ims.q1.parameters(), *self.ims.q2.parameters()],
+            lr=modec.selector_lr,
+        )
+        self.ims_actor_opt = torch.optim.Adam(self.ims.actor.parameters(), lr=modec.selector_lr)
+        self.distill_opt = torch.optim.Adam(self.network.selector.parameters(), lr=modec.distill_lr)
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.rng = np.random.default_rng([seed, 0x1E5])
+        self.counts = {"base": 0, "selector": 0, "distill": 0}
+        self.adapter_log: dict[str, dict[str, Any]] = {}  # device -> its last fit
+        self.adapter_samples: dict[str, dict[str, Tensor]] = {}  # device -> the samples it was fitted on
+        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
+        self.schedules = self._schedules(sac, modec)
+        self._rows_seen = dict.fromkeys(PROFILES, 0)
+
+    @staticmethod
+    def _schedules(sac: SACConfig, modec: ModecConfig) -> tuple[Schedule, ...]:
+        schedules = []
+        if "base" in modec.train:
+            schedules.append(
+                Schedule(
+                    "base",
+                    sac.replay_ratio,
+                    sac.batch_size,
+                    sac.learning_starts,
+                    (*SAC_COLUMNS, "module_mask"),
+                    ("base actor", "critic", "log_alpha"),
+                )
+            )
+        if "selector" in modec.train:
+            schedules.append(
+                Schedule(
+                    "selector",
+                    modec.selector_ratio,
+                    modec.selector_batch,
+                    max(modec.selector_batch, sac.learning_starts),
+                    ("obs", "module_mask", "reward", "deadline_miss"),
+                    ("pi_ims actor", "pi_ims critics"),
+                    stop_step=modec.selector_steps,
+                )
+            )
+        if "distill" in modec.train:
+            stop = None if modec.distill_steps is None else modec.distill_start + modec.distill_steps
+            schedules.append(
+                Schedule(
+                    "distill",
+                    modec.distill_ratio,
+                    modec.distill_batch,
+                    max(modec.distill_batch, sac.learning_starts),
+                    ("obs",),
+                    ("pi_ms",),
+                    start_step=modec.distill_start,
+                    stop_step=stop,
+                )
+            )
+        if not schedules:  # adapters only: a schedule that never falls due keeps flow control sane
+            schedules.append(Schedule("idle", 1e-9, 1, 0, (), ()))
+        return tuple(schedules)
+
+    # ---------------------------------------------------------------- PolicyLearner
+    @property
+    def updates(self) -> int:
+        return sum(self.counts.values())
+
+    def done(self, schedule: str) -> int:
+        return self.counts.get(schedule, 0)
+
+    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        if schedule.name == "base":
+            info = self.sac.update(minibatch)
+        elif schedule.name == "selector":
+            info = self._selector_update(minibatch)
+        elif schedule.name == "distill":
+            info = self._distill_update(minibatch["obs"])
+        else:
+            raise ValueError(f"modec has no schedule {schedule.name!r}")
+        self.counts[schedule.name] += 1
+        return info
+
+    # ---------------------------------------------------------------- pi_ims
+    def _episodes(self, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Each row's mask as a decision: (row, picked-before, action, k, left) per pick step."""
+        batch = mask.shape[0]
+        flat = mask.reshape(batch, -1)
+        n = flat.shape[1]
+        keys = torch.rand(batch, n, generator=self.generator).masked_fill(~flat, 2.0)
+        order = keys.argsort(dim=1)  # the mask's modules in a random order, then the rest
+        k = flat.sum(1)
+        step = torch.arange(n).expand(batch, n)
+        valid = step < k[:, None]
+        rows = torch.arange(batch)[:, None].expand(batch, n)[valid]
+        actions = order[valid]
+        steps = step[valid]
+        # the modules picked before each step: those earlier in the order
+        position = torch.empty_like(order).scatter_(1, order, step)
+        before = position[rows] < steps[:, None]
+        return rows, before, actions, k[rows], k[rows] - steps
+
+    def _soft_value(self, net: IterativeSelector, x: Tensor, allowed: Tensor) -> Tensor:
+        logits = net.actor(x).masked_fill(~allowed, -torch.inf)
+        log_pi = torch.log_softmax(logits, -1)
+        q = torch.minimum(net.q1(x), net.q2(x))
+        pi = log_pi.exp()
+        return (
+            (pi * (q - self.modec.selector_alpha * log_pi.masked_fill(~allowed, 0.0)))
+            .masked_fill(~allowed, 0.0)
+            .sum(-1)
+        )
+
+    def _selector_update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        obs, mask = minibatch["obs"], minibatch["module_mask"].reshape(minibatch["obs"].shape[0], -1)
+        r_ims = minibatch["reward"] - self.modec.miss_penalty * minibatch["deadline_miss"].float()
+        rows, before, actions, k, left = self._episodes(mask)
+        n = before.shape[1]
+        x = self.ims.inputs(obs[rows], before, k, left)
+        with torch.no_grad():
+            after = before | F.one_hot(actions, n).bool()
+            last = left == 1
+            x_next = self.ims_target.inputs(obs[rows], after, k, left - 1)
+            allowed_next = self.ims_target.allowed(after, left - 1) | last[:, None]  # keep a valid row
+            value_next = self._soft_value(self.ims_target, x_next, allowed_next)
+            target = torch.where(last, r_ims[rows], value_next)
+        q1, q2 = (
+            self.ims.q1(x).gather(1, actions[:, None]).squeeze(1),
+            self.ims.q2(x).gather(1, actions[:, None]).squeeze(1),
+        )
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.ims_critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.ims_critic_opt.step()
+
+        allowed = self.ims.allowed(before, left)
+        x = x.detach()
+        logits = self.ims.actor(x).masked_fill(~allowed, -torch.inf)
+        log_pi = torch.log_softmax(logits, -1)
+        pi = log_pi.exp()
+        with torch.no_grad():
+            q = torch.minimum(self.ims.q1(x), self.ims.q2(x))
+        safe_log_pi = log_pi.masked_fill(~allowed, 0.0)
+        actor_loss = (pi * (self.modec.selector_alpha * safe_log_pi - q.masked_fill(~allowed, 0.0))).sum(-1).mean()
+        self.ims_actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.ims_actor_opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.ims_target.parameters()), list(self.ims.parameters()), self.modec.selector_tau
+            )
+            entropy = -(pi * safe_log_pi).sum(-1).mean()
+        return {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "entropy": entropy.item(),
+            "r_ims": r_ims.mean().item(),
+        }
+
+    # ---------------------------------------------------------------- pi_ms
+    def teacher_masks(self, obs: Tensor) -> Tensor:
+        """pi_ims's greedy masks for every budget: (B, K, L*M) bool."""
+        ks = self.network.selector.k
+        rows = obs.repeat_interleave(len(ks), 0)
+        masks = self.ims.greedy(rows, ks.repeat(obs.shape[0]))
+        return masks.reshape(obs.shape[0], len(ks), -1)
+
+    def _distill_update(self, obs: Tensor, target: Tensor | None = None) -> dict[str, float]:
+        """One BCE step of pi_ms towards ``target`` masks (default: pi_ims's greedy masks for ``obs``)."""
+        target = self.teacher_masks(obs) if target is None else target
+        logits = self.network.selector(obs)
+        loss = F.binary_cross_entropy_with_logits(logits, target.float())
+        self.distill_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.distill_opt.step()
+        with torch.no_grad():
+            ks = self.network.selector.k.expand(obs.shape[0], -1)
+            agreement = (project(logits, ks, self.net.layers, self.net.modules) == target).float().mean()
+        return {"bce_loss": loss.item(), "agreement": agreement.item()}
+
+    # ---------------------------------------------------------------- adapters
+    def maintain(self, replay: ReplayBuffer, received_by_device: dict[str, int]) -> dict[str, float]:
+        """Fit the adapter of each device that has enough new samples; returns their figures.
+
+        ``received_by_device``: transitions received from each device so far (all sessions).
+        """
+        if "adapter" not in self.modec.train or len(replay) == 0:
+            return {}
+        figures: dict[str, float] = {}
+        for index, device in enumerate(PROFILES):
+            total = self._rows_seen[device] = int(received_by_device.get(device, 0))
+            log = self.adapter_log.get(device)
+            if log is None:
+                due = total >= self.modec.adapter_samples
+            else:
+                due = bool(self.modec.adapter_refit_every) and total - log["rows"] >= self.modec.adapter_refit_every
+            if due:
+                counts, latency = self._latest_samples(replay, index)
+                if len(latency) < self.modec.adapter_batch:
+                    continue  # its rows have left the replay: keep the adapter it has
+                fit = self.fit_adapter(device, counts, latency)
+                self.adapter_log[device]["rows"] = total
+                figures[f"{device}_abs_error_ms"], figures[f"{device}_margin"] = fit["abs_error_ms"], fit["margin"]
+        return figures
+
+    def _latest_samples(self, replay: ReplayBuffer, device_index: int) -> tuple[Tensor, Tensor]:
+        ids = replay["device_id"]
+        rows = np.nonzero(ids == device_index)[0][-self.modec.adapter_samples :]
+        masks = torch.from_numpy(replay["module_mask"][rows]).reshape(len(rows), self.net.layers * self.net.modules)
+        latency = sum(torch.from_numpy(replay[c][rows]) for c in LATENCY_COLUMNS)
+        return layer_counts(masks, self.net.layers, self.net.modules), latency
+
+    def fit_adapter(self, device: str, counts: Tensor, latency_ms: Tensor) -> dict[str, float]:
+        """Fit ``device``'s adapter on (modules per layer, decision latency) samples."""
+        adapter = self.network.adapters[device]
+        scale = float(latency_ms.median()) or 1.0
+        with torch.no_grad():
+            adapter.scale_ms.fill_(scale)
+        for layer in adapter.net:
+            if hasattr(layer, "reset_parameters"):
+                layer.reset_parameters()
+        optimizer = torch.optim.Adam(adapter.net.parameters(), lr=self.modec.adapter_lr)
+        target = latency_ms / scale
+        n = len(target)
+        for _ in range(self.modec.adapter_epochs):
+            for batch in torch.randperm(n, generator=self.generator).split(self.modec.adapter_batch):
+                loss = F.mse_loss(adapter.net(counts[batch]).squeeze(-1), target[batch])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+        with torch.no_grad():
+            predicted = adapter(counts)
+            residual = latency_ms / predicted.clamp_min(1e-6) - 1
+            margin = max(0.0, float(torch.quantile(residual, self.modec.adapter_quantile)))
+            adapter.margin.fill_(margin)
+            adapter.fitted.fill_(True)
+            error = float((predicted - latency_ms).abs().mean())
+        self.adapter_samples[device] = {"counts": counts.clone(), "latency_ms": latency_ms.clone()}
+        fits = self.adapter_log.get(device, {}).get("fits", 0) + 1
+        self.adapter_log[device] = {
+            "rows": 0,
+            "samples": n,
+            "abs_error_ms": round(error, 4),
+            "margin": round(margin, 4),
+            "fits": fits,
+        }
+        return {"abs_error_ms": error, "margin": margin}
+
+    # ---------------------------------------------------------------- bookkeeping
+    def phase(self, received: int) -> str:
+        """What is being learned now, for the progress line."""
+        parts = []
+        sampling = [d for d, n in self._rows_seen.items() if n > 0 and d not in self.adapter_log]
+        if sampling and "adapter" in self.modec.train:
+            parts.append(
+                "adapter sampling "
+                + ", ".join(f"{d} {self._rows_seen[d]}/{self.modec.adapter_samples}" for d in sampling)
+            )
+        for s in self.schedules:
+            if s.name != "idle" and received >= s.start_step and (s.stop_step is None or received < s.stop_step):
+                parts.append(s.name)
+        return " + ".join(parts) or "waiting"
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "sac": self.sac.state_dict(),  # the base network is SAC's actor
+            "selector": self.network.selector.state_dict(),
+            "adapters": self.network.adapters.state_dict(),
+            "ims": self.ims.state_dict(),
+            "ims_target": self.ims_target.state_dict(),
+            "ims_critic_opt": self.ims_critic_opt.state_dict(),
+            "ims_actor_opt": self.ims_actor_opt.state_dict(),
+            "distill_opt": self.distill_opt.state_dict(),
+            "generator": self.generator.get_state(),
+            "counts": dict(self.counts),
+            "adapter_log": {d: dict(v) for d, v in self.adapter_log.items()},
+            "adapter_samples": {d: dict(v) for d, v in self.adapter_samples.items()},
+            "rows_seen": dict(self._rows_seen),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.sac.load_state_dict(state["sac"])
+        self.network.selector.load_state_dict(state["selector"])
+        self.network.adapters.load_state_dict(state["adapters"])
+        self.ims.load_state_dict(state["ims"])
+        self.ims_target.load_state_dict(state["ims_target"])
+        self.ims_critic_opt.load_state_dict(state["ims_critic_opt"])
+        self.ims_actor_opt.load_state_dict(state["ims_actor_opt"])
+        self.distill_opt.load_state_dict(state["distill_opt"])
+        self.generator.set_state(state["generator"])
+        self.counts.update({k: int(v) for k, v in state["counts"].items()})
+        self.adapter_log = {d: dict(v) for d, v in state["adapter_log"].items()}
+        self.adapter_samples = {d: dict(v) for d, v in state["adapter_samples"].items()}
+        self._rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "sac": self.sac.config.model_dump(mode="json"),
+            "modec": self.modec.model_dump(mode="json"),
+            "schedules": {s.name: s.describe() for s in self.schedules},
+            "adapters": {d: dict(v) for d, v in self.adapter_log.items()},
+            "r_ims": f"task reward - {self.modec.miss_penalty} * deadline_miss",
+        }
+
+
+FIGURES = {"base": SAC_FIGURES, "selector": SELECTOR_FIGURES, "distill": DISTILL_FIGURES, "adapter": ADAPTER_FIGURES}
+__all__ = ["FIGURES", "ModecLearner"]
