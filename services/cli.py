@@ -18,9 +18,11 @@ from pydantic_settings import BaseSettings
 
 from modec.errors import ConfigError, ModecError
 from modec.sources import BadSettings, Loaded, load
+from services.actor.evaluate import EvalActorSettings, EvaluatorSettings
 from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
+from services.eval import EvalSettings
 from services.learner.settings import LearnerSettings
 from services.up import SummarizeSettings, UpSettings
 from services.view import ViewSettings
@@ -56,6 +58,26 @@ def _bench(loaded: Loaded) -> int:
     return run_bench(loaded.settings)
 
 
+def _eval(loaded: Loaded) -> int:
+    from services.eval import run_eval
+
+    return run_eval(loaded.settings)
+
+
+def _eval_actor(loaded: Loaded) -> int:
+    from modec.runtime import run_process
+    from services.actor.evaluate import EvalActorService
+
+    return run_process(loaded, "actor", loaded.settings.actor_id, EvalActorService)
+
+
+def _evaluator(loaded: Loaded) -> int:
+    from modec.runtime import run_process
+    from services.actor.evaluate import EvaluatorService
+
+    return run_process(loaded, "evaluator", "main", EvaluatorService)
+
+
 def _view(loaded: Loaded) -> int:
     from services.view import run_view
 
@@ -83,6 +105,9 @@ COMMANDS: dict[str, Command] = {
     "bench": Command(BenchSettings, _bench, "run the benchmark"),
     "summarize": Command(SummarizeSettings, _summarize, "merge a run folder's parts into its summary"),
     "view": Command(ViewSettings, _view, "open a run's recording in the Rerun viewer"),
+    "eval": Command(EvalSettings, _eval, "evaluate trained runs on a grid of devices x constraints x seeds"),
+    "eval-actor": Command(EvalActorSettings, _eval_actor, "one evaluation actor (modec eval starts these)"),
+    "evaluator": Command(EvaluatorSettings, _evaluator, "the evaluator of a training run (modec up starts it)"),
 }
 SETTINGS = {name: command.settings for name, command in COMMANDS.items()}
 

@@ -41,12 +41,14 @@ from modec.settings import (
     FleetModeSettings,
     RunLengthSettings,
     RunSettings,
+    TrainingEvalGroup,
     TrainingSettings,
 )
 from modec.sources import Loaded, record, to_argv
 from modec.transport import Sample, Subscription, ZenohTransport, zenoh_config
 from modec.wire.codec import decode_or_none
 from modec.wire.models import ActorStats, LearnerStats
+from services.actor.evaluate import EvaluatorSettings
 from services.actor.settings import ActorSettings, ActorTuning
 from services.budget.settings import BudgetSettings, BudgetTuning
 from services.learner.settings import LearnerSettings, LearnerTuning
@@ -68,6 +70,8 @@ SERVICE_GROUPS: dict[str, type[BaseSettings]] = {
     "budget": BudgetSettings,
 }
 
+EVALUATOR = "evaluator"  # the evaluator's actor id
+
 # Settings each child gets from `modec up` itself, and why (refused if a user sets them).
 WIRED = {
     "actor_id": "one actor per --devices entry, named <device>-<n>",
@@ -88,6 +92,7 @@ UP_OWN = frozenset({"run_id", "out", "resume", "config"})  # wired into the chil
 
 class UpSettings(
     ServiceTunings,
+    TrainingEvalGroup,
     RunLengthSettings,
     FleetModeSettings,
     ConstraintSettings,
@@ -252,7 +257,7 @@ class Fleet:
             if name in type(s).model_fields and name not in WIRED and name not in SERVICE_GROUPS
         }
         wired = {"run_id": self.run_id, "out": self.folder, "run_actors": self.actor_ids, **wired}
-        return cls(**shared, **getattr(s, group).model_dump(), **wired)
+        return cls(**{**shared, **getattr(s, group).model_dump(), **wired})  # what up wires wins
 
     def _spawn(self, name: str, role: str, args: list[str]) -> None:
         log_path = self.folder / "logs" / f"{name}.log"
@@ -275,8 +280,15 @@ class Fleet:
         def zenoh(index: int) -> dict:
             return {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]}
 
+        evaluating = self.s.eval.every > 0
+        # the evaluator's constraints come from the budget service like everyone's, under its own id
+        budget_specs = {**self.s.budget_presets, **({EVALUATOR: self.s.eval.constraint} if evaluating else {})}
         children: list[tuple[str, str, BaseSettings]] = [
-            ("budget", "budget", self.child_settings(BudgetSettings, "budget", zenoh=zenoh(1))),
+            (
+                "budget",
+                "budget",
+                self.child_settings(BudgetSettings, "budget", zenoh=zenoh(1), budget_presets=budget_specs),
+            ),
             (
                 "learner",
                 "learner",
@@ -294,6 +306,18 @@ class Fleet:
                 n_actors=len(self.s.devices),
             )
             children.append((actor_id, "actor", settings))
+        if evaluating:
+            evaluator = self.child_settings(
+                EvaluatorSettings,
+                "actor",
+                zenoh=zenoh(3 + len(self.actor_ids)),
+                actor_id=EVALUATOR,
+                device=self.s.eval.device,
+                actor_index=0,
+                n_actors=1,
+                flow_control=False,
+            )
+            children.append((EVALUATOR, "evaluator", evaluator))
         return children
 
     def start(self, children: list[tuple[str, str, BaseSettings]]) -> None:
@@ -315,7 +339,7 @@ class Fleet:
                 child.process.wait()
 
     def close(self) -> None:
-        self.terminate({"actor", "learner", "budget"})
+        self.terminate({"actor", "evaluator", "learner", "budget"})
         for child in self.children:
             child.log_file.close()
 
@@ -398,7 +422,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
     """Run the whole system; return the exit code. ``sources``: where each setting came from."""
     configure_logging(s.log_level)
     fleet = Fleet(s)
-    ports = free_ports(s.host, 3 + len(s.devices))
+    ports = free_ports(s.host, 4 + len(s.devices))
     endpoints = [f"tcp/{s.host}:{p}" for p in ports]
     children = fleet.plan(endpoints)  # every child's settings validated before anything starts
     if (fleet.folder / "parts").exists() and not s.resume:
@@ -458,7 +482,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
             else:
                 code, reason = 130, "interrupted"
             # actors first (each flushes its last batch), then let the learner receive everything
-            fleet.terminate({"actor"})
+            fleet.terminate({"actor", "evaluator"})
             if code != 1:  # after a failure nobody may be left to drain
                 wait_until(lambda: _drained(progress, actor_sub, learner_sub), s.drain_timeout_s)
         finally:

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+import safetensors.torch
 import torch
 
 from modec.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
@@ -16,13 +17,15 @@ from modec.flow_control import CreditController, TrainingPlan, progress_of
 from modec.ingest import Ingest, stream_of
 from modec.keys import Keys, actor_id_of
 from modec.policies import EnvSpec, Schedule, get_builder
+from modec.runtime import run_figures
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.replay import ReplayBuffer
 from modec.telemetry import Telemetry
+from modec.training_eval import EVAL_FIGURES, TrainingEvaluation
 from modec.transport import Sample, Subscription, Transport
 from modec.weights import policy_state_bytes
 from modec.wire.codec import decode_or_none, encode
-from modec.wire.models import ActorStats, Credits, LearnerStats, Weights
+from modec.wire.models import ActorStats, Credits, EvalReport, LearnerStats, Weights
 from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
@@ -39,7 +42,7 @@ class LearnerService:
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks)
         builder = get_builder(settings.policy).configure(settings)
-        self.figures = builder.figures
+        self.figures = run_figures(settings.policy)
         telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
         # the learner owns its copy of the acting network (what gets trained and published)
@@ -56,6 +59,7 @@ class LearnerService:
         self._weights_payload = b""
         self._weights_lock = threading.Lock()
         self.checkpoint_dir = settings.folder / "learner"
+        self.evaluation = TrainingEvaluation(settings.eval.every, self.started_at)
         self.resumed_from: int | None = None
         self._update_seconds = 0.0
         if settings.resume:
@@ -108,20 +112,26 @@ class LearnerService:
             "granted": dict(self.credits.granted),
             **self._identity(),
             "replay_total_added": self.replay.total_added,
+            "evaluation": self.evaluation.state(),
         }
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self.replay.save(self.checkpoint_dir / "replay.npz")
         save_checkpoint(self.checkpoint_dir, tensors, meta)
 
     def _identity(self) -> dict:
-        """What a checkpoint must agree on with the learner that resumes from it."""
-        return {
+        """What a checkpoint must agree on with the learner that resumes from it: what shapes the
+        networks and the replay (rates, learning rates and what is trained may change)."""
+        identity = {
             "policy": self.s.policy,
             "obs_dim": self.env.obs_dim,
             "net": self.s.net.model_dump(mode="json"),
-            "sac": self.config.model_dump(mode="json"),
-            **({"modec": self.s.modec.model_dump(mode="json")} if self.s.policy == "modec" else {}),
+            "sac": self.config.model_dump(mode="json", include={"critic_hidden", "buffer_size"}),
         }
+        if self.s.policy == "modec":
+            identity["modec"] = self.s.modec.model_dump(
+                mode="json", include={"selector", "selector_hidden", "adapter_hidden"}
+            )
+        return identity
 
     def _resume(self) -> None:
         loaded = load_checkpoint(self.checkpoint_dir)
@@ -159,6 +169,7 @@ class LearnerService:
         self.ingest.received_by_stream.update(meta["received_by_stream"])
         self.ingest.next_seq.update(meta["next_seq"])
         self.credits.granted.update(meta["granted"])
+        self.evaluation.restore(meta.get("evaluation", {}))
         self.resumed_from = self.updates
         log.info(
             "resumed from %s: %d updates, version %d, %d transitions in replay",
@@ -236,6 +247,28 @@ class LearnerService:
             self.version += 1  # the adapters are part of what the actors run
             self._publish_weights()
 
+    def _evaluations(self, reports: Subscription) -> None:
+        """Ask for an evaluation when one is due; keep what came back, and the best weights."""
+        if self.evaluation.due(self.ingest.total):
+            request = self.evaluation.request(self.version, self.ingest.total, policy_state_bytes(self.learner.network))
+            self.transport.put(self.keys.eval_request(), encode(request))
+        for sample in reports.drain():
+            report = decode_or_none(sample.payload, EvalReport, sample.key)
+            if report is None:
+                self.evaluation.rejected += 1
+                continue
+            best = self.evaluation.take(report)
+            times = {"learner_step": self.updates, "policy_version": report.version}
+            for name in ("success_rate", "mean_return", "miss_rate"):
+                self.telemetry.scalar(
+                    learner_figure_path("eval", EVAL_FIGURES[name][0], name), getattr(report, name), times
+                )
+            if best is not None:
+                tensors = safetensors.torch.load(best)
+                meta = {"kind": "acting", "version": report.version, **self.evaluation.best, **self._identity()}
+                save_checkpoint(self.checkpoint_dir / "best", tensors, meta)
+                log.info("best so far: version %d, success %.2f", report.version, report.success_rate)
+
     def phase(self) -> str:
         phase = getattr(self.learner, "phase", None)
         return phase(self.ingest.total) if phase is not None else "train"
@@ -255,6 +288,7 @@ class LearnerService:
         transitions = self.transport.subscribe(self.keys.transitions_all())
         actor_stats = self.transport.subscribe(self.keys.actor_stats_all())
         queryable = self.transport.serve(self.keys.weights(), self._serve_weights)
+        reports = self.transport.subscribe(self.keys.eval_report())
         token = self.transport.announce(self.keys.alive("learner", "main"))
         self._publish_weights()
         started = last_stats = last_maintain = time.monotonic()
@@ -268,6 +302,7 @@ class LearnerService:
                 now = time.monotonic()
                 if now - last_maintain >= 0.5:
                     self._maintain()
+                    self._evaluations(reports)
                     last_maintain = now
                 if now - last_stats >= self.s.stats_every_s:
                     self._grant(resend=True)
@@ -288,6 +323,7 @@ class LearnerService:
             log.info("checkpoint written to %s", self.checkpoint_dir)
         finally:
             token.close()
+            reports.close()
             queryable.close()
             transitions.close()
             actor_stats.close()
@@ -344,6 +380,7 @@ class LearnerService:
             **self.learner.describe(),
             "updates_by_schedule": self._done(),
             "phase": self.phase(),
+            "eval": {"every": self.s.eval.every, "curve": self.evaluation.curve, "best": self.evaluation.best},
             "resumed_from_updates": self.resumed_from,
             "checkpoint": str(Path(self.checkpoint_dir) / "checkpoint.json"),
             "elapsed_s": round(elapsed_s, 3),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import SettingsConfigDict
 
-from modec.settings import ExperimentSettings, ServiceSettings, TrainingSettings
+from modec.settings import ExperimentSettings, ServiceSettings, TrainingEvalGroup, TrainingSettings
 
 
 class LearnerTuning(BaseModel):
@@ -19,7 +19,7 @@ class LearnerTuning(BaseModel):
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
 
 
-class LearnerSettings(LearnerTuning, TrainingSettings, ExperimentSettings, ServiceSettings):
+class LearnerSettings(LearnerTuning, TrainingEvalGroup, TrainingSettings, ExperimentSettings, ServiceSettings):
     """The learner trains the policy on every actor's transitions and publishes its weights."""
 
     model_config = SettingsConfigDict(env_prefix="MODEC_LEARNER_")

@@ -62,6 +62,13 @@ class Keys:
     def learner_stats(self) -> str:
         return f"{self.prefix}/learner/stats"
 
+    # learner <-> evaluator (evaluation during training)
+    def eval_request(self) -> str:
+        return f"{self.prefix}/learner/eval_request"
+
+    def eval_report(self) -> str:
+        return f"{self.prefix}/evaluator/report"
+
     # presence
     def alive(self, service: str, instance: str) -> str:
         return f"{self.prefix}/alive/{check_chunk(service, 'service')}/{check_chunk(instance, 'instance')}"

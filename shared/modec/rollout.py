@@ -53,8 +53,11 @@ class EpisodeStats:
 class Rollout:
     """Steps ``env`` with ``policy`` on ``device``; the previous action starts at zero each episode."""
 
-    def __init__(self, env: MultiTaskEnv, policy: ActingPolicy, device: DeviceProfile, seed: int) -> None:
+    def __init__(
+        self, env: MultiTaskEnv, policy: ActingPolicy, device: DeviceProfile, seed: int, deterministic: bool = False
+    ) -> None:
         self.env, self.policy, self.device = env, policy, device
+        self.deterministic = deterministic  # evaluation: the mean action, no exploration
         self.rng = np.random.default_rng([seed, 0x1A7])  # latency jitter stream
         self.env_step = 0
         self.stats = EpisodeStats()
@@ -66,7 +69,7 @@ class Rollout:
 
     def step(self, constraint_ms: float, policy_version: int) -> StepRecord:
         self.episode_started = False
-        decision = self.policy.act(self.obs, constraint_ms)
+        decision = self.policy.act(self.obs, constraint_ms, deterministic=self.deterministic)
         latency = self.device.charge(decision.trace, self.rng)
         action, missed = apply_deadline(decision.action, self.previous_action, latency.total_ms, constraint_ms)
         task_id = self.env.task_id

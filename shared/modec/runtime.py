@@ -24,10 +24,17 @@ def open_transport(settings: ServiceSettings) -> ZenohTransport:
     return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect))
 
 
+def run_figures(policy: str) -> dict:
+    """What the learner of ``policy`` reports, per schedule, and the evaluation during training."""
+    from modec.training_eval import EVAL_FIGURES
+
+    return {**get_builder(policy).figures, "eval": EVAL_FIGURES}
+
+
 def run_layout(settings: RunSettings, service: str, instance: str) -> list[Tab]:
     """The run's dashboard, the same in every process of the run: tabs for ``run_actors``."""
     actors = settings.run_actors or ([instance] if service == "actor" else [])
-    return layout(actors, get_builder(settings.policy).figures)
+    return layout(actors, run_figures(settings.policy))
 
 
 def open_telemetry(settings: RunSettings, service: str, instance: str) -> Telemetry:

@@ -219,3 +219,20 @@ class FleetModeSettings(BaseModel):
 
 class RunLengthSettings(BaseModel):
     steps: int = Field(default=20000, ge=1, description="environment steps per actor, then stop")
+
+
+class TrainingEvalSettings(BaseModel):
+    """Evaluation during training, as SB3's EvalCallback: the learner's current weights, every
+    ``every`` env steps, deterministic episodes on goals no training actor sees; the best weights
+    are kept beside the last checkpoint (``learner/best/``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    every: int = Field(default=10_000, ge=0, description="env steps (all actors) between evaluations; 0 = none")
+    episodes: int = Field(default=5, ge=1, description="episodes per evaluation")
+    device: DeviceName = Field(default="orin", description="the device the evaluator emulates")
+    constraint: BudgetSpec = Field(default="orin-12-2", description="the evaluator's budget spec")
+
+
+class TrainingEvalGroup(BaseModel):
+    eval: TrainingEvalSettings = Field(default_factory=TrainingEvalSettings, description="evaluation during training")

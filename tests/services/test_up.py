@@ -84,7 +84,7 @@ def check_dashboard(folder: Path, actor_ids: list[str]) -> None:
                 matches = [e for e in entities if e == prefix or (pattern.endswith("/**") and e.startswith(prefix))]
                 assert matches, f"{tab.name} / {plot.title}: nothing logged at {pattern}"
                 assert all(WALL_TIME in entities[e] for e in matches), f"{pattern} is not on {WALL_TIME}"
-    assert len(blueprints) == 5 and len(set(blueprints)) == 1, "the files carry different blueprints"
+    assert len(blueprints) == 6 and len(set(blueprints)) == 1, "the files carry different blueprints"
 
 
 def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None:
@@ -97,6 +97,10 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
             "150",
             "--actor.max-episode-steps",
             "50",
+            "--eval.every",
+            "100",
+            "--eval.episodes",
+            "1",
             "--devices",
             "orin,host",
             "--run-id",
@@ -130,6 +134,10 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert set(learner["policy_lag"]) == {"mean", "max"}
     assert summary["budget"]["samples_sent"] >= 300
     assert summary["transitions_lost"] == 0
+    # evaluation during training: versions evaluated on held-out goals, the best kept beside the last
+    curve = learner["eval"]["curve"]
+    assert curve and all(p["episodes"] == 1 for p in curve) and learner["eval"]["best"] in curve
+    assert (out / "learner" / "best" / "checkpoint.json").exists()
     # the learner trains with the preset and the settings laid over it
     assert learner["sac"]["batch_size"] == 16 and learner["sac"]["replay_ratio"] == 0.5  # tiny's ratio
     assert learner["schedules"]["sac"]["batch_size"] == 16
@@ -148,6 +156,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
         "actor-host-0.rrd",
         "actor-orin-0.rrd",
         "budget-main.rrd",
+        "evaluator-main.rrd",
         "learner-main.rrd",
         "up-main.rrd",
     ]
@@ -224,7 +233,7 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     assert process.returncode == 130, output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted"
-    assert summary["exit_codes"] == {"budget": 0, "learner": 0, "orin-0": 0}
+    assert summary["exit_codes"] == {"budget": 0, "learner": 0, "orin-0": 0, "evaluator": 0}
     actor = summary["actors"][0]
     assert 0 < actor["env_steps"] < 1000000
     # what the actor sent before stopping reached the learner

@@ -101,12 +101,15 @@ def test_up_hands_each_child_its_settings(tmp_path: Path) -> None:
         "--out", str(tmp_path), "--budget-presets", '{"orin-1": "orin-10-2"}',
     ]  # fmt: skip
     up = load(UpSettings, argv, environ={}).settings
-    children = {name: settings for name, _, settings in Fleet(up).plan(["tcp/127.0.0.1:1"] * 5)}
-    assert list(children) == ["budget", "learner", "orin-0", "orin-1"]
+    children = {name: settings for name, _, settings in Fleet(up).plan(["tcp/127.0.0.1:1"] * 6)}
+    assert list(children) == ["budget", "learner", "orin-0", "orin-1", "evaluator"]
     learner, budget = children["learner"], children["budget"]
     assert isinstance(learner, LearnerSettings) and isinstance(budget, BudgetSettings)
     assert learner.sac.batch_size == 64 and learner.credit_chunk == 256 and learner.net.hidden == 32
-    assert budget.stats_every_s == 5 and budget.budget_presets == {"orin-1": "orin-10-2"}
+    assert budget.stats_every_s == 5
+    assert budget.budget_presets == {"orin-1": "orin-10-2", "evaluator": "orin-12-2"}  # the evaluator's too
+    evaluator = children["evaluator"]
+    assert evaluator.device == "orin" and not evaluator.flow_control and evaluator.eval.episodes == 5
     for index, actor_id in enumerate(["orin-0", "orin-1"]):
         actor = children[actor_id]
         assert isinstance(actor, ActorSettings)

@@ -68,6 +68,9 @@ class ActingPolicy(Protocol):
 
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...
 
+    def smallest_units(self) -> Mapping[str, Mapping[str, int]]:
+        """Units of the cheapest decision it can make (what no constraint below can be met with)."""
+
 
 @dataclass(frozen=True)
 class Schedule:

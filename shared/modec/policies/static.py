@@ -39,6 +39,9 @@ class StaticPolicy:
         self._units = MappingProxyType(full_network_units(config))
         self._executed = MappingProxyType({"module_mask": np.ones((config.layers, config.modules), dtype=bool)})
 
+    def smallest_units(self) -> dict[str, dict[str, int]]:
+        return dict(self._units)  # static cannot shrink
+
     @torch.inference_mode()
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
         start = time.perf_counter()

@@ -199,3 +199,31 @@ class LearnerStats(Message):
     policy_version: int = Field(ge=0)
     updates_per_s: float
     phase: str = Field(default="", max_length=256, description="what the policy's learner is learning now")
+
+
+class EvalRequest(Message):
+    """The learner asks for a deterministic evaluation of one weights version (the weights travel along)."""
+
+    KIND: ClassVar[str] = "eval_request"
+    MAX_BYTES: ClassVar[int] = 256 * MiB
+
+    kind: Literal["eval_request"] = "eval_request"
+    learner_started_at: float = Field(allow_inf_nan=False)
+    version: int = Field(ge=0)
+    env_steps: int = Field(ge=0, le=MAX_COUNT, description="transitions the learner had received")
+    tensors: bytes = Field(min_length=8, description="safetensors serialisation of the acting network")
+
+
+class EvalReport(Message):
+    """What an evaluation of one weights version gave."""
+
+    KIND: ClassVar[str] = "eval_report"
+
+    kind: Literal["eval_report"] = "eval_report"
+    learner_started_at: float = Field(allow_inf_nan=False)
+    version: int = Field(ge=0)
+    env_steps: int = Field(ge=0, le=MAX_COUNT)
+    episodes: int = Field(ge=1)
+    success_rate: float = Field(ge=0, le=1)
+    mean_return: float = Field(allow_inf_nan=False)
+    miss_rate: float = Field(ge=0, le=1)

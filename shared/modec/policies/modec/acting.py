@@ -61,6 +61,11 @@ class ModecPolicy:
     def adapter(self):
         return self.network.adapters[self.device]
 
+    def smallest_units(self) -> dict[str, dict[str, int]]:
+        """Selection, adapter and one module per layer (every layer's modules cost the same)."""
+        base = {**self._fixed, **{module_unit(layer): 1 for layer in range(self.config.layers)}}
+        return {"selection": dict(self._selection), "adapter": dict(self._adapter), "base": base}
+
     @torch.inference_mode()
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
         cfg = self.config

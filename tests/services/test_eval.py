@@ -1,0 +1,77 @@
+"""``modec eval`` as a user runs it: a trained run's checkpoint on a tiny grid, actors over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+MODEC = [sys.executable, "-m", "services.cli"]
+
+
+def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
+    run = tmp_path / "trained"
+    trained = subprocess.run(
+        [
+            *MODEC,
+            "up",
+            "--steps",
+            "120",
+            "--devices",
+            "orin",
+            "--tasks",
+            "reach-v3,button-press-v3",
+            "--sac-preset",
+            "tiny",
+            "--out",
+            str(run),
+            "--no-rerun",
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert trained.returncode == 0, trained.stdout + trained.stderr
+    out = tmp_path / "eval"
+    result = subprocess.run(
+        [
+            *MODEC,
+            "eval",
+            str(run),
+            "--devices",
+            "orin,xavier",
+            "--constraints",
+            "fixed:8,fixed:30",
+            "--seeds",
+            "2",
+            "--episodes",
+            "1",
+            "--max-episode-steps",
+            "40",
+            "--tasks",
+            "reach-v3",
+            "--out",
+            str(out),
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = json.loads((out / "eval.json").read_text())["rows"]
+    assert {(r["device"], r["constraint"]) for r in rows} == {
+        ("orin", "fixed:8"), ("orin", "fixed:30"), ("xavier", "fixed:8"), ("xavier", "fixed:30")
+    }  # fmt: skip
+    for r in rows:
+        assert r["policy"] == "static" and r["run"] == "trained" and r["seeds"] == 2 and r["episodes"] == 2
+        assert set(r["components_ms"]) == {"encoder", "selection", "adapter", "base"}
+    by = {(r["device"], r["constraint"]): r for r in rows}
+    # static's full network (~11.6 ms on Orin, ~17.5 on Xavier) misses every 8 ms step, meets 30 ms ones
+    assert by[("orin", "fixed:8")]["miss_rate"] == 1.0 and by[("orin", "fixed:8")]["infeasible_share"] == 1.0
+    assert by[("orin", "fixed:30")]["miss_rate"] < 0.05 and by[("xavier", "fixed:30")]["miss_rate"] < 0.05
+    assert (
+        (out / "eval.md").exists() and (out / "success_orin.png").exists() and (out / "latency_components.png").exists()
+    )
+    bad = subprocess.run([*MODEC, "eval", str(tmp_path / "nothing")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no settings" in bad.stderr
