@@ -78,7 +78,7 @@ def learner_settings(run: Path) -> LearnerSettings:
     if not path.exists():
         raise ConfigError(f"{run} has no {path.relative_to(run)}: is it a run folder written by modec up?")
     recorded = json.loads(path.read_text())["settings"]
-    keep = {"policy", "tasks", "net", "sac_preset", "sac", "modec_preset", "modec", "seed"}
+    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "modec_preset", "modec", "seed"}
     return LearnerSettings(**{k: v for k, v in recorded.items() if k in keep})
 
 
@@ -93,7 +93,8 @@ def acting_weights(run: Path, which: str) -> tuple[LearnerSettings, bytes, int]:
     if meta.get("kind") == "acting":  # learner/best: the evaluated acting network alone
         return settings, safetensors.torch.save(tensors), int(meta["version"])
     builder = get_builder(settings.policy).configure(settings)
-    learner = builder.make_learner(EnvSpec.of_tasks(settings.tasks), settings.net, settings.sac, settings.seed)
+    env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+    learner = builder.make_learner(env, settings.net, settings.sac, settings.seed)
     learner.load_state_dict(unflatten_state(tensors, meta["learner"]))
     return settings, policy_state_bytes(learner.network), int(meta["version"])
 
@@ -129,7 +130,7 @@ def run_eval(s: EvalSettings) -> int:
             visit = list(resolve_tasks(s.tasks)) if s.tasks else []
             if any(t not in run_tasks for t in visit):
                 raise ConfigError(f"--tasks {s.tasks}: run {names[index]} was trained on {list(run_tasks)}")
-            cells = evaluation.grid(s.devices, s.constraints, s.seeds)
+            cells = evaluation.grid(s.devices, s.constraints, s.seeds, pixels=settings.obs == "pixels")
             streams = {cell.actor_id(i): cell for i, cell in enumerate(cells)}
             budget = BudgetService(
                 BudgetSettings(
@@ -149,6 +150,7 @@ def run_eval(s: EvalSettings) -> int:
                     log_level=s.log_level,
                     policy=settings.policy,
                     tasks=settings.tasks,
+                    obs=settings.obs,
                     visit=visit,
                     net=settings.net,
                     modec_preset=settings.modec_preset,

@@ -66,7 +66,7 @@ class EvalActorService:
         if missing:
             raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
         self.task_ids = [self.task_names.index(t) for t in visit]
-        self.env_spec = EnvSpec.of_tasks(settings.tasks)
+        self.env_spec = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
         self.builder = get_builder(settings.policy).configure(settings)
         self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
         self.weights = WeightsApplier(self.policy.network)
@@ -87,6 +87,8 @@ class EvalActorService:
             self.task_ids,
             seed=EVAL_SEED_OFFSET + cell.seed,
             max_episode_steps=self.s.max_episode_steps,
+            obs=self.s.obs,
+            image_size=self.s.net.image_size,
         )
         env.build_all()
         rollout = Rollout(env, self.policy, self.device, seed=EVAL_SEED_OFFSET + cell.seed, deterministic=True)

@@ -54,6 +54,10 @@ class ActorMetrics:
         self._add("episode_return", env_step, episode_return, now)
         self._add("success", env_step, float(success), now)
 
+    def weights_started(self, env_step: int, version: int, fetched_at: float) -> None:
+        """The version fetched on joining (it was not pushed: there is no delivery delay)."""
+        self._add("weights_version", env_step, version, fetched_at)
+
     def weights_applied(self, env_step: int, version: int, delay_ms: float, applied_at: float) -> None:
         self._add("weights_version", env_step, version, applied_at)
         self._add("weights_apply_delay_ms", env_step, delay_ms, applied_at)

@@ -57,11 +57,13 @@ class ActorService:
             task_ids,
             seed=seed,
             max_episode_steps=settings.max_episode_steps,
+            obs=settings.obs,
+            image_size=settings.net.image_size,
         )
         self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
         self.device = get_profile(settings.device)
         builder = get_builder(settings.policy).configure(settings)
-        env_spec = EnvSpec(self.env.obs_dim, self.env.action_dim)
+        env_spec = EnvSpec.of_env(self.env)
         self.policy = builder.make_policy(env_spec, settings.net, settings.device, seed)
         self.weights = WeightsApplier(self.policy.network)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
@@ -126,8 +128,8 @@ class ActorService:
                 weights = decode_or_none(payload, Weights, self.keys.weights())
                 if weights is None:
                     self.rejected += 1
-                else:  # fetched on joining, not pushed: no delivery delay to log
-                    self.weights.load(weights, first=True)
+                elif self.weights.load(weights, first=True):  # fetched on joining: no delivery delay
+                    self.metrics.weights_started(self.rollout.env_step, weights.version, time.time())
             if self.policy_version < 0:
                 if time.monotonic() > deadline:
                     raise TransportError(

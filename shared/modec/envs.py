@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -38,6 +39,9 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+# Software rendering needs a GL platform chosen before MuJoCo makes its first context (STACK.md).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 STATE_DIM = 39
 """Size of Meta-World's state observation (before our one-hot is appended)."""
@@ -169,8 +173,13 @@ class MultiTaskEnv:
         task_ids: Sequence[int],
         seed: int,
         max_episode_steps: int = META_WORLD_MAX_STEPS,
+        obs: str = "state",
+        image_size: int = 64,
     ) -> None:
         """Validate the settings (raising :class:`ConfigError`); builds no simulator yet.
+
+        ``obs="pixels"`` observes the ``corner`` camera at ``image_size`` px instead of the state:
+        a uint8 vector of the 3 x S x S frame (channel first, the right way up) and the task one-hot.
 
         ``max_episode_steps`` must be in ``[1, 500]``: Meta-World's raw env refuses to step past
         its own 500-step limit. ``seed`` must be a non-negative int.
@@ -203,8 +212,12 @@ class MultiTaskEnv:
         self.task_ids: tuple[int, ...] = ids
         self.seed = int(seed)
         self.max_episode_steps = int(max_episode_steps)
+        if obs not in ("state", "pixels") or image_size < 8:
+            raise ConfigError(f"obs must be state or pixels and image_size >= 8, got {obs!r}, {image_size}")
+        self.pixels, self.image_size = obs == "pixels", int(image_size)
         self.n_tasks_total = len(names)
-        self.obs_dim = STATE_DIM + len(names)
+        self.obs_dim = (3 * self.image_size**2 if self.pixels else STATE_DIM) + len(names)
+        self._last_state = np.zeros(STATE_DIM)
         self.action_dim = ACTION_DIM
         self._envs: dict[int, Any] = {}
         self._experts: dict[int, Any] = {}
@@ -238,7 +251,19 @@ class MultiTaskEnv:
 
             name, seed = self.task_names[task_id], task_seed(self.seed, task_id)
             start = time.perf_counter()
-            env = gym.make("Meta-World/MT1", env_name=name, seed=seed, disable_env_checker=True)
+            render = (
+                {
+                    "render_mode": "rgb_array",
+                    "camera_name": "corner",
+                    "width": self.image_size,
+                    "height": self.image_size,
+                }
+                if self.pixels
+                else {}
+            )
+            env = gym.make("Meta-World/MT1", env_name=name, seed=seed, disable_env_checker=True, **render)
+            if self.pixels:
+                self._fast_rendering(env)
             self._envs[task_id] = env
             logger.debug(
                 "built %s (task id %d, seed %d) in %.2f s",
@@ -249,11 +274,32 @@ class MultiTaskEnv:
             )
         return env
 
+    def _fast_rendering(self, env: Any) -> None:
+        """STACK.md's software recipe (~100 frames/s a core): exact-size buffer, no multisampling;
+        after the first frame, no shadows or reflections."""
+        import mujoco
+
+        model = env.unwrapped.model
+        model.vis.global_.offwidth = model.vis.global_.offheight = self.image_size
+        model.vis.quality.offsamples = 0
+        env.reset()
+        env.render()
+        scene = env.unwrapped.mujoco_renderer._get_viewer("rgb_array").scn
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
     def _observe(self, state: np.ndarray) -> np.ndarray:
+        if not np.isfinite(state).all():
+            raise ModecError(f"{self.task_name}: simulator returned a non-finite observation")
+        self._last_state = np.asarray(state, dtype=np.float64)
+        if self.pixels:
+            frame = self._envs[self.task_id].render()[::-1]  # MuJoCo's frames arrive upside down
+            obs = np.zeros(self.obs_dim, dtype=np.uint8)
+            obs[: 3 * self.image_size**2] = frame.transpose(2, 0, 1).reshape(-1)
+            obs[3 * self.image_size**2 + self.task_id] = 1
+            return obs
         obs = np.zeros(self.obs_dim, dtype=np.float32)
         obs[:STATE_DIM] = state
-        if not np.isfinite(obs[:STATE_DIM]).all():
-            raise ModecError(f"{self.task_name}: simulator returned a non-finite observation")
         obs[STATE_DIM + self.task_id] = 1.0
         return obs
 
@@ -310,10 +356,11 @@ class MultiTaskEnv:
             from metaworld.policies import ENV_POLICY_MAP
 
             expert = self._experts[task_id] = ENV_POLICY_MAP[self.task_names[task_id]]()
+        state = self._last_state if self.pixels else obs[:STATE_DIM].astype(np.float64)
         with warnings.catch_warnings():
             # the experts warn whenever their gain saturates; harmless, the action is clipped
             warnings.simplefilter("ignore", UserWarning)
-            action = expert.get_action(obs[:STATE_DIM].astype(np.float64))
+            action = expert.get_action(state)
         return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
 
     def close(self) -> None:

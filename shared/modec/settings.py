@@ -159,6 +159,9 @@ class ExperimentSettings(BaseModel):
     PRESET_GROUPS: ClassVar[dict[str, str]] = {"modec": "modec_preset"}
 
     tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
+    obs: Literal["state", "pixels"] = Field(
+        default="state", description="observation: the 39-d state, or the corner camera at --net.image-size px"
+    )
     net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
     modec_preset: str = Field(
         default="small",

@@ -38,15 +38,15 @@ class Column:
             raise ValueError(f"column {self.name}: every dimension must be >= 1, got {self.shape}")
 
 
-def core_columns(obs_dim: int, action_dim: int) -> tuple[Column, ...]:
+def core_columns(obs_dim: int, action_dim: int, obs_dtype: str = "float32") -> tuple[Column, ...]:
     """The columns every policy's transitions carry, in wire order."""
     return (
         Column("env_step", "int64", doc="the actor's step counter"),
         Column("task_id", "int32", doc="index into the run's task set"),
-        Column("obs", "float32", (obs_dim,), "state followed by the task one-hot"),
+        Column("obs", obs_dtype, (obs_dim,), "state (or frame) followed by the task one-hot"),
         Column("action", "float32", (action_dim,), "what the environment received (the held action on a miss)"),
         Column("reward", "float32"),
-        Column("next_obs", "float32", (obs_dim,)),
+        Column("next_obs", obs_dtype, (obs_dim,)),
         Column("terminated", "bool"),
         Column("truncated", "bool"),
         Column("constraint_ms", "float32", doc="the step's inference-time constraint"),
@@ -82,9 +82,11 @@ class TransitionSpec:
         object.__setattr__(self, "_by_name", {c.name: c for c in self.replay})
 
     @classmethod
-    def of(cls, obs_dim: int, action_dim: int, executed: Iterable[Column] = ()) -> TransitionSpec:
+    def of(
+        cls, obs_dim: int, action_dim: int, executed: Iterable[Column] = (), obs_dtype: str = "float32"
+    ) -> TransitionSpec:
         """The core columns followed by a policy's ``executed`` columns."""
-        return cls(core=core_columns(obs_dim, action_dim), executed=tuple(executed))
+        return cls(core=core_columns(obs_dim, action_dim, obs_dtype), executed=tuple(executed))
 
     @property
     def wire(self) -> tuple[Column, ...]:

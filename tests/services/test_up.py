@@ -65,6 +65,9 @@ def recorded(folder: Path) -> tuple[dict[str, set[str]], list[str]]:
     return entities, blueprints
 
 
+EVENTS = ("/deadline_miss", "/apply_delay_ms")  # series logged only when a miss or a pushed version happens
+
+
 def check_dashboard(folder: Path, actor_ids: list[str]) -> None:
     """Every view's entities exist, on the shared wall-clock timeline, and every file carries the same
     blueprint (so the layout applies however the files are opened)."""
@@ -77,13 +80,14 @@ def check_dashboard(folder: Path, actor_ids: list[str]) -> None:
     for tab in tabs:
         for plot in tab.plots:
             for pattern in plot.contents:
-                if pattern.endswith("/deadline_miss") and "host" in pattern:
-                    continue  # the host may meet every deadline of a short run
+                if pattern.endswith(EVENTS):
+                    continue  # logged when it happens: a short run may have none (checked per plot below)
                 assert "*" not in pattern.removesuffix("/**"), f"the viewer cannot match {pattern}"
                 prefix = pattern.removesuffix("/**")
                 matches = [e for e in entities if e == prefix or (pattern.endswith("/**") and e.startswith(prefix))]
                 assert matches, f"{tab.name} / {plot.title}: nothing logged at {pattern}"
                 assert all(WALL_TIME in entities[e] for e in matches), f"{pattern} is not on {WALL_TIME}"
+            assert any(e.startswith(p.removesuffix("/**")) for p in plot.contents for e in entities), plot.title
     assert len(blueprints) == 6 and len(set(blueprints)) == 1, "the files carry different blueprints"
 
 

@@ -30,19 +30,40 @@ from modec.transitions import TransitionSpec
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """The sizes a policy is built for: the observation (state + task one-hot) and the action."""
+    """The sizes a policy is built for: the observation and the action.
+
+    State observations are float32: the 39-dim state, then the task one-hot. Pixel observations
+    (``image_size`` > 0) are uint8: the 3 x S x S frame, then the task one-hot.
+    """
 
     obs_dim: int
     action_dim: int = ACTION_DIM
+    image_size: int = 0
+
+    @property
+    def pixels(self) -> bool:
+        return self.image_size > 0
+
+    @property
+    def obs_dtype(self) -> str:
+        return "uint8" if self.pixels else "float32"
 
     @property
     def n_tasks(self) -> int:
-        return self.obs_dim - STATE_DIM
+        return self.obs_dim - (3 * self.image_size**2 if self.pixels else STATE_DIM)
 
     @classmethod
-    def of_tasks(cls, tasks: str) -> EnvSpec:
-        """The spec of a task-set setting (``seed10``, ``mt10``, ``a,b,c``)."""
-        return cls(obs_dim=STATE_DIM + len(resolve_tasks(tasks)))
+    def of_env(cls, env: Any) -> EnvSpec:
+        """The spec of a :class:`modec.envs.MultiTaskEnv`."""
+        return cls(obs_dim=env.obs_dim, action_dim=env.action_dim, image_size=env.image_size if env.pixels else 0)
+
+    @classmethod
+    def of_tasks(cls, tasks: str, obs: str = "state", image_size: int = 64) -> EnvSpec:
+        """The spec of a task-set setting (``seed10``, ``mt10``, ``a,b,c``) and observation kind."""
+        n = len(resolve_tasks(tasks))
+        if obs == "pixels":
+            return cls(obs_dim=3 * image_size**2 + n, image_size=image_size)
+        return cls(obs_dim=STATE_DIM + n)
 
 
 @dataclass(frozen=True)

@@ -168,3 +168,15 @@ class SoftModularActor(nn.Module):
         mean, log_std = self.head(features).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
+
+
+def make_base(env, config: ModularNetConfig) -> nn.Module:
+    """The soft-modular base network for ``env`` (a :class:`modec.policies.EnvSpec`): MLP modules
+    over the state, or conv modules over pixels (:mod:`modec.policies.pixels`)."""
+    if env.pixels:
+        from modec.policies.pixels import PixelModularActor
+
+        if config.image_size != env.image_size:
+            raise ValueError(f"net.image_size {config.image_size} differs from the observation's {env.image_size}")
+        return PixelModularActor(env.n_tasks, env.action_dim, config)
+    return SoftModularActor(env.obs_dim, env.action_dim, config)

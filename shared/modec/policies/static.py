@@ -15,7 +15,7 @@ import torch
 from modec.devices import ExecutionTrace
 from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
-from modec.policies.networks import ModularNetConfig, SoftModularActor
+from modec.policies.networks import ModularNetConfig, make_base
 from modec.policies.twins import full_network_units, modular_base_units
 from modec.sac.config import SACConfig
 from modec.sac.learner import SAC_FIGURES, SACLearner
@@ -33,7 +33,7 @@ class StaticPolicy:
     name = "static"
 
     def __init__(self, env: EnvSpec, config: ModularNetConfig | None = None) -> None:
-        self.network = SoftModularActor(env.obs_dim, env.action_dim, config)
+        self.network = make_base(env, config or ModularNetConfig())
         config = self.network.config
         self.units = modular_base_units(config, env.n_tasks, env.action_dim)  # what the device charges
         self._units = MappingProxyType(full_network_units(config))
@@ -62,13 +62,13 @@ class StaticBuilder:
         return self  # static has no settings of its own
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
-        return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)])
+        return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)], obs_dtype=env.obs_dtype)
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> StaticPolicy:
         return StaticPolicy(env, net)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> SACLearner:
-        return SACLearner(SoftModularActor(env.obs_dim, env.action_dim, net), env, sac, seed)
+        return SACLearner(make_base(env, net), env, sac, seed)
 
 
 BUILDER = register(StaticBuilder())

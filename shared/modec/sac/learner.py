@@ -29,13 +29,22 @@ SAC_FIGURES: dict[str, tuple[str, str]] = {
 """What a SAC schedule reports per update, for telemetry and the dashboard."""
 
 
+def make_critic(env: EnvSpec, config: SACConfig) -> nn.Module | None:
+    """The twin critic for ``env``: None (SAC's MLPs) on the state, conv trunks on pixels."""
+    if not env.pixels:
+        return None
+    from modec.policies.pixels import PixelTwinCritic
+
+    return PixelTwinCritic(env.n_tasks, env.image_size, env.action_dim, config.critic_hidden)
+
+
 class SACLearner:
     """Plain SAC on the core columns, at ``config.replay_ratio`` updates per env step."""
 
     def __init__(self, network: nn.Module, env: EnvSpec, config: SACConfig, seed: int) -> None:
         self.network = network
         self.config = config
-        self.sac = SAC(network, env.obs_dim, env.action_dim, config, seed=seed)
+        self.sac = SAC(network, env.obs_dim, env.action_dim, config, seed=seed, critic=make_critic(env, config))
         self.schedules = (
             Schedule(
                 name="sac",

@@ -84,6 +84,7 @@ class SAC:
         config: SACConfig,
         seed: int,
         condition: str | None = None,
+        critic: nn.Module | None = None,
     ) -> None:
         self.actor = actor
         # a minibatch column the actor takes as its second input, e.g. each row's module mask
@@ -91,7 +92,10 @@ class SAC:
         self.config = config
         self.target_entropy = config.entropy_target(action_dim)
         self.generator = torch.Generator().manual_seed(seed)  # critic init and action noise
-        self.critic = TwinCritic(obs_dim, action_dim, config.critic_hidden, self.generator)
+        # ``critic(obs, action) -> (2, B)``: twin MLPs on the state unless given (pixels: conv trunks)
+        self.critic = (
+            critic if critic is not None else TwinCritic(obs_dim, action_dim, config.critic_hidden, self.generator)
+        )
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(config.init_alpha), requires_grad=True)
         # fused=True is valid on CPU and measured ~2.5x faster than foreach for these tensors.

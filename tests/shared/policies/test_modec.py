@@ -44,10 +44,10 @@ def test_projected_masks_have_k_modules_and_one_per_layer_at_least() -> None:
 def test_selectors_give_a_feasible_mask_for_every_budget() -> None:
     torch.manual_seed(0)
     obs = observations(32)
-    masks = ModuleSelector(ENV.obs_dim, NET).masks(obs)
+    masks = ModuleSelector(ENV, NET).masks(obs)
     ks = torch.tensor(list(budgets(NET)))
     assert masks.shape == (32, len(ks), L * M) and feasible(masks, ks.expand(32, -1))
-    ims = IterativeSelector(ENV.obs_dim, NET)
+    ims = IterativeSelector(ENV, NET)
     for k in budgets(NET):
         assert feasible(ims.greedy(obs, torch.full((32,), k)), torch.full((32,), k))
 

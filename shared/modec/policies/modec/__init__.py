@@ -38,6 +38,7 @@ class ModecBuilder:
                 Column("module_mask", "bool", (net.layers, net.modules), "modules that ran, per layer"),
                 Column("module_budget", "int16", doc="modules the adapter allowed (k)"),
             ],
+            obs_dtype=env.obs_dtype,
         )
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ModecPolicy:

@@ -49,7 +49,7 @@ class ModecPolicy:
     name = "modec"
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, modec: ModecConfig, device: str, seed: int = 0) -> None:
-        self.network = ModecNetwork(env.obs_dim, env.action_dim, net, modec.selector_hidden, modec.adapter_hidden)
+        self.network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
         self.config, self.device = net, device
         self.units = modec_units(env, net, modec)
         self.rng = np.random.default_rng([seed, 0xADA])  # budgets drawn while the adapter samples

@@ -43,7 +43,7 @@ from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
 from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES
+from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.learning import SAC
 from modec.sac.replay import ReplayBuffer
 from modec.transitions import LATENCY_COLUMNS
@@ -69,9 +69,17 @@ class ModecLearner:
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, modec: ModecConfig, seed: int) -> None:
         self.env, self.net, self.modec = env, net, modec
-        self.network = ModecNetwork(env.obs_dim, env.action_dim, net, modec.selector_hidden, modec.adapter_hidden)
-        self.sac = SAC(self.network.base, env.obs_dim, env.action_dim, sac, seed=seed, condition="module_mask")
-        self.ims = IterativeSelector(env.obs_dim, net, modec.selector_hidden)
+        self.network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
+        self.sac = SAC(
+            self.network.base,
+            env.obs_dim,
+            env.action_dim,
+            sac,
+            seed=seed,
+            condition="module_mask",
+            critic=make_critic(env, sac),
+        )
+        self.ims = IterativeSelector(env, net, modec.selector_hidden)
         self.ims_target = copy.deepcopy(self.ims).requires_grad_(False)
         self.ims_critic_opt = torch.optim.Adam(
             [*self.ims.extractor.parameters(), *self.ims.q1.parameters(), *self.ims.q2.parameters()],

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from modec.devices import PROFILES
-from modec.policies.networks import ModularNetConfig, SoftModularActor
+from modec.policies.networks import ModularNetConfig, make_base
 
 
 def budgets(config: ModularNetConfig) -> range:
@@ -59,14 +59,23 @@ class _Extractor(nn.Module):
         return self.net(obs)
 
 
+def extractor_for(env) -> nn.Module:
+    """Table A.3's feature extractor for ``env``: fc layers on the state, its convs on pixels."""
+    if env.pixels:
+        from modec.policies.pixels import PixelExtractor
+
+        return PixelExtractor(env.n_tasks, env.image_size)
+    return _Extractor(env.obs_dim)
+
+
 class ModuleSelector(nn.Module):
     """pi_ms: every budget's mask logits in one forward: (B, obs_dim) -> (B, K, L*M)."""
 
-    def __init__(self, obs_dim: int, config: ModularNetConfig, hidden: int = 256) -> None:
+    def __init__(self, env, config: ModularNetConfig, hidden: int = 256) -> None:
         super().__init__()
         self.config = config
         self.k = torch.tensor(list(budgets(config)))
-        self.extractor = _Extractor(obs_dim)
+        self.extractor = extractor_for(env)
         n = config.layers * config.modules
         self.head = nn.Sequential(
             nn.Linear(128, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, len(self.k) * n)
@@ -85,11 +94,11 @@ class ModuleSelector(nn.Module):
 class IterativeSelector(nn.Module):
     """pi_ims: the next module to pick. Inputs: obs, the picked mask (B, L*M), budget k and picks left."""
 
-    def __init__(self, obs_dim: int, config: ModularNetConfig, hidden: int = 256) -> None:
+    def __init__(self, env, config: ModularNetConfig, hidden: int = 256) -> None:
         super().__init__()
         self.config = config
         n = config.layers * config.modules
-        self.extractor = _Extractor(obs_dim)
+        self.extractor = extractor_for(env)
 
         def head() -> nn.Sequential:
             return nn.Sequential(
@@ -153,13 +162,11 @@ class DeviceAdapter(nn.Module):
 class ModecNetwork(nn.Module):
     """What the learner publishes and an actor runs: base network, pi_ms and one adapter per device."""
 
-    def __init__(
-        self, obs_dim: int, action_dim: int, config: ModularNetConfig, selector_hidden: int, adapter_hidden: int
-    ) -> None:
+    def __init__(self, env, config: ModularNetConfig, selector_hidden: int, adapter_hidden: int) -> None:
         super().__init__()
         self.config = config
-        self.base = SoftModularActor(obs_dim, action_dim, config)
-        self.selector = ModuleSelector(obs_dim, config, selector_hidden)
+        self.base = make_base(env, config)
+        self.selector = ModuleSelector(env, config, selector_hidden)
         self.adapters = nn.ModuleDict({name: DeviceAdapter(config.layers, adapter_hidden) for name in PROFILES})
 
     def forward(self, obs: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
