@@ -215,3 +215,21 @@ def test_every_schedule_updates_and_the_checkpoint_restores_every_part() -> None
             restored.network.adapters["orin"].bound_ms(counts), learner.network.adapters["orin"].bound_ms(counts)
         )
     assert restored.adapter_log == learner.adapter_log and restored.counts == learner.counts
+
+
+def test_a_share_of_base_rows_trains_under_random_masks_of_every_budget() -> None:
+    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), ModecConfig(base_mask_mix=0.5), seed=0)
+    executed = torch.zeros(4000, L, M, dtype=torch.bool)
+    executed[:, :, 0] = True  # every row ran one module per layer
+    mixed = learner._mix_masks({"module_mask": executed})["module_mask"]
+    changed = (mixed != executed).flatten(1).any(1)
+    assert 0.45 < changed.float().mean() < 0.55  # about half the rows (a random mask may equal the executed one)
+    flat = mixed.flatten(1)
+    assert feasible(flat, flat.sum(1)) and set(flat.sum(1).tolist()) == set(budgets(NET))
+    assert learner._mix_masks({"module_mask": executed})["module_mask"] is not executed
+    assert (
+        ModecLearner(ENV, NET, SACConfig.preset("tiny"), ModecConfig(base_mask_mix=0.0), seed=0)._mix_masks(
+            {"module_mask": executed}
+        )["module_mask"]
+        is executed
+    )

@@ -23,6 +23,9 @@ class ModecConfig(BaseModel):
             "(charged 2.45 ms on Orin), cpu = an MLP over the state on the device's CPU"
         ),
     )
+    base_mask_mix: float = Field(
+        default=0.5, ge=0, le=1, description="share of base-network rows trained under a random mask of any budget"
+    )
     selector_hidden: int = Field(default=256, ge=8, description="width of the selectors' two fc layers (Table A.3)")
     selector_ratio: float = Field(default=1 / 50, gt=0, description="pi_ims updates per env step (seed: 1/300)")
     selector_batch: int = Field(default=300, ge=1, description="pi_ims minibatch (seed: 300)")

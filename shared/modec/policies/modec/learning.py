@@ -4,7 +4,9 @@ actor-critic, pi_ms by distillation, and one device adapter per device from its 
 Schedules (rates per env step received, Table A.4's alternation):
 
 * ``base``: SAC on obs, action, reward, next_obs, terminated, and each row's executed module
-  mask (the actor is trained as the device ran it). Rate and minibatch: ``--sac.*``.
+  mask (the actor is trained as the device ran it), a share ``base_mask_mix`` of the rows under
+  a random feasible mask of any budget instead (so it acts well at budgets it was rarely run at,
+  the full network included). Rate and minibatch: ``--sac.*``.
 * ``selector``: pi_ims, an iterative choice of modules, one per step of a decision that ends
   when k modules are picked. The executed mask of a transition is replayed as one such episode
   (its modules in a random order; every order of a feasible mask obeys the picking rule). The
@@ -150,7 +152,7 @@ class ModecLearner:
 
     def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
         if schedule.name == "base":
-            info = self.sac.update(minibatch)
+            info = self.sac.update(self._mix_masks(minibatch))
         elif schedule.name == "selector":
             info = self._selector_update(minibatch)
         elif schedule.name == "distill":
@@ -159,6 +161,29 @@ class ModecLearner:
             raise ValueError(f"modec has no schedule {schedule.name!r}")
         self.counts[schedule.name] += 1
         return info
+
+    def _mix_masks(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Replace a share of the rows' masks by random feasible ones of every budget, so the base
+        network learns to act at every budget the adapter may allow, not only the ones it was run at.
+        (The critic scores (state, action) whatever ran: training the actor under another mask is sound.)"""
+        share = self.modec.base_mask_mix
+        mask = minibatch["module_mask"]
+        if share <= 0:
+            return minibatch
+        rows = torch.rand(mask.shape[0], generator=self.generator) < share
+        n = int(rows.sum())
+        if n == 0:
+            return minibatch
+        k = torch.randint(self.net.layers, self.net.layers * self.net.modules + 1, (n,), generator=self.generator)
+        random = project(
+            torch.rand(n, self.net.layers * self.net.modules, generator=self.generator),
+            k,
+            self.net.layers,
+            self.net.modules,
+        )
+        mixed = mask.clone()
+        mixed[rows] = random.reshape(n, self.net.layers, self.net.modules)
+        return {**minibatch, "module_mask": mixed}
 
     # ---------------------------------------------------------------- pi_ims
     def _episodes(self, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
