@@ -99,7 +99,8 @@ def selector_unit(config: ModularNetConfig, name: str = "selection_network", ext
     return Unit(name, tuple(ops), calls=1, readbacks=1)  # the mask must reach the host first
 
 
-def adapter_unit(hidden: int = 32) -> Unit:
-    """The per-device adapter: constraint in, module budget out, a 1-hidden-pair MLP on the CPU."""
+def adapter_unit(hidden: int = 32, own_call: bool = True) -> Unit:
+    """The per-device adapter, a small MLP on the device's CPU: a call of its own (Table A.12's
+    0.50 ms on Orin), or, run inside another CPU call (the ``cpu`` selector's), its arithmetic only."""
     ops = (linear(2, hidden), linear(hidden, hidden), linear(hidden, 1))
-    return Unit("device_adapter", ops, calls=1, engine="cpu")
+    return Unit("device_adapter", ops, calls=int(own_call), engine="cpu")

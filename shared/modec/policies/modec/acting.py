@@ -35,12 +35,11 @@ def cpu_selector_unit(obs_dim: int, config: ModularNetConfig, hidden: int) -> Un
 
 def modec_units(env: EnvSpec, net: ModularNetConfig, modec: ModecConfig) -> UnitCatalog:
     """Base network, selector (its variant's twin) and adapter: what a MoDeC trace counts."""
-    selector = (
-        selector_unit(net) if modec.selector == "a3" else cpu_selector_unit(env.obs_dim, net, modec.selector_hidden)
-    )
-    return catalog(
-        [*modular_base_units(net, env.n_tasks, env.action_dim).values(), selector, adapter_unit(modec.adapter_hidden)]
-    )
+    cpu = modec.selector == "cpu" and not env.pixels  # on pixels the selector needs the frame: A.3's convs
+    selector = cpu_selector_unit(env.obs_dim, net, modec.selector_hidden) if cpu else selector_unit(net)
+    # the cpu selector and the adapter are two small MLPs run one after the other in one CPU call
+    adapter = adapter_unit(modec.adapter_hidden, own_call=not cpu)
+    return catalog([*modular_base_units(net, env.n_tasks, env.action_dim).values(), selector, adapter])
 
 
 class ModecPolicy:

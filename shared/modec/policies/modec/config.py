@@ -20,7 +20,8 @@ class ModecConfig(BaseModel):
         default="cpu",
         description=(
             "the module selection network on the device: a3 = Table A.3's conv net on the accelerator "
-            "(charged 2.45 ms on Orin), cpu = an MLP over the state on the device's CPU"
+            "(2.45 ms on Orin, and the adapter's own 0.50 ms CPU call), cpu = an MLP over the state on the "
+            "device's CPU, the adapter in the same call (0.52 ms for both on Orin)"
         ),
     )
     base_mask_mix: float = Field(
