@@ -95,18 +95,9 @@ def test_modec_trains_end_to_end_adapters_selector_and_distillation(zenoh_mesh, 
 
 def test_fleet_trains_end_to_end(fleet) -> None:
     budget, learner, actors, telemetry = fleet
-    running_budget, running_learner = Running(budget), Running(learner)
-    running_actors = [Running(a) for a in actors]
-    for r in running_actors:
-        r.thread.join(180)
-        assert not r.thread.is_alive(), "actor did not finish its steps"
-    summaries = [r.finish() for r in running_actors]
+    # run_fleet waits until the learner has done the updates the replay ratio asks for
+    summaries, learner_summary, budget_summary = run_fleet(budget, learner, actors)
     sent = sum(s["transitions_sent"] for s in summaries)
-    assert wait_until(lambda: learner.ingest.total >= sent, timeout=30)
-    # the learner finishes the updates the replay ratio asks for on what it received
-    assert wait_until(lambda: learner.updates >= 0.5 * sent, timeout=60)
-    learner_summary = running_learner.finish()
-    budget_summary = running_budget.finish()
 
     # the learner received exactly the transitions sent, actor by actor, none rejected or missing
     assert sent == 2 * STEPS
