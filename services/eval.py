@@ -78,7 +78,8 @@ def learner_settings(run: Path) -> LearnerSettings:
     if not path.exists():
         raise ConfigError(f"{run} has no {path.relative_to(run)}: is it a run folder written by modec up?")
     recorded = json.loads(path.read_text())["settings"]
-    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "modec_preset", "modec", "seed"}
+    policies = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
+    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "seed", *policies, *(f"{p}_preset" for p in policies)}
     return LearnerSettings(**{k: v for k, v in recorded.items() if k in keep})
 
 
@@ -153,8 +154,7 @@ def run_eval(s: EvalSettings) -> int:
                     obs=settings.obs,
                     visit=visit,
                     net=settings.net,
-                    modec_preset=settings.modec_preset,
-                    modec=settings.modec,
+                    **settings.policy_settings(),
                     actor_id=device,
                     device=device,
                     seed=s.seed,

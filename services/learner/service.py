@@ -41,7 +41,7 @@ class LearnerService:
         torch.manual_seed(settings.seed)
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
-        builder = get_builder(settings.policy).configure(settings)
+        self.builder = builder = get_builder(settings.policy).configure(settings)
         self.figures = run_figures(settings.policy)
         telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
@@ -131,6 +131,9 @@ class LearnerService:
             identity["modec"] = self.s.modec.model_dump(
                 mode="json", include={"selector", "selector_hidden", "adapter_hidden"}
             )
+        shapes = getattr(self.builder, "identity", None)  # a policy whose own settings shape its networks
+        if shapes is not None:
+            identity[self.s.policy] = shapes()
         return identity
 
     def _resume(self) -> None:

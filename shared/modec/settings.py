@@ -24,8 +24,12 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from modec.keys import check_chunk
 from modec.policies import available
+from modec.policies.d2nn.config import D2NNConfig
+from modec.policies.drnet.config import DRNetConfig
+from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
 from modec.policies.networks import ModularNetConfig
+from modec.policies.rlaa.config import RLAAConfig
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
 from modec.transport import Mode
 
@@ -156,7 +160,13 @@ class ServiceSettings(RunSettings):
 class ExperimentSettings(BaseModel):
     """What is trained on what: the same in the actors and the learner (the policy is the run's)."""
 
-    PRESET_GROUPS: ClassVar[dict[str, str]] = {"modec": "modec_preset"}
+    PRESET_GROUPS: ClassVar[dict[str, str]] = {
+        "modec": "modec_preset",
+        "dsnet": "dsnet_preset",
+        "d2nn": "d2nn_preset",
+        "drnet": "drnet_preset",
+        "rlaa": "rlaa_preset",
+    }
 
     tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
     obs: Literal["state", "pixels"] = Field(
@@ -171,10 +181,32 @@ class ExperimentSettings(BaseModel):
         default_factory=ModecConfig, description="the modec policy's selector and adapter (defaults: the preset's)"
     )
 
+    dsnet_preset: str = Field(default="small", description="dsnet policy preset, the starting point of --dsnet.*")
+    dsnet: DSNetConfig = Field(default_factory=DSNetConfig, description="the dsnet policy's own settings")
+    d2nn_preset: str = Field(default="small", description="d2nn policy preset, the starting point of --d2nn.*")
+    d2nn: D2NNConfig = Field(default_factory=D2NNConfig, description="the d2nn policy's own settings")
+    drnet_preset: str = Field(default="small", description="drnet policy preset, the starting point of --drnet.*")
+    drnet: DRNetConfig = Field(default_factory=DRNetConfig, description="the drnet policy's own settings")
+    rlaa_preset: str = Field(default="small", description="rlaa policy preset, the starting point of --rlaa.*")
+    rlaa: RLAAConfig = Field(default_factory=RLAAConfig, description="the rlaa policy's own settings")
+
     @model_validator(mode="before")
     @classmethod
-    def _modec_preset_under_overrides(cls, data: Any) -> Any:
-        return _lay_over_preset(data, "modec", "modec_preset", ModecConfig, "small")
+    def _policy_presets_under_overrides(cls, data: Any) -> Any:
+        data = _lay_over_preset(data, "modec", "modec_preset", ModecConfig, "small")
+        for group, model in (
+            ("dsnet", DSNetConfig),
+            ("d2nn", D2NNConfig),
+            ("drnet", DRNetConfig),
+            ("rlaa", RLAAConfig),
+        ):
+            data = _lay_over_preset(data, group, f"{group}_preset", model, "small")
+        return data
+
+    def policy_settings(self) -> dict[str, Any]:
+        """Every policy's preset and settings, as these settings hold them (to pass on whole)."""
+        names = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
+        return {key: getattr(self, key) for name in names for key in (f"{name}_preset", name)}
 
 
 class TrainingSettings(BaseModel):

@@ -37,6 +37,7 @@ def get_builder(name: str) -> PolicyBuilder:
 
 from modec.policies import static  # noqa: E402, I001  (registers itself, first)
 from modec.policies import modec  # noqa: E402  (registers itself)
+from modec.policies import d2nn, drnet, dsnet, rlaa  # noqa: E402  (each registers itself once built)
 
 __all__ = [
     "PLANNED",
@@ -47,8 +48,12 @@ __all__ = [
     "PolicyOutput",
     "Schedule",
     "available",
+    "d2nn",
+    "drnet",
+    "dsnet",
     "get_builder",
     "modec",
     "register",
+    "rlaa",
     "static",
 ]
