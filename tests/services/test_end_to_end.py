@@ -21,13 +21,14 @@ from services.learner.settings import LearnerSettings
 TASKS = "reach-v3,button-press-v3"
 NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))
 STEPS = 300
+POLICY_GROUPS = {"modec", "dsnet", "d2nn", "drnet", "rlaa"}  # each policy's own settings (not the budget's)
 
 
 def make_fleet(zenoh_mesh, tmp_path: Path, steps: int = STEPS, **policy):
     budget_t, learner_t, actor_a_t, actor_b_t = zenoh_mesh(4)
     common = {"run_id": "e2e", "out": tmp_path, "seed": 3, "rerun": False, **policy}
     budget = BudgetService(
-        BudgetSettings(**{k: v for k, v in common.items() if k != "modec"}), budget_t, RecordingTelemetry()
+        BudgetSettings(**{k: v for k, v in common.items() if k not in POLICY_GROUPS}), budget_t, RecordingTelemetry()
     )
     learner_settings = LearnerSettings(**common, tasks=TASKS, sac_preset="tiny", net=NET, credit_chunk=64)
     learner = LearnerService(learner_settings, learner_t, RecordingTelemetry())
