@@ -1,0 +1,74 @@
+"""DRNet on the device: per cell, the RouterNet's gates, the latency guard, then only the open branches.
+
+Per step and cell: the router sees the cell's input node, the task and two budget features (what
+the step's constraint leaves for conv branches, by this device's own latency table) and asks for
+the conv branches whose weight beats the skip's (p > 0.5); the guard closes the least confident
+of them that do not fit what is left; the cell computes only the open ones. Until the device's
+table is fitted (its first ``latency_samples`` steps: the sampling phase) each cell instead runs a
+uniformly random number (0 to n) of uniformly chosen conv branches, so the samples cover every
+usage. Without a deadline every conv branch runs. The policy never reads the device profile.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from modec.costs import UnitCatalog
+from modec.devices import ExecutionTrace, device_index
+from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.drnet.config import DRNetConfig
+from modec.policies.drnet.networks import DRNetNetwork
+from modec.policies.drnet.twins import decision_units, drnet_units
+from modec.sac.learning import sample_action
+
+
+def units_for(env: EnvSpec, config: DRNetConfig, image_size: int) -> UnitCatalog:
+    """What a DRNet trace counts, each unit with its pixel twin's shape at ``image_size``."""
+    return drnet_units(config, image_size, env.n_tasks, env.action_dim)
+
+
+class DRNetPolicy:
+    """The acting side of ``drnet`` on one device (``device`` names its latency table, nothing else)."""
+
+    name = "drnet"
+
+    def __init__(self, env: EnvSpec, config: DRNetConfig, image_size: int, device: str, seed: int = 0) -> None:
+        self.device_index = device_index(device)  # an unknown device fails before anything is built
+        self.network = DRNetNetwork(env, config, image_size)
+        self.config, self.device = config, device
+        self.units = units_for(env, config, image_size)
+        self.rng = np.random.default_rng([seed, 0xD7E])  # gates drawn while the device samples
+        self.cells, self.n = len(config.cell_widths), self.network.n
+
+    def smallest_units(self) -> dict[str, dict[str, int]]:
+        """Routers, guard, stem, input nodes and heads, every conv branch off (skips only)."""
+        return decision_units(self.config, [0] * self.cells)
+
+    def _draw(self, cell: int) -> torch.Tensor:
+        """Gates of a uniformly random usage: k of the n conv branches, k uniform in 0..n."""
+        k = int(self.rng.integers(0, self.n + 1))
+        gates = torch.zeros(1, self.n, dtype=torch.bool)
+        gates[0, self.rng.choice(self.n, size=k, replace=False)] = True
+        return gates
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+        sampling = not bool(self.network.latency.fitted[self.device_index])
+        x = torch.from_numpy(obs).unsqueeze(0)
+        decision = self.network.decide(x, constraint_ms, self.device_index, self._draw if sampling else None)
+        mean, log_std = decision.mean, decision.log_std
+        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        ran = decision.gates.sum(1).tolist()
+        trace = ExecutionTrace(
+            units=decision_units(self.config, ran),
+            wall_ms=decision.wall_ms,
+            catalog=self.units,
+            executed_fraction=sum(ran) / (self.cells * self.n),  # the share of conv branches that ran
+        )
+        closed = int((decision.request & ~decision.gates).sum()) if not sampling else 0
+        executed = {"branch_mask": decision.gates.numpy().copy(), "branches_closed": np.int16(closed)}
+        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+
+
+__all__ = ["DRNetPolicy", "units_for"]

@@ -1,0 +1,143 @@
+"""What each device's decisions cost, as DRNet's routers know it: learned from that device's samples.
+
+A DRNet decision's latency is, on every device, close to linear in the conv branches it runs per
+cell (every other unit runs every step, and each conv branch of a cell is the same unit), so per
+device the table holds
+
+    latency_ms ~ fixed_ms + sum over cells c of branch_ms[c] * conv branches run in c
+
+fitted by least squares on the device's own latest ``latency_samples`` rows, and a safety margin:
+the ``latency_quantile`` of the samples' relative residuals, so that ``(fixed + sum) * (1 + margin)``
+bounds that share of them. The table is a set of buffers of the acting network (it travels with the
+weights); the policy never reads a device profile. Until a device has ``latency_samples`` rows (its
+sampling phase) its actor draws gates of every usage, so the fit sees them all; the learner refits
+after every ``latency_refit_every`` new rows, the earlier fit as a weak prior (ridge towards it), so
+that a refit on rows whose usage no longer varies keeps what the sampling phase taught.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from modec.devices import PROFILES, device_index
+from modec.transitions import LATENCY_COLUMNS
+
+RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the rows leave free
+
+
+class BranchLatency(nn.Module):
+    """Per device (``modec.devices.PROFILES`` order): fixed ms, ms per conv branch of each cell,
+    margin, and whether it is fitted (buffers, so they are published with the weights)."""
+
+    def __init__(self, cells: int) -> None:
+        super().__init__()
+        self.cells = cells
+        self.register_buffer("coef", torch.zeros(len(PROFILES), cells + 1))
+        self.register_buffer("margin", torch.zeros(len(PROFILES)))
+        self.register_buffer("fitted", torch.zeros(len(PROFILES), dtype=torch.bool))
+
+    def is_fitted(self, device: str) -> bool:
+        return bool(self.fitted[device_index(device)])
+
+    def remaining(self, constraint_ms: Tensor, device: Tensor) -> tuple[Tensor, Tensor]:
+        """For each row (constraint (B,), device index (B,)): the ms its conv branches may take within
+        the bound, and each cell's ms per conv branch (B, cells). inf where the device is not fitted
+        or there is no deadline (then nothing limits the branches)."""
+        coef = self.coef[device]
+        known = self.fitted[device] & torch.isfinite(constraint_ms)
+        left = constraint_ms / (1 + self.margin[device]) - coef[:, 0]
+        return torch.where(known, left, torch.inf), coef[:, 1:]
+
+    def bound_ms(self, counts: Tensor, device: Tensor) -> Tensor:
+        """The latency the table expects decisions with ``counts`` (B, cells) conv branches to stay within."""
+        coef = self.coef[device]
+        return (coef[:, 0] + (counts * coef[:, 1:]).sum(-1)) * (1 + self.margin[device])
+
+    @torch.no_grad()
+    def fit(self, device: str, counts: np.ndarray, latency_ms: np.ndarray, quantile: float) -> dict[str, float]:
+        """Set ``device``'s row from samples: (n, cells) conv branches run, (n,) decision latency."""
+        row = device_index(device)
+        x = np.concatenate([np.ones((len(counts), 1)), np.asarray(counts, dtype=np.float64)], axis=1)
+        y = np.asarray(latency_ms, dtype=np.float64)
+        prior = self.coef[row].double().numpy() if bool(self.fitted[row]) else np.zeros(self.cells + 1)
+        ridge = RIDGE * len(y) * np.eye(self.cells + 1)
+        coef = np.linalg.solve(x.T @ x + ridge, x.T @ y + ridge @ prior)
+        coef[1:] = np.maximum(coef[1:], 0.0)  # a conv branch never saves time
+        coef[0] = float(np.mean(y - x[:, 1:] @ coef[1:]))  # the intercept for those slopes
+        predicted = np.maximum(x @ coef, 1e-6)
+        margin = max(0.0, float(np.quantile(y / predicted - 1, quantile)))
+        self.coef[row] = torch.as_tensor(coef, dtype=torch.float32)
+        self.margin[row] = margin
+        self.fitted[row] = True
+        figures = {"abs_error_ms": float(np.mean(np.abs(predicted - y))), "margin": margin, "fixed_ms": float(coef[0])}
+        figures.update({f"cell{c + 1}_branch_ms": float(coef[c + 1]) for c in range(self.cells)})
+        return figures
+
+
+def device_rows(replay: Any, device: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """The latest ``samples`` rows of ``device``: (n, cells) conv branches run, (n,) decision latency."""
+    rows = np.nonzero(replay["device_id"] == device_index(device))[0][-samples:]
+    counts = np.asarray(replay["branch_mask"][rows]).sum(-1)
+    latency = sum(np.asarray(replay[c][rows], dtype=np.float64) for c in LATENCY_COLUMNS)
+    return counts, np.asarray(latency, dtype=np.float64).reshape(len(rows))
+
+
+class BranchLatencyFitter:
+    """The learner's side of a :class:`BranchLatency`: which device is due a (re)fit, and the log.
+
+    Call :meth:`maintain` from the learner's ``maintain(replay, received_by_device)``.
+    """
+
+    def __init__(self, table: BranchLatency, samples: int, quantile: float, refit_every: int) -> None:
+        self.table, self.samples, self.quantile, self.refit_every = table, samples, quantile, refit_every
+        self.log: dict[str, dict[str, float]] = {}  # device -> its last fit
+        self.rows_seen: dict[str, int] = dict.fromkeys(PROFILES, 0)
+
+    def maintain(self, replay: Any, received_by_device: dict[str, int]) -> dict[str, float]:
+        """Fit each device that is due; the figures of those fits (empty: nothing changed)."""
+        figures: dict[str, float] = {}
+        if len(replay) == 0:
+            return figures
+        for device in PROFILES:
+            total = self.rows_seen[device] = int(received_by_device.get(device, 0))
+            last = self.log.get(device)
+            if last is None:
+                due = total >= self.samples
+            else:
+                due = bool(self.refit_every) and total - last["rows"] >= self.refit_every
+            if not due:
+                continue
+            counts, latency = device_rows(replay, device, self.samples)
+            if len(latency) < self.table.cells + 1:
+                continue  # its rows have left the replay: keep the table it has
+            fit = self.table.fit(device, counts, latency, self.quantile)
+            self.log[device] = {
+                "rows": total,
+                "samples": len(latency),
+                "fits": last["fits"] + 1 if last else 1,
+                **{k: round(v, 4) for k, v in fit.items()},
+            }
+            figures[f"{device}_abs_error_ms"], figures[f"{device}_margin"] = fit["abs_error_ms"], fit["margin"]
+        return figures
+
+    def sampling(self) -> list[str]:
+        """Devices still in their sampling phase (seen, not fitted), for the progress line."""
+        return [f"{d} {n}/{self.samples}" for d, n in self.rows_seen.items() if n > 0 and d not in self.log]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"log": {d: dict(v) for d, v in self.log.items()}, "rows_seen": dict(self.rows_seen)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.log = {d: dict(v) for d, v in state["log"].items()}
+        self.rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
+
+
+LATENCY_FIGURES: dict[str, tuple[str, str]] = {
+    **{f"{device}_abs_error_ms": ("latency table error, predicted vs charged", "ms") for device in PROFILES},
+    **{f"{device}_margin": ("latency table safety margin", "fraction of prediction") for device in PROFILES},
+}
+__all__ = ["LATENCY_FIGURES", "BranchLatency", "BranchLatencyFitter", "device_rows"]

@@ -1,0 +1,242 @@
+"""DRNet's learner: SAC end to end through the gates, a usage penalty steered by dual ascent, and
+each device's latency table fitted from its own samples.
+
+One schedule, ``drnet`` (rate, minibatch and learning rates: ``--sac.*``), one update of:
+
+* the critic: twin Q heads on the shared trunk (every conv branch open), regressed on
+  r + gamma * (min target Q - alpha log pi) at the next observation's action, decided by the
+  routers under the row's own constraint. This loss alone trains the trunk (stem, input nodes,
+  conv branches) and the Q heads;
+* the actor: the routers and the actor head, on each row's own decision under its constraint on
+  its device (hard gates forward, straight-through backward), minimising
+
+      alpha * log pi - min Q + (1 + |Q|) * usage_loss,
+      usage_loss = [lambda * relu(request_ms - remaining_ms) + relu(remaining_ms - request_ms)] / constraint_ms
+
+  where request_ms is what the routers' requested conv branches take by the device's latency
+  table and remaining_ms what the row's constraint leaves them. This is DRNet's resource loss
+  made deadline-aware: a FLOPs penalty alone would give a router no reason to use a budget it
+  has, so a request is charged for the ms it asks beyond the budget (lambda each) and for the ms
+  of the budget it leaves unused (1 each); its minimum asks for the budget's 1 / (1 + lambda)
+  quantile. The factor (1 + |Q|, the minibatch's mean, held) keeps it in the units of the actor's
+  loss as the values grow. A share ``random_gate_share`` of the rows runs random gates of any
+  usage instead (the actor head then learns every usage; the routers only weight them), and rows
+  from a device whose table is not fitted yet run the gates they ran;
+* the temperature, as SAC's;
+* lambda, the coefficient the seed does not give: a Lagrange multiplier for "the routers' request
+  fits the constraint", by dual ascent in log space, log lambda += penalty_lr * (overshoot -
+  overshoot_target), overshoot being the minibatch's share of rows (from fitted devices, feasible
+  constraints) whose request does not fit. It starts at (1 - target) / target = 19, where the
+  loss's minimum overshoots 5% of the budgets, and moves to where the routers' requests do. So
+  the routers learn to ask for what fits 95% of the time; the guard closes the excess of the rest.
+
+Latency tables are fitted outside the schedule (:meth:`DRNetLearner.maintain`,
+:mod:`modec.policies.drnet.latency`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from modec.policies.base import EnvSpec, Schedule
+from modec.policies.drnet.config import DRNetConfig
+from modec.policies.drnet.latency import LATENCY_FIGURES, BranchLatencyFitter
+from modec.policies.drnet.networks import DRNetCritic, DRNetNetwork
+from modec.sac.config import SACConfig
+from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES
+from modec.sac.learning import sample_action
+from modec.sac.replay import ReplayBuffer
+
+PENALTY_MIN = 1e-3
+ROUTER_FIGURES: dict[str, tuple[str, str]] = {
+    "usage": ("conv branch usage", "share of conv branches"),
+    "overshoot": ("router requests that do not fit", "share of rows"),
+    "usage_loss": ("usage loss", "ms off the budget / constraint"),
+    "penalty_weight": ("usage penalty weight", "lambda"),
+}
+FIGURES = {"drnet": {**SAC_FIGURES, **ROUTER_FIGURES}, "adapter": LATENCY_FIGURES}
+
+
+class DRNetLearner:
+    """All of DRNet's training, behind the PolicyLearner interface."""
+
+    def __init__(self, env: EnvSpec, config: DRNetConfig, image_size: int, sac: SACConfig, seed: int) -> None:
+        self.env, self.drnet, self.config = env, config, sac
+        self.network = DRNetNetwork(env, config, image_size)
+        self.generator = torch.Generator().manual_seed(seed)  # critic init, action noise, random gates
+        self.critic = DRNetCritic(self.network.trunk, env.action_dim, sac.critic_hidden, self.generator)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.target_entropy = sac.entropy_target(env.action_dim)
+        self.log_alpha = torch.tensor(math.log(sac.init_alpha), requires_grad=True)
+        self.log_penalty = torch.tensor(math.log(config.initial_penalty))
+        actor = [*self.network.routers.parameters(), *self.network.head.parameters()]
+        self.actor_optimizer = torch.optim.Adam(actor, lr=sac.actor_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=sac.critic_lr, fused=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=sac.alpha_lr, fused=True)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
+        self.fitter = BranchLatencyFitter(
+            self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
+        )
+        self.count = 0
+        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
+        self.schedules = (
+            Schedule(
+                "drnet",
+                sac.replay_ratio,
+                sac.batch_size,
+                sac.learning_starts,
+                (*SAC_COLUMNS, "constraint_ms", "device_id", "branch_mask"),
+                ("routers", "actor head", "trunk and Q heads", "log_alpha", "lambda"),
+            ),
+        )
+
+    # ---------------------------------------------------------------- PolicyLearner
+    @property
+    def updates(self) -> int:
+        return self.count
+
+    def done(self, schedule: str) -> int:
+        return self.count
+
+    def random_gates(self, rows: int) -> Tensor:
+        """Gates of uniformly random usage, (rows, cells, n): k of n per cell, k uniform in 0..n."""
+        cells, n = len(self.network.routers), self.network.n
+        keys = torch.rand(rows, cells, n, generator=self.generator)
+        k = torch.randint(0, n + 1, (rows, cells, 1), generator=self.generator)
+        return keys.argsort(-1).argsort(-1) < k
+
+    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        if schedule.name != "drnet":
+            raise ValueError(f"drnet has no schedule {schedule.name!r}")
+        obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
+        reward, terminated = minibatch["reward"], minibatch["terminated"]
+        constraint, executed = minibatch["constraint_ms"], minibatch["branch_mask"]
+        device = minibatch["device_id"].long()
+        unfitted = ~self.network.latency.fitted[device]  # these rows keep the gates they ran
+        alpha = self.log_alpha.detach().exp()
+
+        # Critic (and the trunk): r + gamma * (min target Q - alpha log pi) at the next action.
+        with torch.no_grad():
+            mean, log_std, _ = self.network.route_rows(next_obs, constraint, device, executed, unfitted)
+            next_action, next_log_prob = sample_action(mean, log_std, self.generator)
+            next_q = torch.amin(self.critic_target(next_obs, next_action), dim=0)
+            next_value = (next_q - alpha * next_log_prob).masked_fill_(terminated, 0.0)
+            q_target = reward + self.config.gamma * next_value
+        features = self.network.trunk.full(obs)
+        q = self.critic.q(features, action)
+        critic_loss = F.mse_loss(q, q_target.expand_as(q), reduction="sum") / len(obs)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+
+        # Actor (routers and head, through the gates) plus the usage penalty.
+        mixed = torch.rand(len(obs), generator=self.generator) < self.drnet.random_gate_share
+        override = torch.where(mixed[:, None, None], self.random_gates(len(obs)), executed)
+        mean, log_std, routes = self.network.route_rows(obs, constraint, device, override, unfitted | mixed, True)
+        new_action, log_prob = sample_action(mean, log_std, self.generator)
+        self.critic.q.requires_grad_(False)  # the Q heads judge the new action on this update's trunk features
+        q_new = torch.amin(self.critic.q(features.detach(), new_action), dim=0)
+        self.critic.q.requires_grad_(True)
+        judged = torch.isfinite(routes.remaining_ms) & (routes.remaining_ms >= 0)  # fitted, feasible
+        remaining = torch.where(judged, routes.remaining_ms, 0.0)
+        gap = (routes.request_ms - remaining) / constraint.clamp_min(1e-3)  # > 0: over the budget
+        penalty = self.log_penalty.exp()
+        pinball = torch.where(gap > 0, penalty * gap, -gap)
+        judged_rows = judged.sum().clamp_min(1)
+        usage_loss = torch.where(judged, pinball, 0.0).sum() / judged_rows
+        scale = 1 + q_new.detach().abs().mean()  # in the actor loss's own units, as the values grow
+        actor_loss = (alpha * log_prob - q_new).mean() + scale * usage_loss
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+
+        # Temperature, as SAC's; then lambda by dual ascent on the share of requests that overshoot.
+        mean_log_prob = log_prob.detach().mean()
+        alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
+        self.alpha_optimizer.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_optimizer.step()
+        with torch.no_grad():
+            overshoot = ((routes.request_ms > remaining) & judged).sum() / judged_rows
+            if bool(judged.any()):
+                step = self.drnet.penalty_lr * (overshoot - self.drnet.overshoot_target)
+                bounds = (math.log(PENALTY_MIN), math.log(self.drnet.penalty_max))
+                self.log_penalty.add_(step).clamp_(*bounds)
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
+        self.count += 1
+        with torch.no_grad():
+            stats = torch.stack(
+                [critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]
+                + [routes.usage.mean(), overshoot, usage_loss, penalty]
+            ).tolist()
+        names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", *ROUTER_FIGURES)
+        return dict(zip(names, stats, strict=True))
+
+    # ---------------------------------------------------------------- latency tables
+    def maintain(self, replay: ReplayBuffer, received_by_device: dict[str, int]) -> dict[str, float]:
+        """Fit the latency table of each device that has enough new samples; their figures."""
+        return self.fitter.maintain(replay, received_by_device)
+
+    def phase(self, received: int) -> str:
+        """What is being learned now, for the progress line."""
+        sampling = self.fitter.sampling()
+        learning = "sac" if received >= self.schedules[0].learning_starts else "filling replay"
+        return " + ".join([*(["latency sampling " + ", ".join(sampling)] if sampling else []), learning])
+
+    # ---------------------------------------------------------------- bookkeeping
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "network": self.network.state_dict(),
+            "critic_q": self.critic.q.state_dict(),  # its trunk is the network's, saved once
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "log_penalty": self.log_penalty.clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "count": self.count,
+            "fitter": self.fitter.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.network.load_state_dict(state["network"])
+        self.critic.q.load_state_dict(state["critic_q"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+            self.log_penalty.copy_(state["log_penalty"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.generator.set_state(state["generator"])
+        self.count = int(state["count"])
+        self.fitter.load_state_dict(state["fitter"])
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "sac": self.config.model_dump(mode="json"),
+            "drnet": self.drnet.model_dump(mode="json"),
+            "schedules": {s.name: s.describe() for s in self.schedules},
+            "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
+            "usage_loss": {
+                "lambda": round(math.exp(float(self.log_penalty)), 6),
+                "rule": "(1 + |Q|) * [lambda * relu(request_ms - remaining_ms) + relu(remaining_ms - request_ms)]"
+                f" / constraint_ms, lambda by dual ascent to {self.drnet.overshoot_target:g} overshoot",
+            },
+            "optimisers": {
+                "actor (routers, head)": f"Adam(lr={self.config.actor_lr}, fused)",
+                "critic (trunk, Q heads)": f"Adam(lr={self.config.critic_lr}, fused)",
+                "log_alpha": f"Adam(lr={self.config.alpha_lr}, fused)",
+            },
+        }
+
+
+__all__ = ["FIGURES", "ROUTER_FIGURES", "DRNetLearner"]
