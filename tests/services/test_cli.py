@@ -33,7 +33,7 @@ def test_top_level_help_lists_every_command() -> None:
         (["up", "--steps", "0"], "bad setting 'steps'"),
         (["up", "--sac-preset", "huge"], "unknown SAC preset 'huge'"),
         (["up", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
-        (["up", "--policy", "dsnet"], "policy 'dsnet' is not built yet"),
+        (["up", "--policy", "ds-net"], "policy 'ds-net' is unknown; available: static, modec, dsnet"),
         (["up", "--budget-presets", '{"orin": "orin-99"}'], "unknown budget spec 'orin-99'"),
         (["up", "--budget-presets", '{"orin": "normal:9"}'], "normal takes MEAN:STD[:LOW:HIGH]"),
         (["up", "--run-id", "a/b"], "run_id 'a/b'"),

@@ -1,7 +1,8 @@
 """Policies behind one interface, each one builder found by name (DESIGN decision 6).
 
-``get_builder(name)`` is the registry: ``static`` today; ``modec`` and the four baselines plug
-in beside it by calling :func:`register` when their module is imported below.
+``get_builder(name)`` is the registry: ``static``, ``modec`` and the four baselines (``dsnet``,
+``d2nn``, ``drnet``, ``rlaa``), each registering itself by calling :func:`register` when its
+module is imported below.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 from modec.errors import ConfigError
 from modec.policies.base import ActingPolicy, EnvSpec, PolicyBuilder, PolicyLearner, PolicyOutput, Schedule
 
-PLANNED = ("dsnet", "d2nn", "drnet", "rlaa")
+PLANNED: tuple[str, ...] = ()  # names reserved for policies not built yet
 _BUILDERS: dict[str, PolicyBuilder] = {}
 
 
@@ -37,7 +38,10 @@ def get_builder(name: str) -> PolicyBuilder:
 
 from modec.policies import static  # noqa: E402, I001  (registers itself, first)
 from modec.policies import modec  # noqa: E402  (registers itself)
-from modec.policies import d2nn, drnet, dsnet, rlaa  # noqa: E402  (each registers itself once built)
+from modec.policies import dsnet  # noqa: E402  (the baselines, in the seed's order)
+from modec.policies import d2nn  # noqa: E402
+from modec.policies import drnet  # noqa: E402
+from modec.policies import rlaa  # noqa: E402
 
 __all__ = [
     "PLANNED",

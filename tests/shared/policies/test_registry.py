@@ -18,14 +18,12 @@ ENV = EnvSpec(STATE_DIM + N_TASKS, ACTION_DIM)
 SMALL = ModularNetConfig(hidden=16, routing_hidden=16, head_hidden=(32,))
 
 
-def test_registry_lists_the_built_policies_and_refuses_planned_and_unknown_names() -> None:
-    assert available() == ("static", "modec")
-    assert get_builder("static").name == "static" and get_builder("modec").name == "modec"
-    for name in ("dsnet", "d2nn", "drnet", "rlaa"):
-        with pytest.raises(ConfigError, match=f"{name}.*not built yet.*static, modec"):
-            get_builder(name)
+def test_registry_lists_the_built_policies_and_refuses_unknown_names() -> None:
+    names = ("static", "modec", "dsnet", "d2nn", "drnet", "rlaa")
+    assert available() == names
+    assert all(get_builder(name).name == name for name in names)
     for name in ("Static", "full", ""):
-        with pytest.raises(ConfigError, match="is unknown; available: static, modec"):
+        with pytest.raises(ConfigError, match="is unknown; available: static, modec, dsnet, d2nn, drnet, rlaa"):
             get_builder(name)
 
 
