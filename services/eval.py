@@ -78,8 +78,9 @@ def learner_settings(run: Path) -> LearnerSettings:
     if not path.exists():
         raise ConfigError(f"{run} has no {path.relative_to(run)}: is it a run folder written by modec up?")
     recorded = json.loads(path.read_text())["settings"]
-    policies = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
-    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "seed", *policies, *(f"{p}_preset" for p in policies)}
+    # only the run's own policy's settings: another policy's may have changed since (its fields are not this run's)
+    policy = str(recorded.get("policy", "static"))
+    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "seed", policy, f"{policy}_preset"}
     return LearnerSettings(**{k: v for k, v in recorded.items() if k in keep})
 
 

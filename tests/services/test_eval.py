@@ -75,3 +75,14 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
     )
     bad = subprocess.run([*MODEC, "eval", str(tmp_path / "nothing")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no settings" in bad.stderr
+
+
+def test_a_run_is_read_with_its_own_policys_settings_only(tmp_path: Path) -> None:
+    """Another policy's settings group, as a run recorded it, may hold fields that no longer exist."""
+    from services.eval import learner_settings
+
+    (tmp_path / "settings").mkdir()
+    recorded = {"policy": "rlaa", "rlaa_preset": "small", "rlaa": {"high_ratio": 0.5}, "drnet": {"gate_init": 1.0}}
+    (tmp_path / "settings" / "learner-main.json").write_text(json.dumps({"settings": recorded}))
+    settings = learner_settings(tmp_path)
+    assert settings.policy == "rlaa" and settings.rlaa.high_ratio == 0.5
