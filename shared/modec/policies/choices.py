@@ -49,15 +49,20 @@ class ChoiceLatency(nn.Module):
 
     @torch.no_grad()
     def fit(self, device: str, options: np.ndarray, latency_ms: np.ndarray, quantile: float) -> dict[str, float]:
-        """Set ``device``'s row from (option, decision latency) samples; an option without samples
-        gets the bound of the next dearer option that has some (or inf: never chosen as fitting)."""
+        """Set ``device``'s row from (option, decision latency) samples. An option without samples
+        keeps the bound an earlier fit gave it (once fitted, the dear options are rarely run, so a
+        refit's latest rows seldom hold them), else gets the bound of the next dearer option that
+        has one (or inf: never chosen as fitting)."""
         row = _index(device)
         options, latency_ms = np.asarray(options, dtype=np.int64), np.asarray(latency_ms, dtype=np.float64)
+        earlier = self.bound_ms[row].double().numpy() if bool(self.fitted[row]) else None
         bounds = np.full(self.n_options, math.inf)
         for option in range(self.n_options):
             own = latency_ms[options == option]
             if len(own):
                 bounds[option] = float(np.quantile(own, quantile))
+            elif earlier is not None:
+                bounds[option] = float(earlier[option])
         for option in range(self.n_options - 2, -1, -1):  # unsampled: as dear as the next one up
             if math.isinf(bounds[option]):
                 bounds[option] = bounds[option + 1]

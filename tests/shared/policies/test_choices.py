@@ -60,3 +60,11 @@ def test_fitter_fits_each_device_from_its_own_latest_rows_and_refits() -> None:
     restored = ChoiceFitter(ChoiceLatency(2), "width_option", 100, 0.97, 50)
     restored.load_state_dict(fitter.state_dict())
     assert restored.log == fitter.log and restored.rows_seen == fitter.rows_seen
+
+
+def test_a_refit_keeps_the_bounds_of_options_its_rows_no_longer_hold() -> None:
+    table = ChoiceLatency(3)
+    table.fit("orin", np.array([0, 1, 2]), np.array([1.0, 5.0, 9.0]), quantile=0.97)
+    table.fit("orin", np.array([0, 0, 1]), np.array([1.5, 1.5, 6.0]), quantile=0.97)  # only the cheap ones ran
+    assert table.bound_ms[list(PROFILES).index("orin")].tolist() == pytest.approx([1.5, 6.0, 9.0])
+    assert table.choose("orin", 10.0, np.random.default_rng(0)) == 2
