@@ -66,6 +66,9 @@ class ChoiceLatency(nn.Module):
         for option in range(self.n_options - 2, -1, -1):  # unsampled: as dear as the next one up
             if math.isinf(bounds[option]):
                 bounds[option] = bounds[option + 1]
+        # options run more of the network the dearer they are: a dearer option's bound below a
+        # cheaper one's is its samples' noise (a contention spike in the cheaper one's), not a saving
+        bounds = np.maximum.accumulate(bounds)
         self.bound_ms[row] = torch.as_tensor(bounds, dtype=torch.float32)
         self.fitted[row] = True
         return {f"option{i}_bound_ms": float(b) for i, b in enumerate(bounds)}

@@ -68,3 +68,13 @@ def test_a_refit_keeps_the_bounds_of_options_its_rows_no_longer_hold() -> None:
     table.fit("orin", np.array([0, 0, 1]), np.array([1.5, 1.5, 6.0]), quantile=0.97)  # only the cheap ones ran
     assert table.bound_ms[list(PROFILES).index("orin")].tolist() == pytest.approx([1.5, 6.0, 9.0])
     assert table.choose("orin", 10.0, np.random.default_rng(0)) == 2
+
+
+def test_a_dearer_option_is_never_bounded_below_a_cheaper_one() -> None:
+    table = ChoiceLatency(3)
+    spiky = np.array([2.0] * 30 + [30.0])  # option 1's samples hold a contention spike
+    options = np.array([0] * 31 + [1] * 31 + [2] * 31)
+    table.fit("orin", options, np.concatenate([np.full(31, 1.0), spiky, np.full(31, 6.0)]), quantile=0.99)
+    bounds = table.bound_ms[list(PROFILES).index("orin")].tolist()
+    assert bounds == sorted(bounds) and bounds[2] == bounds[1] > 6.0
+    assert table.choose("orin", 7.0, np.random.default_rng(0)) == 0  # option 2 runs all of option 1 and more
