@@ -88,19 +88,30 @@ def device_samples(replay, device: str, column: str, samples: int) -> tuple[np.n
     return np.asarray(replay[column][rows]).astype(np.int64).reshape(len(rows)), np.asarray(latency)
 
 
-class ChoiceFitter:
-    """The learner's side of a :class:`ChoiceLatency`: which device is due a (re)fit, and the log.
+class DeviceFitter:
+    """The learner's side of a per-device latency table: which device is due a (re)fit, and the log.
 
-    Call :meth:`maintain` from the policy learner's ``maintain(replay, received_by_device)``.
+    A device is due once it has sent ``samples`` rows, then after every ``refit_every`` new ones.
+    Subclasses give :meth:`fit_device` (fit one device from the replay; None when its rows have
+    left it) and :meth:`figures` (what a fit reports). Call :meth:`maintain` from the policy
+    learner's ``maintain(replay, received_by_device)``.
     """
 
-    def __init__(self, table: ChoiceLatency, column: str, samples: int, quantile: float, refit_every: int) -> None:
-        self.table, self.column = table, column
+    def __init__(self, samples: int, quantile: float, refit_every: int) -> None:
         self.samples, self.quantile, self.refit_every = samples, quantile, refit_every
         self.log: dict[str, dict[str, float]] = {}  # device -> its last fit
         self.rows_seen: dict[str, int] = dict.fromkeys(PROFILES, 0)
 
+    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
+        """Fit ``device`` from its latest rows: (samples used, the fit's figures), or None."""
+        raise NotImplementedError
+
+    def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
+        """The telemetry figures of one fit (default: every figure, prefixed by the device)."""
+        return {f"{device}_{k}": v for k, v in fit.items()}
+
     def maintain(self, replay, received_by_device: dict[str, int]) -> dict[str, float]:
+        """Fit each device that is due; the figures of the fits done (empty: nothing changed)."""
         figures: dict[str, float] = {}
         if len(replay) == 0:
             return figures
@@ -113,13 +124,13 @@ class ChoiceFitter:
                 due = bool(self.refit_every) and total - last["rows"] >= self.refit_every
             if not due:
                 continue
-            options, latency = device_samples(replay, device, self.column, self.samples)
-            if len(options) == 0:
+            done = self.fit_device(replay, device)
+            if done is None:
                 continue  # its rows have left the replay: keep the table it has
-            bounds = self.table.fit(device, options, latency, self.quantile)
-            self.log[device] = {"rows": total, "samples": len(options), "fits": last["fits"] + 1 if last else 1}
-            self.log[device].update({k: round(v, 4) for k, v in bounds.items()})
-            figures[f"{device}_largest_bound_ms"] = bounds[f"option{self.table.n_options - 1}_bound_ms"]
+            n, fit = done
+            self.log[device] = {"rows": total, "samples": n, "fits": last["fits"] + 1 if last else 1}
+            self.log[device].update({k: round(v, 4) for k, v in fit.items()})
+            figures.update(self.figures(device, fit))
         return figures
 
     def sampling(self) -> list[str]:
@@ -134,4 +145,21 @@ class ChoiceFitter:
         self.rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
 
 
-__all__ = ["ChoiceFitter", "ChoiceLatency", "device_samples"]
+class ChoiceFitter(DeviceFitter):
+    """Fits a :class:`ChoiceLatency` from the option column ``column`` and the rows' latency."""
+
+    def __init__(self, table: ChoiceLatency, column: str, samples: int, quantile: float, refit_every: int) -> None:
+        super().__init__(samples, quantile, refit_every)
+        self.table, self.column = table, column
+
+    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
+        options, latency = device_samples(replay, device, self.column, self.samples)
+        if len(options) == 0:
+            return None
+        return len(options), self.table.fit(device, options, latency, self.quantile)
+
+    def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
+        return {f"{device}_largest_bound_ms": fit[f"option{self.table.n_options - 1}_bound_ms"]}
+
+
+__all__ = ["ChoiceFitter", "ChoiceLatency", "DeviceFitter", "device_samples"]

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from modec.devices import PROFILES
+from modec.policies.choices import DeviceFitter
 from modec.transitions import LATENCY_COLUMNS
 
 SLACK_RANGE = (-1.0, 1.5)  # a node's slack input, in shares of every optional module's latency
@@ -133,48 +134,18 @@ def layer_samples(replay, device: str, samples: int, layers: int) -> tuple[np.nd
     return masks.reshape(len(rows), layers, -1).sum(-1), np.asarray(latency)
 
 
-class LatencyFitter:
-    """The learner's side of a :class:`LayerLatency`: which device is due a (re)fit, and the log."""
+class LatencyFitter(DeviceFitter):
+    """The learner's side of a :class:`LayerLatency` (refit bookkeeping: :class:`DeviceFitter`)."""
 
     def __init__(self, table: LayerLatency, samples: int, quantile: float, refit_every: int) -> None:
+        super().__init__(samples, quantile, refit_every)
         self.table = table
-        self.samples, self.quantile, self.refit_every = samples, quantile, refit_every
-        self.log: dict[str, dict[str, float]] = {}  # device -> its last fit
-        self.rows_seen: dict[str, int] = dict.fromkeys(PROFILES, 0)
 
-    def maintain(self, replay, received_by_device: dict[str, int]) -> dict[str, float]:
-        """Fit each device that is due; figures ``<device>_<figure>`` of the fits done."""
-        figures: dict[str, float] = {}
-        if len(replay) == 0:
-            return figures
-        for device in PROFILES:
-            total = self.rows_seen[device] = int(received_by_device.get(device, 0))
-            last = self.log.get(device)
-            if last is None:
-                due = total >= self.samples
-            else:
-                due = bool(self.refit_every) and total - last["rows"] >= self.refit_every
-            if not due:
-                continue
-            counts, latency = layer_samples(replay, device, self.samples, self.table.layers)
-            if len(latency) < self.table.layers + 1:
-                continue  # its rows have left the replay: keep the table it has
-            fit = self.table.fit(device, counts, latency, self.quantile)
-            self.log[device] = {"rows": total, "samples": len(latency), "fits": last["fits"] + 1 if last else 1}
-            self.log[device].update({k: round(v, 4) for k, v in fit.items()})
-            figures.update({f"{device}_{k}": v for k, v in fit.items()})
-        return figures
-
-    def sampling(self) -> list[str]:
-        """Devices still in their sampling phase (seen, not fitted), for the progress line."""
-        return [f"{d} {n}/{self.samples}" for d, n in self.rows_seen.items() if n > 0 and d not in self.log]
-
-    def state_dict(self) -> dict:
-        return {"log": {d: dict(v) for d, v in self.log.items()}, "rows_seen": dict(self.rows_seen)}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.log = {d: dict(v) for d, v in state["log"].items()}
-        self.rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
+    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
+        counts, latency = layer_samples(replay, device, self.samples, self.table.layers)
+        if len(latency) < self.table.layers + 1:
+            return None
+        return len(latency), self.table.fit(device, counts, latency, self.quantile)
 
 
 __all__ = ["LatencyFitter", "LayerBudget", "LayerLatency", "layer_samples", "nonnegative_lstsq"]

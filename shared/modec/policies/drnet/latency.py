@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from modec.devices import PROFILES, device_index
+from modec.policies.choices import DeviceFitter
 from modec.transitions import LATENCY_COLUMNS
 
 RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the rows leave free
@@ -86,54 +87,21 @@ def device_rows(replay: Any, device: str, samples: int) -> tuple[np.ndarray, np.
     return counts, np.asarray(latency, dtype=np.float64).reshape(len(rows))
 
 
-class BranchLatencyFitter:
-    """The learner's side of a :class:`BranchLatency`: which device is due a (re)fit, and the log.
-
-    Call :meth:`maintain` from the learner's ``maintain(replay, received_by_device)``.
-    """
+class BranchLatencyFitter(DeviceFitter):
+    """The learner's side of a :class:`BranchLatency` (refit bookkeeping: :class:`DeviceFitter`)."""
 
     def __init__(self, table: BranchLatency, samples: int, quantile: float, refit_every: int) -> None:
-        self.table, self.samples, self.quantile, self.refit_every = table, samples, quantile, refit_every
-        self.log: dict[str, dict[str, float]] = {}  # device -> its last fit
-        self.rows_seen: dict[str, int] = dict.fromkeys(PROFILES, 0)
+        super().__init__(samples, quantile, refit_every)
+        self.table = table
 
-    def maintain(self, replay: Any, received_by_device: dict[str, int]) -> dict[str, float]:
-        """Fit each device that is due; the figures of those fits (empty: nothing changed)."""
-        figures: dict[str, float] = {}
-        if len(replay) == 0:
-            return figures
-        for device in PROFILES:
-            total = self.rows_seen[device] = int(received_by_device.get(device, 0))
-            last = self.log.get(device)
-            if last is None:
-                due = total >= self.samples
-            else:
-                due = bool(self.refit_every) and total - last["rows"] >= self.refit_every
-            if not due:
-                continue
-            counts, latency = device_rows(replay, device, self.samples)
-            if len(latency) < self.table.cells + 1:
-                continue  # its rows have left the replay: keep the table it has
-            fit = self.table.fit(device, counts, latency, self.quantile)
-            self.log[device] = {
-                "rows": total,
-                "samples": len(latency),
-                "fits": last["fits"] + 1 if last else 1,
-                **{k: round(v, 4) for k, v in fit.items()},
-            }
-            figures[f"{device}_abs_error_ms"], figures[f"{device}_margin"] = fit["abs_error_ms"], fit["margin"]
-        return figures
+    def fit_device(self, replay: Any, device: str) -> tuple[int, dict[str, float]] | None:
+        counts, latency = device_rows(replay, device, self.samples)
+        if len(latency) < self.table.cells + 1:
+            return None
+        return len(latency), self.table.fit(device, counts, latency, self.quantile)
 
-    def sampling(self) -> list[str]:
-        """Devices still in their sampling phase (seen, not fitted), for the progress line."""
-        return [f"{d} {n}/{self.samples}" for d, n in self.rows_seen.items() if n > 0 and d not in self.log]
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"log": {d: dict(v) for d, v in self.log.items()}, "rows_seen": dict(self.rows_seen)}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.log = {d: dict(v) for d, v in state["log"].items()}
-        self.rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
+    def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
+        return {f"{device}_abs_error_ms": fit["abs_error_ms"], f"{device}_margin": fit["margin"]}
 
 
 LATENCY_FIGURES: dict[str, tuple[str, str]] = {
