@@ -58,7 +58,14 @@ class EvalSettings(CommandSettings):
         default=None, description="tasks to evaluate on (some of each run's); none means all of the run's"
     )
     seeds: int = Field(default=3, ge=1, description="evaluation seeds per cell")
-    episodes: int = Field(default=3, ge=1, description="episodes per cell and seed")
+    episodes: int | None = Field(
+        default=None,
+        ge=1,
+        description=(
+            "episodes per cell and seed; none: one per task evaluated, so every seed visits every task "
+            "(with fewer, each seed starts at another task)"
+        ),
+    )
     max_episode_steps: int = Field(default=500, ge=1, le=500, description="episode length (Meta-World: 500)")
     checkpoint: Literal["last", "best"] = Field(default="last", description="which checkpoint of each run")
     out: Path = Field(default=Path("runs/eval"), description="folder for eval.json, eval.md and the plots")
@@ -185,7 +192,7 @@ def run_eval(s: EvalSettings) -> int:
         "runs": [str(r) for r in runs],
         "checkpoint": s.checkpoint,
         "seeds": s.seeds,
-        "episodes": s.episodes,
+        "episodes": s.episodes if s.episodes is not None else "one per task",
         "wall_s": round(time.time() - started, 1),
     }
     written = evaluation.write(s.out, rows, meta)

@@ -38,6 +38,14 @@ EVAL_SEED_OFFSET = 10_000
 """Evaluation environments are seeded apart from every training actor's (seed x 1000 + index)."""
 
 
+def visit_order(task_ids: list[int], seed: int, episodes: int) -> list[int]:
+    """The task ids one seed's episodes visit, round-robin from a start that moves with the seed:
+    seed s starts ``s x episodes`` tasks on, so seeds with fewer episodes than tasks cover
+    different tasks instead of the first few each time."""
+    start = (seed * episodes) % len(task_ids)
+    return [*task_ids[start:], *task_ids[:start]]
+
+
 class EvalCell(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -51,7 +59,9 @@ class EvalActorSettings(ActorSettings):
 
     cells: list[EvalCell] = Field(default=[], description="the grid cells this actor runs, in order")
     visit: list[str] = Field(default=[], description="tasks (of --tasks) its episodes visit; empty means all")
-    episodes: int = Field(default=3, ge=1, description="episodes per cell and seed")
+    episodes: int | None = Field(
+        default=None, ge=1, description="episodes per cell and seed; none: one per task visited"
+    )
 
 
 class EvalActorService:
@@ -81,10 +91,14 @@ class EvalActorService:
             if self.weights.version < 0 and time.monotonic() > deadline:
                 raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
 
+    def episodes(self) -> int:
+        """Episodes per cell and seed: as set, or one per visited task."""
+        return self.s.episodes or len(self.task_ids)
+
     def _cell(self, cell: EvalCell, stop: threading.Event) -> dict:
         env = MultiTaskEnv(
             self.task_names,
-            self.task_ids,
+            visit_order(self.task_ids, cell.seed, self.episodes()),
             seed=EVAL_SEED_OFFSET + cell.seed,
             max_episode_steps=self.s.max_episode_steps,
             obs=self.s.obs,
@@ -103,6 +117,7 @@ class EvalActorService:
             "seed": cell.seed,
             "successes": [],
             "returns": [],
+            "tasks": [],
             "steps": 0,
             "misses": 0,
             "feasible_steps": 0,
@@ -115,7 +130,7 @@ class EvalActorService:
             "budget_default_steps": 0,
         }
         try:
-            while rollout.stats.episodes < self.s.episodes and not stop.is_set():
+            while rollout.stats.episodes < self.episodes() and not stop.is_set():
                 constraint = budget.next(rollout.episode_started)
                 r = rollout.step(constraint, self.weights.version)
                 feasible = constraint >= smallest
@@ -131,6 +146,7 @@ class EvalActorService:
                 if r.terminated or r.truncated:
                     record["successes"].append(bool(rollout.stats.last_success))
                     record["returns"].append(round(rollout.stats.last_return, 3))
+                    record["tasks"].append(self.task_names[r.task_id])
         finally:
             env.close()
         record["budget_default_steps"] = budget.default_steps
@@ -140,7 +156,7 @@ class EvalActorService:
         token = self.transport.announce(self.keys.alive("actor", self.s.actor_id))
         try:
             self._fetch_weights(stop)
-            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.s.episodes)
+            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.episodes())
             cells = []
             for cell in self.s.cells:
                 if stop.is_set():
@@ -172,40 +188,60 @@ class EvaluatorService:
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
         self.device = get_profile(settings.device)
-        names = resolve_tasks(settings.tasks)
-        self.env = MultiTaskEnv(
-            names, range(len(names)), seed=EVAL_SEED_OFFSET * 2, max_episode_steps=settings.max_episode_steps
-        )
-        self.env.build_all()
+        self.task_names = resolve_tasks(settings.tasks)
+        self.env = self._fresh_env()
         builder = get_builder(settings.policy).configure(settings)
         self.policy = builder.make_policy(
             EnvSpec(self.env.obs_dim, self.env.action_dim), settings.net, settings.device, settings.seed
         )
-        self.rollout = Rollout(self.env, self.policy, self.device, seed=EVAL_SEED_OFFSET * 2, deterministic=True)
-        full = full_latency_ms(self.policy, self.device, self.rollout.obs, np.random.default_rng(0))
+        # the full network's latency does not depend on what it sees: a blank observation leaves the env unused
+        blank = np.zeros(self.env.obs_dim, dtype=np.uint8 if self.env.pixels else np.float32)
+        full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))
         self.budget = BudgetClient(transport, self.keys, settings.actor_id, settings.device, full, default_ms=full)
+        self._env_used = False
         self.reports = 0
         self.rejected = 0
+
+    def _fresh_env(self) -> MultiTaskEnv:
+        """Every task once per evaluation, on the same held-out goals each time (built anew: about
+        0.7 s a task)."""
+        env = MultiTaskEnv(
+            self.task_names,
+            range(len(self.task_names)),
+            seed=EVAL_SEED_OFFSET * 2,
+            max_episode_steps=self.s.max_episode_steps,
+        )
+        env.build_all()
+        return env
+
+    def _renew_env(self) -> None:
+        self.env.close()
+        self.env = self._fresh_env()
+        self._env_used = False
 
     def _evaluate(self, request: EvalRequest) -> EvalReport:
         from modec.weights import load_policy_state
 
         load_policy_state(self.policy.network, request.tensors)
-        self.rollout._end_episode()  # a fresh episode for every evaluation
-        episodes_before, successes_before = self.rollout.stats.episodes, self.rollout.stats.successes
+        # the same episodes every time (tasks and goals), so that evaluations compare versions
+        if self._env_used:
+            self._renew_env()
+        self._env_used = True
+        rollout = Rollout(self.env, self.policy, self.device, seed=EVAL_SEED_OFFSET * 2, deterministic=True)
+        wanted = self.s.eval.episodes or len(self.task_names)
         returns, steps, misses = [], 0, 0
-        while self.rollout.stats.episodes - episodes_before < self.s.eval.episodes:
-            r = self.rollout.step(self.budget.next(self.rollout.episode_started), request.version)
+        while rollout.stats.episodes < wanted:
+            r = rollout.step(self.budget.next(rollout.episode_started), request.version)
             steps, misses = steps + 1, misses + int(r.deadline_miss)
             if r.terminated or r.truncated:
-                returns.append(self.rollout.stats.last_return)
-        episodes = self.rollout.stats.episodes - episodes_before
+                returns.append(rollout.stats.last_return)
+        episodes = rollout.stats.episodes
         return EvalReport(
             learner_started_at=request.learner_started_at,
             version=request.version,
             env_steps=request.env_steps,
             episodes=episodes,
-            success_rate=(self.rollout.stats.successes - successes_before) / episodes,
+            success_rate=rollout.stats.successes / episodes,
             mean_return=float(np.mean(returns)),
             miss_rate=misses / max(steps, 1),
         )
@@ -226,6 +262,7 @@ class EvaluatorService:
                 started = time.monotonic()
                 report = self._evaluate(request)
                 self.transport.put(self.keys.eval_report(), encode(report))
+                self._renew_env()  # the next evaluation's env, built while none waits
                 self.reports += 1
                 log.info(
                     "version %d at %d steps: success %.2f, return %.1f, misses %.3f (%.1f s)",

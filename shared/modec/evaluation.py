@@ -100,9 +100,19 @@ def aggregate(run: str, policy: str, records: Sequence[Mapping[str, Any]]) -> li
                 },
                 "components_ms": components,
                 "smallest_network_ms": recs[0]["smallest_network_ms"],
+                "success_by_task": _by_task(recs),
             }
         )
     return rows
+
+
+def _by_task(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Success per task over the records' episodes (records written before tasks were kept: none)."""
+    outcomes: dict[str, list[bool]] = {}
+    for r in records:
+        for task, success in zip(r.get("tasks", ()), r["successes"], strict=False):
+            outcomes.setdefault(task, []).append(bool(success))
+    return {task: round(float(np.mean(v)), 4) for task, v in outcomes.items()}
 
 
 def _constraint_order(spec: str) -> tuple[int, float, str]:
@@ -165,6 +175,27 @@ def markdown(rows: Sequence[Mapping[str, Any]]) -> str:
                     f"{r['components_ms'][c]:.2f} ms ({100 * r['components_ms'][c] / total:.1f}%)" for c in COMPONENTS
                 ]
                 lines.append(f"| {p} | {constraint} | " + " | ".join(parts) + f" | {total:.2f} ms |")
+    tasks = list(dict.fromkeys(t for r in rows for t in r.get("success_by_task", {})))
+    if tasks:
+        lines += [
+            "",
+            "## Success per task, over every cell of the grid",
+            "",
+            "| task | " + " | ".join(policies) + " |",
+            "|---|" + "---|" * len(policies),
+        ]
+        for task in [*tasks, "mean"]:
+            entries = []
+            for p in policies:
+                scores = [
+                    r["success_by_task"][t]
+                    for r in rows
+                    if f"{r['policy']} ({r['run']})" == p
+                    for t in (tasks if task == "mean" else [task])
+                    if t in r.get("success_by_task", {})
+                ]
+                entries.append(f"{100 * float(np.mean(scores)):.1f}%" if scores else "")
+            lines.append(f"| {task} | " + " | ".join(entries) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -264,7 +264,11 @@ class TrainingEvalSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     every: int = Field(default=10_000, ge=0, description="env steps (all actors) between evaluations; 0 = none")
-    episodes: int = Field(default=5, ge=1, description="episodes per evaluation")
+    episodes: int | None = Field(
+        default=None,
+        ge=1,
+        description="episodes per evaluation, round-robin over the tasks from the first; none: one per task",
+    )
     device: DeviceName = Field(default="orin", description="the device the evaluator emulates")
     constraint: BudgetSpec = Field(default="orin-12-2", description="the evaluator's budget spec")
 

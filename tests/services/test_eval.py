@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from services.actor.evaluate import visit_order
+
 MODEC = [sys.executable, "-m", "services.cli"]
 
 
@@ -45,12 +47,8 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
             "fixed:8,fixed:30",
             "--seeds",
             "2",
-            "--episodes",
-            "1",
             "--max-episode-steps",
             "40",
-            "--tasks",
-            "reach-v3",
             "--out",
             str(out),
         ],  # fmt: skip
@@ -64,7 +62,9 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
         ("orin", "fixed:8"), ("orin", "fixed:30"), ("xavier", "fixed:8"), ("xavier", "fixed:30")
     }  # fmt: skip
     for r in rows:
-        assert r["policy"] == "static" and r["run"] == "trained" and r["seeds"] == 2 and r["episodes"] == 2
+        # no --episodes: each seed visits every task of the run once
+        assert r["policy"] == "static" and r["run"] == "trained" and r["seeds"] == 2 and r["episodes"] == 4
+        assert set(r["success_by_task"]) == {"reach-v3", "button-press-v3"}
         assert set(r["components_ms"]) == {"encoder", "selection", "adapter", "base"}
     by = {(r["device"], r["constraint"]): r for r in rows}
     # static's full network (~11.6 ms on Orin, ~17.5 on Xavier) misses every 8 ms step, meets 30 ms ones
@@ -75,6 +75,15 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
     )
     bad = subprocess.run([*MODEC, "eval", str(tmp_path / "nothing")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no settings" in bad.stderr
+
+
+def test_seeds_with_fewer_episodes_than_tasks_start_at_other_tasks() -> None:
+    tasks = list(range(10))
+    assert visit_order(tasks, 0, 3)[:3] == [0, 1, 2]
+    assert visit_order(tasks, 1, 3)[:3] == [3, 4, 5] and visit_order(tasks, 2, 3)[:3] == [6, 7, 8]
+    assert visit_order(tasks, 3, 3)[:3] == [9, 0, 1]
+    assert visit_order(tasks, 5, 10) == tasks  # one episode per task: every seed sees them all
+    assert sorted(visit_order(tasks, 4, 3)) == tasks
 
 
 def test_a_run_is_read_with_its_own_policys_settings_only(tmp_path: Path) -> None:

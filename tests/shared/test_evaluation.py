@@ -79,3 +79,14 @@ def test_the_files_hold_both_tables_and_every_plot(tmp_path: Path) -> None:
     assert "| orin | fixed:8 | 100.0 +/- 0.0% success" in text
     assert text.index("fixed:8") < text.index("fixed:16") < text.index("orin-12-2")  # fixed first, in order
     assert "| static (b) | fixed:16 | 0.00 ms (0.0%) | 0.50 ms (7.1%)" in text
+
+
+def test_success_by_task_is_over_every_episode_of_the_task_and_tabled() -> None:
+    a = record("orin", "fixed:8", 0, [True, False, True], misses=0)
+    b = record("orin", "fixed:8", 1, [False, False, True], misses=0)
+    a["tasks"], b["tasks"] = ["reach-v3", "push-v3", "door-open-v3"], ["push-v3", "door-open-v3", "reach-v3"]
+    (row,) = aggregate("run-a", "modec", [a, b])
+    assert row["success_by_task"] == {"reach-v3": 1.0, "push-v3": 0.0, "door-open-v3": 0.5}
+    text = markdown([row])
+    assert "## Success per task" in text
+    assert "| door-open-v3 | 50.0% |" in text and "| mean | 50.0% |" in text

@@ -109,7 +109,7 @@ def test_up_hands_each_child_its_settings(tmp_path: Path) -> None:
     assert budget.stats_every_s == 5
     assert budget.budget_presets == {"orin-1": "orin-10-2", "evaluator": "orin-12-2"}  # the evaluator's too
     evaluator = children["evaluator"]
-    assert evaluator.device == "orin" and not evaluator.flow_control and evaluator.eval.episodes == 5
+    assert evaluator.device == "orin" and not evaluator.flow_control and evaluator.eval.episodes is None  # one per task
     for index, actor_id in enumerate(["orin-0", "orin-1"]):
         actor = children[actor_id]
         assert isinstance(actor, ActorSettings)
