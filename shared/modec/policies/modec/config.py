@@ -25,7 +25,13 @@ class ModecConfig(BaseModel):
         ),
     )
     base_mask_mix: float = Field(
-        default=0.5, ge=0, le=1, description="share of base-network rows trained under a random mask of any budget"
+        default=0.0,
+        ge=0,
+        le=1,
+        description=(
+            "share of base-network rows trained under a random mask of any budget instead of the executed one "
+            "(0.5 measured far worse at the default length: see the README)"
+        ),
     )
     selector_hidden: int = Field(default=256, ge=8, description="width of the selectors' two fc layers (Table A.3)")
     selector_ratio: float = Field(default=1 / 50, gt=0, description="pi_ims updates per env step (seed: 1/300)")

@@ -4,9 +4,11 @@ actor-critic, pi_ms by distillation, and one device adapter per device from its 
 Schedules (rates per env step received, Table A.4's alternation):
 
 * ``base``: SAC on obs, action, reward, next_obs, terminated, and each row's executed module
-  mask (the actor is trained as the device ran it), a share ``base_mask_mix`` of the rows under
-  a random feasible mask of any budget instead (so it acts well at budgets it was rarely run at,
-  the full network included). Rate and minibatch: ``--sac.*``.
+  mask (the actor is trained as the device ran it). Optionally a share ``base_mask_mix`` of the
+  rows trains under a random feasible mask of any budget instead, for budgets the devices rarely
+  run at; it is off by default: at the default length, one set of weights that must also act
+  under random masks learned far worse (1.7% success over the seed10 tasks against 20 to 40%
+  without the mix, one training run each). Rate and minibatch: ``--sac.*``.
 * ``selector``: pi_ims, an iterative choice of modules, one per step of a decision that ends
   when k modules are picked. The executed mask of a transition is replayed as one such episode
   (its modules in a random order; every order of a feasible mask obeys the picking rule). The
