@@ -13,7 +13,7 @@ from modec.devices import device_index, get_profile
 from modec.envs import MultiTaskEnv
 from modec.errors import ConfigError
 from modec.policies import EnvSpec, get_builder
-from modec.policies.drnet import DRNetBuilder, DRNetConfig
+from modec.policies.drnet import DRNetBuilder, DRNetConfig, units_for
 from modec.policies.drnet.latency import BranchLatency
 from modec.policies.drnet.networks import DRNetNetwork, guard
 from modec.policies.drnet.twins import cell_sizes, connections
@@ -361,3 +361,17 @@ def test_the_pixel_network_has_the_twins_shapes_and_runs_an_episode() -> None:
     info = learner.update(schedule, replay.sample(4, schedule.columns))
     assert all(np.isfinite(v) for v in info.values())
     assert any(not torch.equal(a, b) for a, b in zip(trunk, learner.network.trunk.parameters(), strict=True))
+
+
+def test_state_widths_shape_the_state_network_only_and_the_twin_keeps_the_seeds() -> None:
+    small = DRNetConfig.preset("small")
+    assert small.state_widths == (128, 128) and small.cell_widths == (128, 256)
+    state = DRNetNetwork(EnvSpec.of_tasks("seed10"), small, 64)
+    assert [cell.width for cell in state.trunk.cells] == [128, 128] and state.trunk.feature_dim == 128
+    pixels = DRNetNetwork(EnvSpec.of_tasks("reach-v3", "pixels", 64), small, 64)
+    assert [cell.width for cell in pixels.trunk.cells] == [128, 256]
+    seed_units = units_for(EnvSpec.of_tasks("seed10"), DRNetConfig(), 64)
+    assert units_for(EnvSpec.of_tasks("seed10"), small, 64) == seed_units  # charged as the seed's twin
+    assert small.shapes()["state_widths"] == [128, 128]
+    with pytest.raises(ConfigError, match="drnet.state_widths"):
+        DRNetConfig(state_widths=(128,))

@@ -70,7 +70,7 @@ class DRNetBuilder:
     figures = FIGURES
 
     def __init__(self, drnet: DRNetConfig | None = None) -> None:
-        self.drnet = drnet or DRNetConfig()
+        self.drnet = drnet or DRNetConfig.preset("small")
 
     def configure(self, settings: object) -> DRNetBuilder:
         drnet = getattr(settings, "drnet", None)

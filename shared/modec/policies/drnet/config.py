@@ -26,7 +26,8 @@ class DRNetConfig(PolicyConfig):
     conv branches [3x3, 1, 128] in cell 1 and [3x3, 1, 256] in cell 2 (fc layers on the state),
     RouterNets of the same width with a 16-d fc, actor head 256-d fc x 2. The cost model charges the
     pixel twin at exactly these widths, so changing them changes the timing problem too: keep the
-    defaults for any comparison.
+    defaults for any comparison. On the state the cells' fc widths are ``state_widths`` when given
+    (the ``small`` preset: 128 and 128), charged as the twin all the same.
     """
 
     POLICY: ClassVar[str] = "drnet"
@@ -38,6 +39,14 @@ class DRNetConfig(PolicyConfig):
     )
     cell_widths: tuple[int, ...] = Field(
         default=(128, 256), description="each cell's branch and RouterNet width (one entry per cell; seed: 128, 256)"
+    )
+    state_widths: tuple[int, ...] | None = Field(
+        default=None,
+        description=(
+            "on the state, each cell's fc width (one entry per cell); none: cell_widths. The cost model charges "
+            "the pixel twin at cell_widths either way, as MoDeC's state modules (--net.hidden) are charged at "
+            "Table A.2's channels"
+        ),
     )
     nodes: int = Field(
         default=4,
@@ -81,6 +90,13 @@ class DRNetConfig(PolicyConfig):
     def _check(self) -> DRNetConfig:
         if not self.cell_widths or min(self.cell_widths) < 8:
             raise ConfigError(f"drnet.cell_widths = {self.cell_widths}: give one width per cell, each >= 8")
+        if self.state_widths is not None and (
+            len(self.state_widths) != len(self.cell_widths) or min(self.state_widths) < 8
+        ):
+            raise ConfigError(
+                f"drnet.state_widths = {self.state_widths}: give one width per cell "
+                f"({len(self.cell_widths)}, as cell_widths), each >= 8"
+            )
         if not self.head_hidden or min(self.head_hidden) < 8:
             raise ConfigError(f"drnet.head_hidden = {self.head_hidden}: give at least one width, each >= 8")
         if self.initial_penalty > self.penalty_max:
@@ -98,17 +114,23 @@ class DRNetConfig(PolicyConfig):
             return self.penalty_init
         return (1 - self.overshoot_target) / self.overshoot_target
 
+    def widths(self, pixels: bool) -> tuple[int, ...]:
+        """Each cell's width in the network as built: its channels on pixels, its fc width on the state."""
+        return self.cell_widths if pixels or self.state_widths is None else self.state_widths
+
     def shapes(self) -> dict[str, object]:
         """What of these settings shapes the networks (a checkpoint must agree on it)."""
         return self.model_dump(
-            mode="json", include={"stem_width", "cell_widths", "nodes", "router_hidden", "head_hidden"}
+            mode="json",
+            include={"stem_width", "cell_widths", "state_widths", "nodes", "router_hidden", "head_hidden"},
         )
 
 
 DRNetConfig.PRESETS = {
-    # DRNet's own settings cost little to keep at the seed's values on this machine (the state
-    # configuration's cells are fc layers): what makes a run short or long is --sac-preset
-    "small": DRNetConfig(),
+    # the seed's topology and charges; on the state both cells are 128 wide (MoDeC's state modules'
+    # width, --net.hidden), not 128 and 256: a 256-wide second cell makes each update about 1.5x
+    # dearer here (38.7 against 26.3 ms at batch 128), and the default run longer than 10 minutes
+    "small": DRNetConfig(state_widths=(128, 128)),
     # Tables A.5 and A.6's shapes; the seed gives no latency-sampling budget for DRNet: MoDeC's
     # adapter budget (Table A.4: 1e3 samples per device), so every policy learns a device from as many
     "paper": DRNetConfig(latency_samples=1_000),

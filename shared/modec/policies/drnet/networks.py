@@ -168,7 +168,7 @@ class Trunk(nn.Module):
         self.pixels, self.image_size = env.pixels, image_size
         weight, bias = _conv(3, config.stem_width, 6) if env.pixels else _linear(env.obs_dim, config.stem_width)
         self.stem_weight, self.stem_bias = nn.Parameter(weight), nn.Parameter(bias)
-        widths = config.cell_widths
+        widths = config.widths(env.pixels)
         inputs = (config.stem_width, *widths[:-1])
         self.cells = nn.ModuleList(
             Cell(c_in, width, config.nodes, env.pixels, downsample=cell > 0)
@@ -262,7 +262,7 @@ class DRNetNetwork(nn.Module):
         self.n = len(connections(config.nodes))
         self.trunk = Trunk(env, config, image_size)
         self.routers = nn.ModuleList(
-            Router(width, self.n, config, env.pixels, env.n_tasks) for width in config.cell_widths
+            Router(width, self.n, config, env.pixels, env.n_tasks) for width in config.widths(env.pixels)
         )
         head: list[nn.Module] = []
         width = self.trunk.feature_dim
