@@ -115,6 +115,11 @@ def _by_task(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     return {task: round(float(np.mean(v)), 4) for task, v in outcomes.items()}
 
 
+def _section(title: str, columns: Sequence[str]) -> list[str]:
+    """A markdown section's heading and its table's header."""
+    return ["", f"## {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
 def _constraint_order(spec: str) -> tuple[int, float, str]:
     """Fixed constraints first, then the rest, each by its nominal value."""
     kind, _, rest = spec.partition(":")
@@ -158,13 +163,9 @@ def markdown(rows: Sequence[Mapping[str, Any]]) -> str:
         lines.append(f"| {device} | {constraint} | " + " | ".join(entries) + " |")
     orin_fixed = [(d, c) for d, c in cells if d == "orin" and c.startswith("fixed:")]
     if orin_fixed:
-        lines += [
-            "",
-            "## Inference time per component on Orin (Table A.12's shape)",
-            "",
-            "| policy | constraint | " + " | ".join(COMPONENTS) + " | total |",
-            "|---|---|" + "---|" * (len(COMPONENTS) + 1),
-        ]
+        lines += _section(
+            "Inference time per component on Orin (Table A.12's shape)", ["policy", "constraint", *COMPONENTS, "total"]
+        )
         for p in policies:
             for device, constraint in orin_fixed:
                 r = index.get((device, constraint, p))
@@ -177,13 +178,7 @@ def markdown(rows: Sequence[Mapping[str, Any]]) -> str:
                 lines.append(f"| {p} | {constraint} | " + " | ".join(parts) + f" | {total:.2f} ms |")
     tasks = list(dict.fromkeys(t for r in rows for t in r.get("success_by_task", {})))
     if tasks:
-        lines += [
-            "",
-            "## Success per task, over every cell of the grid",
-            "",
-            "| task | " + " | ".join(policies) + " |",
-            "|---|" + "---|" * len(policies),
-        ]
+        lines += _section("Success per task, over every cell of the grid", ["task", *policies])
         for task in [*tasks, "mean"]:
             entries = []
             for p in policies:
