@@ -30,7 +30,7 @@ class ModecConfig(BaseModel):
         le=1,
         description=(
             "share of base-network rows trained under a random mask of any budget instead of the executed one "
-            "(0.5 measured far worse at the default length: see the README)"
+            "(0.5 learned far worse in 20,000 steps per actor: see the README)"
         ),
     )
     selector_hidden: int = Field(default=256, ge=8, description="width of the selectors' two fc layers (Table A.3)")
