@@ -28,7 +28,7 @@ from modec.keys import Keys
 from modec.policies import EnvSpec, get_builder
 from modec.runtime import configure_logging
 from modec.sac.checkpoint import load_checkpoint, unflatten_state
-from modec.settings import CommandSettings, DeviceName, TaskSet, check_budget_spec
+from modec.settings import CommandSettings, DeviceName, TaskSet, check_budget_spec, check_device
 from modec.sources import to_argv
 from modec.telemetry import RecordingTelemetry
 from modec.transport import ZenohTransport, zenoh_config
@@ -52,7 +52,11 @@ class EvalSettings(CommandSettings):
     runs: CliPositionalArg[list[str]] = Field(description="run folders to evaluate (each holds learner/)")
     devices: list[DeviceName] = Field(default=[], description="devices; empty means the default grid's")
     constraints: list[str] = Field(
-        default=[], description="budget specs for every device, e.g. fixed:8,orin-12-2; empty means the default grid"
+        default=[],
+        description=(
+            "budget specs for every device, e.g. fixed:8,orin-12-2, or DEVICE@SPEC for one device, e.g. "
+            "orin@fixed:8,xavier@xavier-15-4; empty means the default grid"
+        ),
     )
     tasks: TaskSet | None = Field(
         default=None, description="tasks to evaluate on (some of each run's); none means all of the run's"
@@ -75,8 +79,16 @@ class EvalSettings(CommandSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
 
     def model_post_init(self, _context: object) -> None:
-        for spec in self.constraints:
-            check_budget_spec(spec)
+        for entry in self.constraints:
+            device, spec = evaluation.split_constraint(entry)
+            try:
+                if device is not None:
+                    check_device(device)
+                check_budget_spec(spec)
+            except ConfigError as error:
+                raise ConfigError(f"--constraints {entry}: {error}") from None
+            if device is not None and self.devices and device not in self.devices:
+                raise ConfigError(f"--constraints {entry}: {device} is not among --devices {self.devices}")
 
 
 def learner_settings(run: Path) -> LearnerSettings:

@@ -54,16 +54,27 @@ class Cell:
         return f"{self.device}-c{index}-s{self.seed}"
 
 
+def split_constraint(entry: str) -> tuple[str | None, str]:
+    """A ``--constraints`` entry: ``SPEC`` for every device, or ``DEVICE@SPEC`` for that device only."""
+    device, at, spec = entry.partition("@")
+    return (device, spec) if at else (None, entry)
+
+
 def grid(
     devices: Sequence[str] | None, constraints: Sequence[str] | None, seeds: int, pixels: bool = False
 ) -> list[Cell]:
-    """Cells of every device x constraint x seed: ``constraints`` for every device when given,
-    else each device's row of the default grid."""
+    """Cells of every device x constraint x seed. ``constraints`` entries are a spec for every
+    device or ``DEVICE@SPEC`` for one; a device with none of its own gets its row of the default
+    grid. Without ``devices``, the devices named by ``DEVICE@SPEC`` entries, else the default grid's."""
     base = PIXEL_GRID if pixels else DEFAULT_GRID
-    chosen = list(devices) if devices else list(base)
+    entries = [split_constraint(c) for c in constraints or ()]
+    named = list(dict.fromkeys(d for d, _ in entries if d is not None))
+    chosen = list(devices) if devices else (named or list(base))
     cells = []
     for device in chosen:
-        specs = list(constraints) if constraints else list(base.get(device, (DEFAULT_PRESET_BY_DEVICE[device],)))
+        specs = [spec for d, spec in entries if d in (None, device)]
+        if not specs:
+            specs = list(base.get(device, (DEFAULT_PRESET_BY_DEVICE[device],)))
         cells += [Cell(device, spec, seed) for spec in specs for seed in range(seeds)]
     return cells
 

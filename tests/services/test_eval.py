@@ -7,7 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from modec.errors import ConfigError
 from services.actor.evaluate import visit_order
+from services.eval import EvalSettings
 
 MODEC = [sys.executable, "-m", "services.cli"]
 
@@ -44,7 +48,7 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
             "--devices",
             "orin,xavier",
             "--constraints",
-            "fixed:8,fixed:30",
+            "fixed:8,fixed:30,xavier@fixed:20",
             "--seeds",
             "2",
             "--max-episode-steps",
@@ -59,7 +63,8 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stdout + result.stderr
     rows = json.loads((out / "eval.json").read_text())["rows"]
     assert {(r["device"], r["constraint"]) for r in rows} == {
-        ("orin", "fixed:8"), ("orin", "fixed:30"), ("xavier", "fixed:8"), ("xavier", "fixed:30")
+        ("orin", "fixed:8"), ("orin", "fixed:30"), ("xavier", "fixed:8"), ("xavier", "fixed:30"),
+        ("xavier", "fixed:20"),  # a DEVICE@SPEC entry: that device only
     }  # fmt: skip
     for r in rows:
         # no --episodes: each seed visits every task of the run once
@@ -75,6 +80,17 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
     )
     bad = subprocess.run([*MODEC, "eval", str(tmp_path / "nothing")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no settings" in bad.stderr
+
+
+def test_device_at_spec_constraints_are_checked_at_the_start() -> None:
+    settings = EvalSettings(runs=["run"], constraints=["orin@fixed:8", "xavier@xavier-15-4", "fixed:30"])
+    assert settings.constraints == ["orin@fixed:8", "xavier@xavier-15-4", "fixed:30"]
+    with pytest.raises(ConfigError, match=r"--constraints mars@fixed:8: unknown device 'mars'"):
+        EvalSettings(runs=["run"], constraints=["mars@fixed:8"])
+    with pytest.raises(ConfigError, match=r"--constraints orin@bogus: unknown budget spec 'bogus'"):
+        EvalSettings(runs=["run"], constraints=["orin@bogus"])
+    with pytest.raises(ConfigError, match=r"orin is not among --devices \['xavier'\]"):
+        EvalSettings(runs=["run"], devices=["xavier"], constraints=["orin@fixed:8"])
 
 
 def test_seeds_with_fewer_episodes_than_tasks_start_at_other_tasks() -> None:

@@ -90,3 +90,20 @@ def test_success_by_task_is_over_every_episode_of_the_task_and_tabled() -> None:
     text = markdown([row])
     assert "## Success per task" in text
     assert "| door-open-v3 | 50.0% |" in text and "| mean | 50.0% |" in text
+
+
+def test_device_at_spec_entries_give_each_device_its_own_constraints() -> None:
+    cells = grid(None, ["orin@fixed:8", "orin@orin-12-2", "xavier@xavier-15-4"], seeds=1)
+    assert [(c.device, c.constraint) for c in cells] == [
+        ("orin", "fixed:8"),
+        ("orin", "orin-12-2"),
+        ("xavier", "xavier-15-4"),
+    ]
+    mixed = grid(["orin", "nano"], ["fixed:20", "orin@fixed:8"], seeds=1)
+    assert [(c.device, c.constraint) for c in mixed] == [
+        ("orin", "fixed:20"),
+        ("orin", "fixed:8"),
+        ("nano", "fixed:20"),
+    ]
+    own = grid(["orin", "nano"], ["orin@fixed:8"], seeds=1)  # nano has none of its own: its default row
+    assert [c.constraint for c in own if c.device == "nano"] == list(DEFAULT_GRID["nano"])
