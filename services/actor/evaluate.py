@@ -46,6 +46,20 @@ def visit_order(task_ids: list[int], seed: int, episodes: int) -> list[int]:
     return [*task_ids[start:], *task_ids[:start]]
 
 
+def evaluation_env(settings: ActorSettings, task_ids: list[int], seed: int) -> MultiTaskEnv:
+    """An env of the run's tasks (their one-hot) visiting ``task_ids``, every simulator built now."""
+    env = MultiTaskEnv(
+        resolve_tasks(settings.tasks),
+        task_ids,
+        seed=seed,
+        max_episode_steps=settings.max_episode_steps,
+        obs=settings.obs,
+        image_size=settings.net.image_size,
+    )
+    env.build_all()
+    return env
+
+
 class EvalCell(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -76,6 +90,7 @@ class EvalActorService:
         if missing:
             raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
         self.task_ids = [self.task_names.index(t) for t in visit]
+        self.episodes = settings.episodes or len(self.task_ids)  # per cell and seed: as set, or one per task
         self.env_spec = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
         self.builder = get_builder(settings.policy).configure(settings)
         self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
@@ -91,20 +106,8 @@ class EvalActorService:
             if self.weights.version < 0 and time.monotonic() > deadline:
                 raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
 
-    def episodes(self) -> int:
-        """Episodes per cell and seed: as set, or one per visited task."""
-        return self.s.episodes or len(self.task_ids)
-
     def _cell(self, cell: EvalCell, stop: threading.Event) -> dict:
-        env = MultiTaskEnv(
-            self.task_names,
-            visit_order(self.task_ids, cell.seed, self.episodes()),
-            seed=EVAL_SEED_OFFSET + cell.seed,
-            max_episode_steps=self.s.max_episode_steps,
-            obs=self.s.obs,
-            image_size=self.s.net.image_size,
-        )
-        env.build_all()
+        env = evaluation_env(self.s, visit_order(self.task_ids, cell.seed, self.episodes), EVAL_SEED_OFFSET + cell.seed)
         rollout = Rollout(env, self.policy, self.device, seed=EVAL_SEED_OFFSET + cell.seed, deterministic=True)
         full = full_latency_ms(self.policy, self.device, rollout.obs, np.random.default_rng(0))
         smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units)
@@ -130,7 +133,7 @@ class EvalActorService:
             "budget_default_steps": 0,
         }
         try:
-            while rollout.stats.episodes < self.episodes() and not stop.is_set():
+            while rollout.stats.episodes < self.episodes and not stop.is_set():
                 constraint = budget.next(rollout.episode_started)
                 r = rollout.step(constraint, self.weights.version)
                 feasible = constraint >= smallest
@@ -156,7 +159,7 @@ class EvalActorService:
         token = self.transport.announce(self.keys.alive("actor", self.s.actor_id))
         try:
             self._fetch_weights(stop)
-            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.episodes())
+            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.episodes)
             cells = []
             for cell in self.s.cells:
                 if stop.is_set():
