@@ -194,9 +194,8 @@ class EvaluatorService:
         self.task_names = resolve_tasks(settings.tasks)
         self.env = self._fresh_env()
         builder = get_builder(settings.policy).configure(settings)
-        self.policy = builder.make_policy(
-            EnvSpec(self.env.obs_dim, self.env.action_dim), settings.net, settings.device, settings.seed
-        )
+        env_spec = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+        self.policy = builder.make_policy(env_spec, settings.net, settings.device, settings.seed)
         # the full network's latency does not depend on what it sees: a blank observation leaves the env unused
         blank = np.zeros(self.env.obs_dim, dtype=np.uint8 if self.env.pixels else np.float32)
         full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))
@@ -208,14 +207,7 @@ class EvaluatorService:
     def _fresh_env(self) -> MultiTaskEnv:
         """Every task once per evaluation, on the same held-out goals each time (built anew: about
         0.7 s a task)."""
-        env = MultiTaskEnv(
-            self.task_names,
-            range(len(self.task_names)),
-            seed=EVAL_SEED_OFFSET * 2,
-            max_episode_steps=self.s.max_episode_steps,
-        )
-        env.build_all()
-        return env
+        return evaluation_env(self.s, list(range(len(self.task_names))), EVAL_SEED_OFFSET * 2)
 
     def _renew_env(self) -> None:
         self.env.close()
