@@ -5,7 +5,9 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Protocol
 
 from modec.dashboard import Tab, layout
@@ -21,7 +23,7 @@ log = logging.getLogger(__name__)
 
 def open_transport(settings: ServiceSettings) -> ZenohTransport:
     z = settings.zenoh
-    return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect))
+    return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect, z.secure_profile()))
 
 
 def run_figures(policy: str) -> dict:
@@ -65,6 +67,31 @@ def configure_logging(level: str) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+class PartFile:
+    """A process's summary part, rewritten at least every ``every_s`` while it runs: a process
+    killed with SIGKILL writes nothing at exit, and leaves its last part. ``path`` None: off."""
+
+    def __init__(self, path: Path | None, every_s: float = 2.0) -> None:
+        self.path, self.every_s = path, every_s
+        self._written_at = time.monotonic()
+
+    def maybe(self, make: Callable[[], dict]) -> None:
+        """Write ``make()`` if the last write is ``every_s`` old."""
+        if self.path is not None and time.monotonic() - self._written_at >= self.every_s:
+            self.write(make())
+
+    def write(self, summary: dict) -> None:
+        if self.path is not None:
+            write_json_atomic(self.path, {**summary, "running": True}, fsync=False)
+            self._written_at = time.monotonic()
+
+
+def file_instance(settings: ServiceSettings, instance: str) -> str:
+    """The instance name in a process's file names: a restarted process does not overwrite the
+    log, settings and Rerun files of the one before it."""
+    return f"{instance}.r{settings.restart}" if settings.restart else instance
+
+
 class Service(Protocol):
     def run(self, stop: threading.Event) -> dict: ...
 
@@ -79,19 +106,25 @@ def run_process(
 
     The process's effective settings and their sources go to
     ``<run folder>/settings/<service>-<instance>.json``, its summary part to
-    ``<run folder>/parts/<service>-<instance>.json``.
+    ``<run folder>/parts/<service>-<instance>.json``, rewritten every 2 s while it runs (each
+    incarnation of a restarted actor keeps its own part; the learner's is cumulative).
     """
     settings = loaded.settings
     configure_logging(settings.log_level)
-    write_json_atomic(settings.folder / "settings" / f"{service}-{instance}.json", record(service, loaded))
+    named = file_instance(settings, instance)
+    write_json_atomic(settings.folder / "settings" / f"{service}-{named}.json", record(service, loaded))
     stop = threading.Event()
     stop_on_signals(stop)
-    telemetry = open_telemetry(settings, service, instance)
+    telemetry = open_telemetry(settings, service, named)
+    part_path = settings.folder / "parts" / f"{service}-{named if service == 'actor' else instance}.json"
     try:
         with open_transport(settings) as transport:
-            summary = build(settings, transport, telemetry).run(stop)
+            process = build(settings, transport, telemetry)
+            if hasattr(process, "part"):  # the services that rewrite their part as they run
+                process.part = PartFile(part_path)
+            summary = process.run(stop)
             log.info("%s %s done; closing Zenoh and Rerun", service, instance)
     finally:
         telemetry.close()
-    write_json_atomic(settings.folder / "parts" / f"{service}-{instance}.json", summary)
+    write_json_atomic(part_path, summary)
     return 0

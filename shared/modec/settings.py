@@ -22,6 +22,7 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from modec.errors import ConfigError
 from modec.keys import check_chunk
 from modec.policies import available
 from modec.policies.d2nn.config import D2NNConfig
@@ -31,6 +32,7 @@ from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
 from modec.policies.networks import ModularNetConfig
 from modec.policies.rlaa.config import RLAAConfig
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
+from modec.security import SecureProfile, read_acl, read_secret
 from modec.transport import Mode
 
 
@@ -98,6 +100,57 @@ class ZenohSettings(BaseModel):
     mode: Mode = Field(default="peer", description="peer (embedded default), client (to a router) or router")
     listen: list[str] = Field(default=[], description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
     connect: list[str] = Field(default=[], description="endpoints to connect to")
+    # the secure profile (docs/security.md): mutual TLS, user and password, the router's ACL
+    tls_root_ca: Path | None = Field(default=None, description="PEM certificate of the run's CA (tls/ endpoints)")
+    tls_cert: Path | None = Field(default=None, description="PEM certificate of this process, signed by the CA")
+    tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")
+    user: str | None = Field(default=None, description="Zenoh user name (the identity: learner, actor.<id>, ...)")
+    password_file: Path | None = Field(
+        default=None, description="file holding the user's password (read when connecting, never recorded)"
+    )
+    users_file: Path | None = Field(default=None, description="router: the user:password dictionary file")
+    acl_file: Path | None = Field(
+        default=None, description="router: JSON access-control block (python -m modec.security acl ...)"
+    )
+
+    @model_validator(mode="after")
+    def _secure_profile_complete(self) -> ZenohSettings:
+        files = ("tls_root_ca", "tls_cert", "tls_key", "password_file", "users_file", "acl_file")
+        for name in files:
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ConfigError(f"zenoh.{name} = {str(path)!r}: no such file; give the path of an existing file")
+        tls_files = {n: getattr(self, n) for n in ("tls_root_ca", "tls_cert", "tls_key")}
+        tls_endpoints = [e for e in [*self.listen, *self.connect] if e.startswith("tls/")]
+        if (tls_endpoints or any(tls_files.values())) and not all(tls_files.values()):
+            missing = ", ".join(f"zenoh.{n}" for n, v in tls_files.items() if v is None)
+            why = f"the endpoint {tls_endpoints[0]}" if tls_endpoints else "mutual TLS"
+            raise ConfigError(f"{missing} not set: {why} needs zenoh.tls_root_ca, zenoh.tls_cert and zenoh.tls_key")
+        if any(tls_files.values()) and not tls_endpoints:
+            raise ConfigError(
+                f"zenoh.tls_cert = {str(self.tls_cert)!r} but no endpoint is tls/: use tls/HOST:PORT endpoints "
+                "(TLS certificates on tcp/ links would give a silently unencrypted run)"
+            )
+        if (self.user is None) != (self.password_file is None):
+            raise ConfigError("zenoh.user and zenoh.password_file go together: set both, or neither")
+        for name in ("users_file", "acl_file"):
+            if getattr(self, name) is not None and self.mode != "router":
+                raise ConfigError(f"zenoh.{name} is the router's: set zenoh.mode = router, or drop it")
+        return self
+
+    def secure_profile(self) -> SecureProfile | None:
+        """This process's part of the secure profile (the password read now), or None if it has none."""
+        if not any(getattr(self, n) is not None for n in ("tls_root_ca", "user", "users_file", "acl_file")):
+            return None
+        return SecureProfile(
+            root_ca=self.tls_root_ca,
+            cert=self.tls_cert,
+            key=self.tls_key,
+            user=self.user,
+            password=read_secret(self.password_file, "zenoh.password_file") if self.password_file else None,
+            users_file=self.users_file,
+            access_control=read_acl(self.acl_file) if self.acl_file else None,
+        )
 
 
 class CommandSettings(BaseSettings):
@@ -155,6 +208,9 @@ class ServiceSettings(RunSettings):
     """A service's run identity plus how it joins the Zenoh network (each service extends it)."""
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="Zenoh session")
+    restart: int = Field(
+        default=0, ge=0, description="times this process was restarted (modec up sets it; it names the process's files)"
+    )
 
 
 class ExperimentSettings(BaseModel):
@@ -250,6 +306,11 @@ class FleetModeSettings(BaseModel):
         default=False, description="pace actors to their emulated clock (one control period = the constraint)"
     )
     flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
+    offline_steps: int = Field(
+        default=2000,
+        ge=0,
+        description="env steps an actor may take beyond its last grant while the learner is down (kept to resend)",
+    )
 
 
 class RunLengthSettings(BaseModel):

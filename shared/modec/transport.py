@@ -13,11 +13,13 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, Protocol
 
 import zenoh
 
 from modec.errors import ConfigError, TransportError
+from modec.security import SecureProfile
 
 log = logging.getLogger(__name__)
 
@@ -35,17 +37,32 @@ class Closeable(Protocol):
     def close(self) -> None: ...
 
 
-class Subscription:
-    """Samples received on a key expression, in arrival order."""
+DEFAULT_QUEUE = 4096  # samples a subscription holds before it drops (a flood must not grow memory)
 
-    def __init__(self, on_close: Callable[[], None] = lambda: None) -> None:
+
+class Subscription:
+    """Samples received on a key expression, in arrival order, at most ``maxsize`` waiting.
+
+    Past ``maxsize`` a new sample is dropped and counted in ``dropped`` (the receiver cannot keep
+    up: transitions are resent by their actors, as they are not acknowledged); ``high_water`` is
+    the most that ever waited.
+    """
+
+    def __init__(self, on_close: Callable[[], None] = lambda: None, maxsize: int = DEFAULT_QUEUE) -> None:
         # queue.Queue, not SimpleQueue: in CPython 3.11 a signal arriving during a timed
         # SimpleQueue.get can turn it into a wait forever (seen on SIGTERM at shutdown).
-        self._queue: queue.Queue[Sample] = queue.Queue()
+        self._queue: queue.Queue[Sample] = queue.Queue(maxsize)
         self._on_close = on_close
+        self.dropped = 0
+        self.high_water = 0
 
     def push(self, sample: Sample) -> None:
-        self._queue.put(sample)
+        try:
+            self._queue.put_nowait(sample)
+        except queue.Full:
+            self.dropped += 1
+            return
+        self.high_water = max(self.high_water, self._queue.qsize())
 
     def get(self, timeout: float | None = None) -> Sample | None:
         """The next sample, waiting up to ``timeout`` seconds (None = forever); None on timeout."""
@@ -76,7 +93,7 @@ class Transport(Protocol):
     """What services need from the network."""
 
     def put(self, key: str, payload: bytes) -> None: ...
-    def subscribe(self, key_expr: str) -> Subscription: ...
+    def subscribe(self, key_expr: str, maxsize: int = ...) -> Subscription: ...
     def serve(self, key_expr: str, handler: QueryHandler) -> Closeable: ...
     def request(self, key: str, payload: bytes, on_reply: Callable[[bytes], None], timeout: float) -> None: ...
     def request_sync(self, key: str, payload: bytes, timeout: float) -> list[bytes]: ...
@@ -88,10 +105,15 @@ class Transport(Protocol):
 # ---------------------------------------------------------------------------- Zenoh
 
 
-def zenoh_config(mode: Mode = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+def zenoh_config(
+    mode: Mode = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (), secure: SecureProfile | None = None
+) -> zenoh.Config:
     """The one Zenoh config builder: multicast and gossip scouting off, explicit endpoints only.
 
-    Connections retry (peers and clients may start before the process they connect to).
+    Connections retry (peers and clients may start before the process they connect to). Opening a
+    client fails after 30 s without its router; peers and routers wait for theirs forever. A lost
+    connection is retried forever, at most ``period_max_ms`` apart, by the side that opened it
+    (Zenoh's own reconnection; subscribers, queryables and tokens are declared again).
     """
     for endpoint in [*listen, *connect]:
         if "/" not in endpoint:
@@ -102,15 +124,57 @@ def zenoh_config(mode: Mode = "peer", listen: Sequence[str] = (), connect: Seque
         "listen": {"endpoints": list(listen)},
         "connect": {
             "endpoints": list(connect),
-            "timeout_ms": -1 if mode == "peer" else 30_000,
-            "exit_on_failure": mode != "peer",
+            "timeout_ms": 30_000 if mode == "client" else -1,
+            "exit_on_failure": mode == "client",
             "retry": {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2},
         },
     }
+    if secure is not None:
+        _merge(conf, secure_section(secure))
     try:
         return zenoh.Config.from_json5(json.dumps(conf))
     except zenoh.ZError as exc:
-        raise ConfigError(f"invalid Zenoh configuration {conf}: {exc}") from exc
+        raise ConfigError(f"invalid Zenoh configuration {_masked(conf)}: {exc}") from exc
+
+
+def secure_section(secure: SecureProfile) -> dict[str, Any]:
+    """The secure profile in Zenoh's terms: mutual TLS (``transport.link.tls``), user and password
+    authentication (``transport.auth.usrpwd``; the router's user dictionary) and the router's
+    access-control list (``access_control``)."""
+    section: dict[str, Any] = {}
+    if secure.root_ca is not None or secure.cert is not None:
+        tls: dict[str, Any] = {"root_ca_certificate": _path(secure.root_ca)}
+        if secure.cert is not None:  # the same certificate whichever side opens the link
+            tls |= {"listen_certificate": _path(secure.cert), "listen_private_key": _path(secure.key)}
+            tls |= {"connect_certificate": _path(secure.cert), "connect_private_key": _path(secure.key)}
+        tls["enable_mtls"] = secure.mtls
+        section["transport"] = {"link": {"tls": tls}}
+    usrpwd = {"user": secure.user, "password": secure.password, "dictionary_file": _path(secure.users_file)}
+    if any(value is not None for value in usrpwd.values()):
+        section.setdefault("transport", {})["auth"] = {"usrpwd": usrpwd}
+    if secure.access_control is not None:
+        section["access_control"] = secure.access_control
+    return section
+
+
+def _path(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
+def _merge(into: dict[str, Any], more: dict[str, Any]) -> None:
+    for key, value in more.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+
+
+def _masked(conf: dict[str, Any]) -> dict[str, Any]:
+    """``conf`` fit for a message: the password replaced by stars."""
+    usrpwd = conf.get("transport", {}).get("auth", {}).get("usrpwd", {})
+    if usrpwd.get("password") is None:
+        return conf
+    return {**conf, "transport": {**conf["transport"], "auth": {"usrpwd": {**usrpwd, "password": "**********"}}}}
 
 
 class ZenohTransport:
@@ -137,8 +201,8 @@ class ZenohTransport:
                 self._publishers[key] = publisher
         publisher.put(payload)
 
-    def subscribe(self, key_expr: str) -> Subscription:
-        subscription = Subscription()
+    def subscribe(self, key_expr: str, maxsize: int = DEFAULT_QUEUE) -> Subscription:
+        subscription = Subscription(maxsize=maxsize)
 
         def on_sample(sample: zenoh.Sample) -> None:
             subscription.push(Sample(str(sample.key_expr), sample.payload.to_bytes(), time.time()))
@@ -239,14 +303,14 @@ class MemoryTransport:
         for subscription in targets:
             subscription.push(Sample(key, bytes(payload), time.time()))
 
-    def subscribe(self, key_expr: str) -> Subscription:
+    def subscribe(self, key_expr: str, maxsize: int = DEFAULT_QUEUE) -> Subscription:
         entry: tuple[str, Subscription]
 
         def remove() -> None:
             with self.bus.lock:
                 self.bus.subscriptions.remove(entry)
 
-        entry = (key_expr, Subscription(remove))
+        entry = (key_expr, Subscription(remove, maxsize))
         with self.bus.lock:
             self.bus.subscriptions.append(entry)
         return entry[1]
