@@ -20,7 +20,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
@@ -28,8 +28,9 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from modec import summary as run_summary
+from modec.chaos import ChaosEvent, backoff_s, parse_chaos
 from modec.errors import ConfigError
-from modec.files import write_json_atomic
+from modec.files import read_json, write_json_atomic
 from modec.keys import Keys, check_chunk
 from modec.runtime import configure_logging, open_telemetry
 from modec.settings import (
@@ -84,6 +85,7 @@ WIRED = {
     "out": "set --out once at the top",
     "resume": "set --resume once at the top",
     "config": "give --config to modec up itself",
+    "restart": "modec up counts the restarts of each process itself",
 }
 
 
@@ -123,6 +125,15 @@ class UpSettings(
         gt=0,
         description="how long the learner may take to receive the last transitions",
     )
+    chaos: str = Field(
+        default="",
+        description="faults to inject: kill:<process>@<seconds>,... (SIGKILL learner, budget, evaluator or an actor)",
+    )
+    max_restarts: int = Field(
+        default=5,
+        ge=0,
+        description="restarts allowed per process (back-off 0.5 s doubling to 10 s); then the run fails",
+    )
 
     @field_validator("run_id")
     @classmethod
@@ -148,6 +159,17 @@ class UpSettings(
                         f"{option} key {key!r} is neither a device nor an actor id of this run: {sorted(known)}"
                     )
         return self
+
+    @model_validator(mode="after")
+    def _chaos_names_processes(self) -> UpSettings:
+        parse_chaos(self.chaos, self.process_names())
+        return self
+
+    def process_names(self) -> list[str]:
+        return ["budget", "learner", *actor_ids(self.devices), *([EVALUATOR] if self.eval.every > 0 else [])]
+
+    def chaos_events(self) -> list[ChaosEvent]:
+        return parse_chaos(self.chaos, self.process_names())
 
     @field_validator("devices")
     @classmethod
@@ -216,6 +238,8 @@ class Child:
     process: subprocess.Popen
     log_path: Path
     log_file: IO[str]
+    restart: int = 0  # 0 for the first process under this name
+    started_at: float = field(default_factory=time.monotonic)
 
     def tail(self, lines: int = 20) -> str:
         if not self.log_file.closed:
@@ -237,14 +261,33 @@ def child_environment() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys([*roots, *inherited]))}
 
 
+def liveliness_of(keys: Keys, name: str, role: str) -> str:
+    """The liveliness token a process of ``role`` named ``name`` declares once it serves."""
+    if role in ("actor", "evaluator"):
+        return keys.alive(role, name)
+    return keys.alive(role, "main")
+
+
 class Fleet:
-    """Starts, watches and stops the child processes of one run."""
+    """Starts, watches, restarts and stops the child processes of one run.
+
+    A child that exits with an error is restarted after a back-off, at most ``--max-restarts``
+    times: an actor as a new incarnation (a new stream to the learner) for the steps it has
+    left, the learner from its checkpoint and replay log. A restarted peer connects to every
+    other process's endpoint itself, so the mesh is whole again whoever it had connected to.
+    """
 
     def __init__(self, s: UpSettings) -> None:
         self.s = s
         self.run_id = s.run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
         self.folder = s.out if s.out is not None else Path("runs") / self.run_id
-        self.children: list[Child] = []
+        self.children: list[Child] = []  # every process started, the restarted ones' earlier ones too
+        self.current: dict[str, Child] = {}  # the latest process under each name
+        self.planned: dict[str, tuple[str, BaseSettings]] = {}
+        self.endpoints: dict[str, str] = {}
+        self.all_endpoints: list[str] = []
+        self.restarts: Counter[str] = Counter()
+        self.pending: dict[str, float] = {}  # name -> when it is restarted (monotonic)
         self.stop = threading.Event()
         self.actor_ids = actor_ids(s.devices)
 
@@ -259,10 +302,10 @@ class Fleet:
         wired = {"run_id": self.run_id, "out": self.folder, "run_actors": self.actor_ids, **wired}
         return cls(**{**shared, **getattr(s, group).model_dump(), **wired})  # what up wires wins
 
-    def _spawn(self, name: str, role: str, args: list[str]) -> None:
-        log_path = self.folder / "logs" / f"{name}.log"
+    def _spawn(self, name: str, role: str, settings: BaseSettings, restart: int = 0) -> None:
+        log_path = self.folder / "logs" / (f"{name}.r{restart}.log" if restart else f"{name}.log")
         log_file = log_path.open("w")
-        command = [sys.executable, "-m", "services.cli", role, *args]
+        command = [sys.executable, "-m", "services.cli", role, *to_argv(settings)]
         process = subprocess.Popen(
             command,
             env=child_environment(),
@@ -272,10 +315,13 @@ class Fleet:
             start_new_session=True,
             preexec_fn=_die_with_parent,
         )
-        self.children.append(Child(name, role, process, log_path, log_file))
+        child = Child(name, role, process, log_path, log_file, restart)
+        self.children.append(child)
+        self.current[name] = child
 
     def plan(self, endpoints: list[str]) -> list[tuple[str, str, BaseSettings]]:
         """(name, role, settings) of every child, in start order, each validated here first."""
+        self.all_endpoints = list(endpoints)
 
         def zenoh(index: int) -> dict:
             return {"mode": "peer", "listen": [endpoints[index]], "connect": endpoints[:index]}
@@ -318,12 +364,75 @@ class Fleet:
                 flow_control=False,
             )
             children.append((EVALUATOR, "evaluator", evaluator))
+        for name, _role, settings in children:
+            self.endpoints[name] = settings.zenoh.listen[0]
         return children
 
     def start(self, children: list[tuple[str, str, BaseSettings]]) -> None:
         (self.folder / "logs").mkdir(parents=True, exist_ok=True)
         for name, role, settings in children:
-            self._spawn(name, role, to_argv(settings))
+            self.planned[name] = (role, settings)
+            self._spawn(name, role, settings)
+
+    # ---------------------------------------------------------------- faults and restarts
+    def kill(self, name: str) -> int | None:
+        """SIGKILL the process running under ``name``; its pid, or None if none is running."""
+        child = self.current.get(name)
+        if child is None or child.process.poll() is not None:
+            return None
+        child.process.kill()
+        return child.process.pid
+
+    def steps_done(self, actor_id: str) -> int:
+        """Env steps the earlier processes of ``actor_id`` took, from their parts (rewritten every 2 s)."""
+        parts = self.folder / "parts"
+        names = [f"actor-{actor_id}.json", *(f"actor-{actor_id}.r{k}.json" for k in range(1, self.restarts[actor_id]))]
+        done = 0
+        for name in names:
+            part = read_json(parts / name)
+            if isinstance(part, dict):
+                done += int(part.get("env_steps", 0))
+        return done
+
+    def restart_settings(self, name: str) -> BaseSettings:
+        role, settings = self.planned[name]
+        own = self.endpoints[name]
+        zenoh = settings.zenoh.model_copy(update={"connect": [e for e in self.all_endpoints if e != own]})
+        update: dict = {"restart": self.restarts[name], "zenoh": zenoh}
+        if role == "learner":
+            update["resume"] = True  # from its checkpoint and replay log
+        if role == "actor":
+            update["steps"] = max(1, settings.steps - self.steps_done(name))
+        return settings.model_copy(update=update)
+
+    def watch(self, now: float) -> Child | None:
+        """Schedule a restart for every child that failed, start the ones due; the child that
+        failed past ``--max-restarts``, if any."""
+        for name, child in self.current.items():
+            code = child.process.poll()
+            if code in (None, 0) or name in self.pending:
+                continue
+            if self.restarts[name] >= self.s.max_restarts:
+                return child
+            self.restarts[name] += 1
+            delay = backoff_s(self.restarts[name])
+            self.pending[name] = now + delay
+            print(
+                f"\nmodec up: {name} exited with code {code}; restart {self.restarts[name]} of "
+                f"{self.s.max_restarts} in {delay:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+        for name, due in list(self.pending.items()):
+            if now >= due:
+                del self.pending[name]
+                self._spawn(name, self.planned[name][0], self.restart_settings(name), self.restarts[name])
+        return None
+
+    def actors_finished(self) -> bool:
+        return not any(n in self.pending for n in self.actor_ids) and all(
+            self.current[n].process.poll() == 0 for n in self.actor_ids
+        )
 
     def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
         targets = [c for c in self.children if c.role in roles and c.process.poll() is None]
@@ -339,9 +448,43 @@ class Fleet:
                 child.process.wait()
 
     def close(self) -> None:
+        self.pending.clear()
         self.terminate({"actor", "evaluator", "learner", "budget"})
         for child in self.children:
             child.log_file.close()
+
+
+class Recovery:
+    """How long each process killed by --chaos took to serve again (its liveliness token back)."""
+
+    def __init__(self, fleet: Fleet, transport: ZenohTransport, keys: Keys) -> None:
+        self.fleet, self.transport, self.keys = fleet, transport, keys
+        self.events: list[dict] = []
+        self._checked_at = 0.0
+
+    def killed(self, event: ChaosEvent, pid: int | None, at_s: float) -> None:
+        self.events.append(
+            {"event": str(event), "target": event.target, "at_s": round(at_s, 2), "pid": pid, "killed": pid is not None}
+        )
+        self.events[-1]["_at"] = time.monotonic()
+
+    def check(self) -> None:
+        now = time.monotonic()
+        if now - self._checked_at < 0.5:
+            return
+        self._checked_at = now
+        for event in self.events:
+            if not event["killed"] or "recovered_after_s" in event:
+                continue
+            child = self.fleet.current[event["target"]]
+            if child.started_at <= event["_at"] or child.process.poll() is not None:
+                continue  # not restarted yet
+            token = liveliness_of(self.keys, child.name, child.role)
+            if self.transport.alive(token, timeout=0.2):
+                event["recovered_after_s"] = round(now - event["_at"], 2)
+
+    def report(self) -> list[dict]:
+        return [{k: v for k, v in e.items() if not k.startswith("_")} for e in self.events]
 
 
 class Progress:
@@ -350,6 +493,7 @@ class Progress:
     def __init__(self, actor_ids: list[str]) -> None:
         self.actors: dict[str, ActorStats] = {}
         self.learner: LearnerStats | None = None
+        self.learner_at = 0.0  # monotonic time the latest learner stats came
         self.actor_ids = actor_ids
 
     def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
@@ -358,7 +502,7 @@ class Progress:
                 self.actors[st.actor_id] = st
         for sample in samples_learner:
             if (ln := decode_or_none(sample.payload, LearnerStats, sample.key)) is not None:
-                self.learner = ln
+                self.learner, self.learner_at = ln, time.monotonic()
 
     def line(self, elapsed: float) -> str:
         parts = [f"[{elapsed:6.0f}s]"]
@@ -375,12 +519,6 @@ class Progress:
             if ln.phase:
                 parts.append(ln.phase)
         return " | ".join(parts)
-
-    def sent_total(self) -> int | None:
-        """Transitions all actors sent, once every actor has reported done."""
-        if len(self.actors) < len(self.actor_ids) or not all(a.done for a in self.actors.values()):
-            return None
-        return sum(a.transitions_sent for a in self.actors.values())
 
 
 SESSION_FILES = ("parts", "logs", "rerun", "summary.json", "summary.md", "settings.json")
@@ -406,16 +544,12 @@ def wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
     return predicate()
 
 
-def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscription) -> bool:
-    """True once the learner reports every transition the finished actors sent, and its due updates."""
+def _drained(progress: Progress, actor_sub: Subscription, learner_sub: Subscription, since: float) -> bool:
+    """True once the learner, in stats sent after ``since`` (when the actors had finished: each
+    waits until the learner has persisted all it sent), has done its due updates."""
     progress.take(actor_sub.drain(), learner_sub.drain())
-    sent, learner = progress.sent_total(), progress.learner
-    return (
-        sent is not None
-        and learner is not None
-        and learner.transitions_received_session >= sent
-        and learner.updates >= learner.updates_due
-    )
+    learner = progress.learner
+    return learner is not None and progress.learner_at > since and learner.updates >= learner.updates_due
 
 
 def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
@@ -451,9 +585,11 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
     code, reason = 0, "finished"
     progress = Progress(fleet.actor_ids)
     interactive = sys.stdout.isatty()
+    chaos = s.chaos_events()
     with ZenohTransport(zenoh_config("peer", listen=[endpoints[0]])) as transport:
         actor_sub = transport.subscribe(keys.actor_stats_all())
         learner_sub = transport.subscribe(keys.learner_stats())
+        recovery = Recovery(fleet, transport, keys)
         fleet.start(children)
         last_print = 0.0
         try:
@@ -462,37 +598,57 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
                 now = time.monotonic()
                 if now - last_print >= (1.0 if interactive else 10.0):
                     line = progress.line(now - started)
+                    if fleet.restarts:
+                        line += " | restarts " + ", ".join(f"{n} {k}" for n, k in sorted(fleet.restarts.items()))
                     print(
                         ("\r" + line + "\033[K") if interactive else line,
                         end="" if interactive else "\n",
                         flush=True,
                     )
                     last_print = now
-                failed = [c for c in fleet.children if c.process.poll() not in (None, 0)]
-                if failed:
-                    child = failed[0]
-                    code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
+                while chaos and now - started >= chaos[0].at_s:
+                    event = chaos.pop(0)
+                    pid = fleet.kill(event.target)
+                    recovery.killed(event, pid, now - started)
+                    print(f"\nmodec up: chaos: {event} (pid {pid})", file=sys.stderr, flush=True)
+                failed = fleet.watch(now)
+                if failed is not None:
+                    code = 1
+                    reason = (
+                        f"{failed.name} exited with code {failed.process.returncode} "
+                        f"after {fleet.restarts[failed.name]} restarts (--max-restarts {s.max_restarts})"
+                    )
                     print(
-                        f"\nmodec up: {reason}; last lines of {child.log_path}:\n{child.tail()}",
+                        f"\nmodec up: {reason}; last lines of {failed.log_path}:\n{failed.tail()}",
                         file=sys.stderr,
                     )
                     break
-                if all(c.process.poll() == 0 for c in fleet.children if c.role == "actor"):
+                recovery.check()
+                if fleet.actors_finished():
                     break
             else:
                 code, reason = 130, "interrupted"
-            # actors first (each flushes its last batch), then let the learner receive everything
+            # actors first (each waits until the learner has its last batches), then the learner's due updates
+            actors_done_at = time.monotonic()
             fleet.terminate({"actor", "evaluator"})
             if code != 1:  # after a failure nobody may be left to drain
-                wait_until(lambda: _drained(progress, actor_sub, learner_sub), s.drain_timeout_s)
+
+                def drained() -> bool:
+                    recovery.check()  # a process restarted late is still timed
+                    return _drained(progress, actor_sub, learner_sub, actors_done_at)
+
+                wait_until(drained, s.drain_timeout_s)
         finally:
             if interactive:
                 print()
+            unrestarted = set(fleet.pending)  # killed, its restart not due before the run ended
             fleet.close()
             actor_sub.close()
             learner_sub.close()
             telemetry.close()
-    failed_late = [c for c in fleet.children if c.process.returncode not in (0, None)]
+    failed_late = [
+        c for c in fleet.current.values() if c.process.returncode not in (0, None) and c.name not in unrestarted
+    ]
     if code == 0 and failed_late:  # e.g. the learner failed writing its last checkpoint
         child = failed_late[0]
         code, reason = 1, f"{child.name} exited with code {child.process.returncode}"
@@ -503,7 +659,13 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
         {
             "status": reason,
             "wall_s": round(time.monotonic() - started, 2),
-            "exit_codes": {c.name: c.process.returncode for c in fleet.children},
+            "exit_codes": {c.name: c.process.returncode for c in fleet.current.values()},
+            "restarts": {name: fleet.restarts[name] for name in fleet.planned},
+            "exit_codes_by_process": [
+                {"name": c.name, "restart": c.restart, "pid": c.process.pid, "code": c.process.returncode}
+                for c in fleet.children
+            ],
+            "chaos": recovery.report(),
         },
     )
     run_summary.write(fleet.folder, summary)

@@ -9,6 +9,7 @@ import numpy as np
 
 from modec.dashboard import MISS_RATE_WINDOW, actor_paths, actor_styles
 from modec.devices import COMPONENTS
+from modec.reservoir import Recent, Reservoir
 from modec.rollout import StepRecord
 from modec.telemetry import Telemetry
 
@@ -23,9 +24,10 @@ class ActorMetrics:
         # path -> (env steps, values, wall times)
         self._columns: dict[str, tuple[list[int], list[float], list[float]]] = defaultdict(lambda: ([], [], []))
         self._recent_misses: deque[bool] = deque(maxlen=MISS_RATE_WINDOW)
-        self.total_latency_ms: list[float] = []
-        self.weight_apply_ms: dict[int, float] = {}  # pushed version -> publish-to-apply delay
-        self.weight_applied_at: dict[int, float] = {}  # pushed version -> unix time applied
+        # bounded whatever the run's length: a sample of every step's latency, the newest versions
+        self.total_latency_ms = Reservoir(100_000)
+        self.weight_apply_ms: Recent[int, float] = Recent(1000)  # pushed version -> publish-to-apply delay
+        self.weight_applied_at: Recent[int, float] = Recent(1000)  # pushed version -> unix time applied
 
     def _add(self, metric: str, step: int, value: float, now: float) -> None:
         steps, values, times = self._columns[self.paths[metric]]
@@ -47,7 +49,7 @@ class ActorMetrics:
         self._recent_misses.append(r.deadline_miss)
         self._add("miss_rate", r.env_step, sum(self._recent_misses) / len(self._recent_misses), now)
         self._add("executed_fraction", r.env_step, r.executed_fraction, now)
-        self.total_latency_ms.append(r.latency.total_ms)
+        self.total_latency_ms.add(r.latency.total_ms)
 
     def episode_end(self, env_step: int, episode_return: float, success: bool) -> None:
         now = time.time()
@@ -70,9 +72,9 @@ class ActorMetrics:
         self._columns.clear()
 
     def latency_percentiles(self) -> dict[str, float]:
-        if not self.total_latency_ms:
+        if not len(self.total_latency_ms):
             return {"p50": 0.0, "p95": 0.0, "p99": 0.0}
-        p50, p95, p99 = np.percentile(np.asarray(self.total_latency_ms), [50, 95, 99])
+        p50, p95, p99 = np.percentile(self.total_latency_ms.values(), [50, 95, 99])
         return {
             "p50": round(float(p50), 4),
             "p95": round(float(p95), 4),

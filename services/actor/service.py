@@ -17,8 +17,10 @@ from modec.devices import COMPONENTS, DeviceProfile, get_profile
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
 from modec.errors import TransportError
 from modec.keys import Keys
+from modec.outbox import Outbox
 from modec.policies import ActingPolicy, EnvSpec, get_builder
 from modec.rollout import Rollout
+from modec.runtime import PartFile
 from modec.telemetry import Telemetry
 from modec.transport import Transport
 from modec.weights import WeightsApplier
@@ -30,6 +32,7 @@ from services.actor.settings import ActorSettings
 log = logging.getLogger(__name__)
 
 UNLIMITED_MS = math.inf  # no deadline: every policy runs its full network
+OUTBOX_MARGIN_ROWS = 2048  # unacknowledged rows held beyond --offline-steps (a grant in flight, a slow ack)
 
 
 def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
@@ -87,6 +90,13 @@ class ActorService:
             incarnation=self.incarnation,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
+        self.outbox = Outbox(settings.offline_steps + OUTBOX_MARGIN_ROWS, settings.resend_after_s)
+        self.learner_started_at: float | None = None  # of the learner whose credits came last
+        self.learner_heard_at = time.monotonic()
+        self.learner_restarts_seen = 0
+        self.offline_steps_taken = 0  # env steps beyond the grant while the learner was down
+        self.outbox_full_waits = 0  # loop turns spent waiting for acknowledgements to free the outbox
+        self.part = PartFile(None)  # run_process sets the real one
         self.granted = 0
         self.transitions_sent = 0
         self.deadline_misses = 0
@@ -118,8 +128,34 @@ class ActorService:
             if c is None:
                 self.rejected += 1
                 continue
-            if c.actor_id == self.s.actor_id and c.incarnation == self.incarnation:
-                self.granted = max(self.granted, c.granted_env_steps)
+            if c.actor_id != self.s.actor_id or c.incarnation != self.incarnation:
+                continue
+            self.learner_heard_at = time.monotonic()
+            if c.learner_started_at != self.learner_started_at:
+                if self.learner_started_at is not None and c.learner_started_at < self.learner_started_at:
+                    continue  # a late message of a learner that was replaced
+                if self.learner_started_at is not None:  # a restarted learner: send it what it may lack
+                    self.learner_restarts_seen += 1
+                    log.info("the learner restarted; resending %d unacknowledged batches", len(self.outbox))
+                    self.outbox.resend(self._send)
+                self.learner_started_at = c.learner_started_at
+            self.granted = max(self.granted, c.granted_env_steps)
+            self.outbox.ack(c.acked_seq)
+
+    def _learner_down(self) -> bool:
+        return time.monotonic() - self.learner_heard_at > self.s.learner_timeout_s
+
+    def _may_step(self) -> bool:
+        """Room in the outbox (back-pressure: what is not acknowledged is held), and within the
+        grant, or within --offline-steps beyond it while the learner is down."""
+        if self.outbox.rows + self.s.transition_batch > self.outbox.capacity_rows:
+            self.outbox_full_waits += 1
+            return False
+        if not self.s.flow_control:
+            return True
+        if self.rollout.env_step < self.granted:
+            return True
+        return self._learner_down() and self.rollout.env_step < self.granted + self.s.offline_steps
 
     def _initial_weights(self, stop: threading.Event) -> None:
         deadline = time.monotonic() + self.s.weights_timeout_s
@@ -140,13 +176,43 @@ class ActorService:
                 stop.wait(0.2)
 
     # ---------------------------------------------------------------- outputs
+    def _send(self, payload: bytes) -> None:
+        self.transport.put(self.keys.transitions(self.s.actor_id), payload)
+
     def _publish(self) -> None:
-        batch = self.batcher.take()
+        batch = self.batcher.take(resend_from=self.outbox.resend_from)
         if batch is not None:
-            self.transport.put(self.keys.transitions(self.s.actor_id), encode(batch))
+            payload = encode(batch)
+            self._send(payload)
+            self.outbox.add(batch.seq, batch.size, payload)  # held until the learner persists it
             if not self.transitions_sent:
                 log.info("actor %s sent its first %d transitions", self.s.actor_id, batch.size)
             self.transitions_sent += batch.size
+
+    def _resend_if_due(self) -> None:
+        if self.outbox.due() and not self._learner_down():
+            log.info("no acknowledgement for %.0f s: resending %d batches", self.s.resend_after_s, len(self.outbox))
+            self.outbox.resend(self._send)
+
+    def _wait_for_acks(self, stop: threading.Event, credits_sub, started: float) -> None:
+        """A finished actor stays until the learner has persisted everything it sent."""
+        deadline = time.monotonic() + (2.0 if stop.is_set() else self.s.ack_timeout_s)
+        last_stats = 0.0
+        while len(self.outbox) and time.monotonic() < deadline:
+            self._read_credits(credits_sub, timeout=0.1)
+            self._resend_if_due()
+            if time.monotonic() - last_stats > self.s.stats_every_s:
+                self._publish_stats(done=True)
+                last_stats = time.monotonic()
+            self.part.maybe(lambda: self.summary(time.monotonic() - started))
+            if stop.is_set():
+                deadline = min(deadline, time.monotonic() + 2.0)
+        if len(self.outbox):
+            log.warning(
+                "actor %s exits with %d transitions unacknowledged (the learner did not persist them in time)",
+                self.s.actor_id,
+                self.outbox.rows,
+            )
 
     def _publish_stats(self, done: bool) -> None:
         stats = ActorStats(
@@ -172,6 +238,7 @@ class ActorService:
         credits_sub = self.transport.subscribe(self.keys.credits(s.actor_id))
         token = self.transport.announce(self.keys.alive("actor", s.actor_id))
         started = time.monotonic()
+        self.part.write(self.summary(0.0))  # a process killed at any point leaves its part
         try:
             self._initial_weights(stop)
             self.budget.prefetch(wait_s=2.0)
@@ -186,17 +253,19 @@ class ActorService:
             last_stats = time.monotonic()
             while self.rollout.env_step < s.steps and not stop.is_set():
                 self._apply_weights(weights_sub)
-                if s.flow_control:
-                    self._read_credits(credits_sub)
-                    if self.rollout.env_step >= self.granted:
-                        self._publish()  # the learner needs what we have before it grants more
-                        waited = time.monotonic()
-                        self._read_credits(credits_sub, timeout=0.05)
-                        self.credit_wait_s += time.monotonic() - waited
-                        if time.monotonic() - last_stats > s.stats_every_s:
-                            self._publish_stats(done=False)
-                            last_stats = time.monotonic()
-                        continue
+                self.part.maybe(lambda: self.summary(time.monotonic() - started))
+                self._read_credits(credits_sub)  # credits and acknowledgements
+                self._resend_if_due()
+                if not self._may_step():
+                    self._publish()  # the learner needs what we have before it grants or acknowledges more
+                    waited = time.monotonic()
+                    self._read_credits(credits_sub, timeout=0.05)
+                    self.credit_wait_s += time.monotonic() - waited
+                    if time.monotonic() - last_stats > s.stats_every_s:
+                        self._publish_stats(done=False)
+                        last_stats = time.monotonic()
+                    continue
+                self.offline_steps_taken += int(s.flow_control and self.rollout.env_step >= self.granted)
                 episodes_before = self.rollout.stats.episodes
                 constraint = self.budget.next(self.rollout.episode_started)
                 record = self.rollout.step(constraint, self.policy_version)
@@ -223,6 +292,7 @@ class ActorService:
             self.stepping_s = time.monotonic() - wall_start
             self._publish()
             self._publish_stats(done=True)
+            self._wait_for_acks(stop, credits_sub, started)
         finally:
             self.metrics.flush()
             token.close()
@@ -237,10 +307,18 @@ class ActorService:
         return {
             "actor_id": self.s.actor_id,
             "incarnation": self.incarnation,
+            "restart": self.s.restart,
             "device": self.s.device,
             "policy": self.s.policy,
             "env_steps": self.rollout.env_step,
             "transitions_sent": self.transitions_sent,
+            "transitions_acked": self.transitions_sent - self.outbox.rows - self.outbox.dropped_rows,
+            "transitions_unacked": self.outbox.rows,
+            "offline_dropped": self.outbox.dropped_rows,
+            "offline_steps_taken": self.offline_steps_taken,
+            "batches_resent": self.outbox.resends,
+            "outbox_full_waits": self.outbox_full_waits,
+            "learner_restarts_seen": self.learner_restarts_seen,
             "deadline_misses": self.deadline_misses,
             "deadline_miss_rate": round(self.deadline_misses / max(1, self.rollout.env_step), 4),
             "episodes": self.rollout.stats.episodes,

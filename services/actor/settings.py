@@ -32,6 +32,15 @@ class ActorTuning(BaseModel):
     weights_timeout_s: float = Field(default=120.0, gt=0, description="how long to wait for the first weights")
     stats_every_s: float = Field(default=1.0, gt=0, description="how often to publish stats and flush metrics")
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
+    learner_timeout_s: float = Field(
+        default=5.0, gt=0, description="silence after which the learner counts as down (then --offline-steps apply)"
+    )
+    resend_after_s: float = Field(
+        default=5.0, gt=0, description="resend unacknowledged batches after this long without an acknowledgement"
+    )
+    ack_timeout_s: float = Field(
+        default=120.0, gt=0, description="how long a finished actor waits for its last batches to be acknowledged"
+    )
 
 
 class ActorSettings(ActorTuning, RunLengthSettings, FleetModeSettings, ExperimentSettings, ServiceSettings):

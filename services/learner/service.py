@@ -4,6 +4,7 @@ credits out. It is the same for every policy: the builder says what to train and
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -13,11 +14,14 @@ import torch
 
 from modec.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
 from modec.errors import ConfigError
+from modec.files import read_json, write_json_atomic
 from modec.flow_control import CreditController, TrainingPlan, progress_of
 from modec.ingest import Ingest, stream_of
 from modec.keys import Keys, actor_id_of
 from modec.policies import EnvSpec, Schedule, get_builder
-from modec.runtime import run_figures
+from modec.replay_log import ReplayLog, audit
+from modec.reservoir import Recent
+from modec.runtime import PartFile, run_figures
 from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.replay import ReplayBuffer
 from modec.telemetry import Telemetry
@@ -31,11 +35,21 @@ from services.learner.settings import LearnerSettings
 log = logging.getLogger(__name__)
 
 
+def checkpoint_log_records(directory: Path) -> int | None:
+    """The replay log position recorded by the checkpoint in ``directory`` (None: none there)."""
+    record = read_json(directory / "checkpoint.json")
+    try:
+        return int(record["metadata"]["log_records"])
+    except (TypeError, KeyError, ValueError):
+        return None
+
+
 class LearnerService:
     """Runs until ``stop``; publishes weights every K updates; checkpoints and resumes."""
 
     def __init__(self, settings: LearnerSettings, transport: Transport, telemetry: Telemetry) -> None:
         self.s, self.transport, self.telemetry = settings, transport, telemetry
+        self.part = PartFile(None)  # run_process sets the real one
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed)
@@ -53,7 +67,8 @@ class LearnerService:
         self.credits = CreditController(self.plan, settings.credit_chunk)
         self.started_at = time.time()  # weights order by (started_at, version): a restart outranks
         self.version = 0
-        self.published_at: dict[int, float] = {}  # version -> unix time published
+        self.published_at: Recent[int, float] = Recent(1000)  # the newest versions -> unix time published
+        self.versions_published = 0
         self.actors: dict[str, ActorStats] = {}
         self.stats_rejected = 0
         self._weights_payload = b""
@@ -61,10 +76,20 @@ class LearnerService:
         self.checkpoint_dir = settings.folder / "learner"
         self.evaluation = TrainingEvaluation(settings.eval.every, self.started_at)
         self.resumed_from: int | None = None
+        self.recovered_from_log = 0  # batches read back from the replay log on resume
+        self.log_audit: dict = {}  # the log read back once at the end: rows stored twice
         self._update_seconds = 0.0
+        log_dir = self.checkpoint_dir / "replay-log"
+        if not settings.resume and log_dir.exists():
+            log.warning("not resuming: the replay log in %s is discarded", log_dir)
+            shutil.rmtree(log_dir)
+        self.log = ReplayLog(log_dir, fsync=settings.replay_log_fsync)
+        self._log_kept_from = 0  # log records the oldest checkpoint kept has not seen
+        self._acked: dict[str, int] = {}  # stream -> acked_seq last sent
+        self._seen: dict[str, tuple[str, str, float]] = {}  # stream -> (actor, incarnation, last batch at)
         if settings.resume:
             self._resume()
-        self.received_before = self.ingest.total  # from the checkpoint, when resumed
+        self.received_before = self.ingest.total  # from the checkpoint and the log, when resumed
 
     @property
     def updates(self) -> int:
@@ -89,6 +114,9 @@ class LearnerService:
         )
         payload = encode(weights)
         self.published_at[self.version] = weights.published_at
+        self.versions_published += 1
+        # a restarted learner goes on above every version published (a kill, not a power loss, is the case)
+        write_json_atomic(self.checkpoint_dir / "version.json", {"published": self.version}, fsync=False)
         times = {"learner_step": self.updates, "policy_version": self.version}
         self.telemetry.scalar(LEARNER_WEIGHTS_VERSION, self.version, times)
         with self._weights_lock:
@@ -101,22 +129,25 @@ class LearnerService:
 
     # ---------------------------------------------------------------- checkpoints
     def _checkpoint(self) -> None:
+        """Learner state and counters; the replay is the log's (written as batches came)."""
         tensors, tree = flatten_state(self.learner.state_dict())
         meta = {
             "learner": tree,
             "version": self.version,
             "updates": self.updates,
-            "received": dict(self.ingest.received),
-            "received_by_stream": dict(self.ingest.received_by_stream),
-            "next_seq": dict(self.ingest.next_seq),
+            "ingest": self.ingest.counters(),
+            "log_records": self.log.records,
+            "replay_rng": self.replay.rng.bit_generator.state,
             "granted": dict(self.credits.granted),
             **self._identity(),
-            "replay_total_added": self.replay.total_added,
             "evaluation": self.evaluation.state(),
         }
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        self.replay.save(self.checkpoint_dir / "replay.npz")
-        save_checkpoint(self.checkpoint_dir, tensors, meta)
+        previous = checkpoint_log_records(self.checkpoint_dir)  # the one that becomes previous/
+        save_checkpoint(self.checkpoint_dir, tensors, meta, keep_previous=True)
+        self._log_kept_from = previous if previous is not None else self.log.records
+        self.log.retain(self.config.buffer_size, self._log_kept_from)
+        self.last_checkpoint_at = time.monotonic()
 
     def _identity(self) -> dict:
         """What a checkpoint must agree on with the learner that resumes from it: what shapes the
@@ -137,10 +168,47 @@ class LearnerService:
         return identity
 
     def _resume(self) -> None:
+        """The last checkpoint (if any), then the replay log: the newest rows into the replay,
+        and what came after the checkpoint into the counters."""
         loaded = load_checkpoint(self.checkpoint_dir)
-        if loaded is None:
-            return
-        tensors, meta = loaded
+        from_record = self.log.first_record
+        if loaded is not None:
+            from_record = self._load_checkpoint(*loaded)
+        if from_record < self.log.first_record:
+            raise ConfigError(
+                f"the checkpoint in {self.checkpoint_dir} needs replay log records from {from_record}, "
+                f"the log starts at {self.log.first_record}; use another --out or --no-resume"
+            )
+        start = min(from_record, self.log.start_of_last(self.config.buffer_size))
+        replay_from = self.log.start_of_last(self.config.buffer_size)
+        for index, payload in self.log.read(start):
+            if index >= from_record:
+                rows = self.ingest.restore(payload)
+                self.recovered_from_log += 1
+            elif index >= replay_from:
+                rows = Ingest(self.spec, self.s.policy).restore(payload)
+            else:
+                continue
+            if index >= replay_from:
+                self.replay.add(rows)
+        published = read_json(self.checkpoint_dir / "version.json")
+        published = int(published.get("published", -1)) if isinstance(published, dict) else -1
+        if published >= 0:
+            self.version = max(self.version, published + 1)  # above every version the dead learner published
+        self._log_kept_from = from_record
+        if loaded is not None or self.log.records:
+            self.resumed_from = self.updates
+            log.info(
+                "resumed from %s: %d updates, version %d, %d transitions in replay (%d batches from the log)",
+                self.checkpoint_dir,
+                self.updates,
+                self.version,
+                len(self.replay),
+                self.recovered_from_log,
+            )
+
+    def _load_checkpoint(self, tensors: dict, meta: dict) -> int:
+        """Load a checkpoint's learner state and counters; return the log record it had reached."""
         for name, value in self._identity().items():
             theirs = meta.get(name)
             if theirs != value:
@@ -153,40 +221,28 @@ class LearnerService:
                     f"has {value!r}; use the same settings (tasks, policy, net, sac), another --out, "
                     "or --no-resume"
                 )
-        if "learner" not in meta:
+        if "learner" not in meta or "log_records" not in meta:
             raise ConfigError(
                 f"the checkpoint in {self.checkpoint_dir} was written by an older modec; "
                 "use another --out or --no-resume"
             )
         self.learner.load_state_dict(unflatten_state(tensors, meta["learner"]))
-        self.replay.load(self.checkpoint_dir / "replay.npz")
-        if self.replay.total_added != meta.get("replay_total_added"):
-            log.warning(
-                "the replay buffer (%d added) is not the one of the checkpoint (%s added): "
-                "a save was interrupted; resuming with the buffer as it is",
-                self.replay.total_added,
-                meta.get("replay_total_added"),
-            )
         self.version = int(meta["version"])  # updates come back with the SAC state
-        self.ingest.received.update(meta["received"])
-        self.ingest.received_by_stream.update(meta["received_by_stream"])
-        self.ingest.next_seq.update(meta["next_seq"])
+        self.ingest.load_counters(meta["ingest"])
         self.credits.granted.update(meta["granted"])
+        self.replay.rng.bit_generator.state = meta["replay_rng"]
         self.evaluation.restore(meta.get("evaluation", {}))
-        self.resumed_from = self.updates
-        log.info(
-            "resumed from %s: %d updates, version %d, %d transitions in replay",
-            self.checkpoint_dir,
-            self.updates,
-            self.version,
-            len(self.replay),
-        )
+        return int(meta["log_records"])
 
     # ---------------------------------------------------------------- the loop
     def _take(self, sample: Sample) -> None:
         rows = self.ingest.accept(sample, self.version)
         if rows is not None:
+            self.log.append(sample.payload, len(rows["reward"]))  # persisted before it is acknowledged
             self.replay.add(rows)
+        if self.ingest.last_stream is not None:  # taken or dropped as a repeat: acknowledge it
+            self._seen[self.ingest.last_stream] = time.monotonic()
+            self.ingest.last_stream = None
 
     def _take_transitions(self, subscription: Subscription) -> None:
         for sample in subscription.drain(limit=256):
@@ -199,6 +255,9 @@ class LearnerService:
                 self.stats_rejected += 1
                 continue
             self.actors[stats.actor_id] = stats
+            # heard from: acknowledge it even if it sent nothing since a restart (a finished actor
+            # waiting for its acknowledgements learns of this learner and resends)
+            self._seen[stream_of(stats.actor_id, stats.incarnation)] = time.monotonic()
 
     def _grant(self, resend: bool = False) -> None:
         """Credits to the current incarnation of each running actor, counted on its own stream.
@@ -214,10 +273,32 @@ class LearnerService:
         changed = self.credits.grant(progress, self._done(), set(active), received_total=self.ingest.total)
         if resend:
             changed = self.credits.resend(list(active))
-        for stream, granted in changed.items():
-            st = active[stream]
-            credits = Credits(actor_id=st.actor_id, incarnation=st.incarnation, granted_env_steps=granted)
-            self.transport.put(self.keys.credits(st.actor_id), encode(credits))
+        for stream in changed:
+            self._send_credits(stream)
+
+    def _acknowledge(self, resend: bool = False) -> None:
+        """Tell each stream which of its batches are persisted (``resend``: also the unchanged
+        ones heard from in the last minute, in case an acknowledgement was lost)."""
+        now = time.monotonic()
+        for stream, seen_at in list(self._seen.items()):
+            acked = self.ingest.next_seq.get(stream, 0)
+            if acked > self._acked.get(stream, 0) or (resend and now - seen_at < 60.0):
+                self._send_credits(stream)
+            elif now - seen_at > 600.0:
+                del self._seen[stream]  # a stream long gone: stop looking at it
+
+    def _send_credits(self, stream: str) -> None:
+        actor_id, incarnation = stream.rsplit("/", 1)
+        acked = self.ingest.next_seq.get(stream, 0)
+        credits = Credits(
+            actor_id=actor_id,
+            incarnation=incarnation,
+            granted_env_steps=self.credits.granted.get(stream, 0),
+            acked_seq=acked,
+            learner_started_at=self.started_at,
+        )
+        self._acked[stream] = acked
+        self.transport.put(self.keys.credits(actor_id), encode(credits))
 
     def _update(self, schedule: Schedule, log_every: int) -> None:
         started = time.perf_counter()
@@ -288,13 +369,15 @@ class LearnerService:
         return behind
 
     def run(self, stop: threading.Event) -> dict:
-        transitions = self.transport.subscribe(self.keys.transitions_all())
+        transitions = self.transport.subscribe(self.keys.transitions_all(), maxsize=self.s.transition_queue)
+        self._transitions = transitions
         actor_stats = self.transport.subscribe(self.keys.actor_stats_all())
         queryable = self.transport.serve(self.keys.weights(), self._serve_weights)
         reports = self.transport.subscribe(self.keys.eval_report())
         token = self.transport.announce(self.keys.alive("learner", "main"))
         self._publish_weights()
-        started = last_stats = last_maintain = time.monotonic()
+        started = last_stats = last_maintain = last_ack = time.monotonic()
+        self.last_checkpoint_at = started
         updates_at_last = self.updates
         try:
             while not stop.is_set():
@@ -303,14 +386,21 @@ class LearnerService:
                 behind = self._train()
                 self._grant()
                 now = time.monotonic()
+                if now - last_ack >= self.s.ack_every_s:
+                    self._acknowledge()
+                    last_ack = now
                 if now - last_maintain >= 0.5:
                     self._maintain()
                     self._evaluations(reports)
                     last_maintain = now
                 if now - last_stats >= self.s.stats_every_s:
                     self._grant(resend=True)
+                    self._acknowledge(resend=True)
                     self._log_system(now - last_stats, self.updates - updates_at_last)
                     last_stats, updates_at_last = now, self.updates
+                if now - self.last_checkpoint_at >= self.s.checkpoint_every_s:
+                    self._checkpoint()
+                self.part.maybe(lambda: self.summary(time.monotonic() - started))
                 if not behind:
                     sample = transitions.get(timeout=0.01)  # idle: wait for data, not spin
                     if sample is not None:
@@ -323,8 +413,11 @@ class LearnerService:
                 self.ingest.total,
             )
             self._checkpoint()
+            self._acknowledge()
             log.info("checkpoint written to %s", self.checkpoint_dir)
+            self.log_audit = audit(self.log)
         finally:
+            self.log.close()
             token.close()
             reports.close()
             queryable.close()
@@ -339,6 +432,8 @@ class LearnerService:
         self.telemetry.scalar(learner_system_path("policy_lag_mean"), self.ingest.lag_mean(), times)
         self.telemetry.scalar(learner_system_path("replay_size"), len(self.replay), times)
         self.telemetry.scalar(learner_system_path("transitions_received"), self.ingest.total, times)
+        if getattr(self, "_transitions", None) is not None:
+            self.telemetry.scalar(learner_system_path("transition_queue_dropped"), self._transitions.dropped, times)
         stats = LearnerStats(
             learner_step=self.updates,
             transitions_received=self.ingest.total,
@@ -351,6 +446,16 @@ class LearnerService:
             phase=self.phase(),
         )
         self.transport.put(self.keys.learner_stats(), encode(stats))
+
+    def _queue_figures(self) -> dict[str, int]:
+        """Back-pressure: batches that waited at most, and dropped because the queue was full
+        (not acknowledged, so their actors resend them)."""
+        q = getattr(self, "_transitions", None)
+        return {
+            "capacity": self.s.transition_queue,
+            "high_water": q.high_water if q else 0,
+            "dropped": q.dropped if q else 0,
+        }
 
     def _ratio(self, schedule: Schedule, received: int) -> dict[str, float]:
         done = self.learner.done(schedule.name)
@@ -365,19 +470,32 @@ class LearnerService:
             "transitions_received_by_stream": dict(self.ingest.received_by_stream),
             "transitions_rejected": self.ingest.rejected,
             "messages_rejected": self.ingest.messages_rejected + self.stats_rejected,
-            "batches_missing": self.ingest.gaps,
+            "transition_queue": self._queue_figures(),
+            "batches_missing": self.ingest.skipped_batches,  # dropped by their actors: never to come
+            "duplicates_dropped": self.ingest.duplicate_rows,
+            "duplicate_batches_dropped": self.ingest.duplicate_batches,
+            "out_of_order_batches_dropped": self.ingest.out_of_order,
+            "replay_log": {
+                "records": self.log.records,
+                "rows": self.log.rows,
+                "bytes": self.log.size_bytes,
+                "segments": len(self.log.segments),
+                "recovered_batches": self.recovered_from_log,
+                **self.log_audit,
+            },
             "updates": self.updates,
             "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,
             # the first schedule's (SAC's, for every policy); each schedule's below
             "replay_ratio": self._ratio(self.plan.schedules[0], received),
             "replay_ratio_by_schedule": {s.name: self._ratio(s, received) for s in self.plan.schedules},
-            "weight_versions_published": len(self.published_at),
+            "weight_versions_published": self.versions_published,
             "final_policy_version": self.version,
             "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
             "transport_latency_ms": self.ingest.transport_percentiles(),
             "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),
             "replay_size": len(self.replay),
+            "replay_capacity": self.config.buffer_size,
             "sac_preset": self.s.sac_preset,
             "policy": self.s.policy,
             **self.learner.describe(),

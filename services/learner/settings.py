@@ -17,6 +17,19 @@ class LearnerTuning(BaseModel):
     max_updates_per_loop: int = Field(default=8, ge=1, description="updates between two looks at the network")
     stats_every_s: float = Field(default=1.0, gt=0, description="how often to publish stats and log system metrics")
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
+    checkpoint_every_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="longest time between two checkpoints (the replay log is written as batches come)",
+    )
+    replay_log_fsync: bool = Field(
+        default=False,
+        description="fsync the replay log at every batch: what is acknowledged survives a power loss, not only a kill",
+    )
+    transition_queue: int = Field(
+        default=512, ge=1, description="transition batches waiting at most; past it they are dropped (and resent)"
+    )
+    ack_every_s: float = Field(default=0.2, gt=0, description="how often the learner acknowledges persisted batches")
 
 
 class LearnerSettings(LearnerTuning, TrainingEvalGroup, TrainingSettings, ExperimentSettings, ServiceSettings):

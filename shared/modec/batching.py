@@ -73,8 +73,10 @@ class TransitionBatcher:
         """True when the batch is full or its oldest step has waited ``max_delay_s``."""
         return bool(self._rows) and (self._rows >= self.size or time.monotonic() - self._first_at >= self.max_delay_s)
 
-    def take(self) -> TransitionBatch | None:
-        """The pending steps as one message (None if there are none); the batcher empties."""
+    def take(self, resend_from: int = 0) -> TransitionBatch | None:
+        """The pending steps as one message (None if there are none); the batcher empties.
+
+        ``resend_from``: the oldest seq its actor still holds (:mod:`modec.outbox`)."""
         if not self._rows:
             return None
         n = self._rows
@@ -84,6 +86,7 @@ class TransitionBatcher:
             device=self.device,
             policy=self.policy,
             seq=self.seq,
+            resend_from=min(resend_from, self.seq),
             sent_at=time.time(),
             columns={name: array[:n].copy() for name, array in self._columns.items()},
         )

@@ -37,7 +37,11 @@ class Ingest:
         self.batches: Counter[str] = Counter()
         self.rejected = 0  # transitions refused (an undecodable message counts as one)
         self.messages_rejected = 0
-        self.gaps = 0  # batches missing in an actor's sequence
+        self.skipped_batches = 0  # batches an actor dropped before they were acknowledged
+        self.duplicate_batches = 0  # dropped: already stored (resends, replays)
+        self.duplicate_rows = 0
+        self.out_of_order = 0  # dropped: ahead of the stream's next seq (resent later)
+        self.last_stream: str | None = None  # stream of the last well-formed batch, taken or not
         self.next_seq: dict[str, int] = {}  # per stream
         self.transport_ms: deque[float] = deque(maxlen=100_000)
         self.lag_sum = 0
@@ -47,7 +51,13 @@ class Ingest:
         self.last_at = 0.0
 
     def accept(self, sample: Sample, policy_version: int) -> dict[str, np.ndarray] | None:
-        """The batch's replay rows (every replay column of the spec), or None if it was dropped."""
+        """The batch's replay rows (every replay column of the spec), or None if it was dropped.
+
+        A batch is taken only in its stream's order: one already held (a resend, or a replay) is
+        dropped as a duplicate, one ahead of the next expected seq is dropped as out of order
+        (its actor resends from the first unacknowledged one). ``resend_from`` moves the
+        expected seq past batches the actor dropped and will never send.
+        """
         batch: TransitionBatch | None = None
         try:
             batch = decode(sample.payload, TransitionBatch)
@@ -59,34 +69,46 @@ class Ingest:
                 )
             try:
                 self.spec.check(batch.columns)
-                device_id = device_index(batch.device)
+                device_index(batch.device)
             except (ValueError, ConfigError) as exc:
                 raise WireError(
                     f"batch from {batch.actor_id} does not fit the learner's transitions: {exc} "
                     "(do the actors and the learner use the same --tasks, --policy and --net?)"
                 ) from exc
-            stream = stream_of(batch.actor_id, batch.incarnation)
-            expected = self.next_seq.get(stream, 0)
-            if batch.seq < expected:
-                raise WireError(f"duplicate batch {batch.seq} from {stream} (expected {expected})")
         except WireError as exc:
             self.rejected += batch.size if batch is not None else 1
             self.messages_rejected += 1
             log.warning("dropped a transition message on %s: %s", sample.key, exc)
             return None
-        if batch.seq > expected:
-            self.gaps += batch.seq - expected
+        stream = stream_of(batch.actor_id, batch.incarnation)
+        self.last_stream = stream
+        expected = self.next_seq.get(stream, 0)
+        if batch.resend_from > expected:
+            self.skipped_batches += batch.resend_from - expected
             log.warning(
-                "actor %s: %d batches missing before %d",
-                batch.actor_id,
-                batch.seq - expected,
-                batch.seq,
+                "%s: batches %d to %d were dropped by the actor (its buffer was full); going on from %d",
+                stream,
+                expected,
+                batch.resend_from - 1,
+                batch.resend_from,
             )
-        self.next_seq[stream] = batch.seq + 1
-        self.received[batch.actor_id] += batch.size
-        self.received_by_stream[stream] += batch.size
-        self.received_by_device[batch.device] += batch.size
-        self.batches[batch.actor_id] += 1
+            expected = self.next_seq[stream] = batch.resend_from
+        if batch.seq != expected:
+            duplicate = batch.seq < expected
+            if duplicate:
+                self.duplicate_batches += 1
+                self.duplicate_rows += batch.size
+            else:
+                self.out_of_order += 1
+            log.info(
+                "dropped batch %d from %s: %s (expected %d)",
+                batch.seq,
+                stream,
+                "already stored" if duplicate else "out of order, to be resent",
+                expected,
+            )
+            return None
+        rows = self.count(batch)
         arrived = sample.received_at or time.time()
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)
         self.first_at = arrived if self.first_at is None else self.first_at
@@ -95,7 +117,38 @@ class Ingest:
         self.lag_sum += int(lag.sum())
         self.lag_max = max(self.lag_max, int(lag.max()))
         self.lag_count += batch.size
+        return rows
+
+    def count(self, batch: TransitionBatch) -> dict[str, np.ndarray]:
+        """Count a batch taken in its stream's order (arrived, or read back from the replay log);
+        return its replay rows."""
+        stream = stream_of(batch.actor_id, batch.incarnation)
+        self.next_seq[stream] = batch.seq + 1
+        self.received[batch.actor_id] += batch.size
+        self.received_by_stream[stream] += batch.size
+        self.received_by_device[batch.device] += batch.size
+        self.batches[batch.actor_id] += 1
+        device_id = device_index(batch.device)
         return {**batch.columns, "device_id": np.full(batch.size, device_id, dtype=np.int8)}
+
+    def restore(self, payload: bytes) -> dict[str, np.ndarray]:
+        """Count a batch read back from the replay log (it was checked when it arrived)."""
+        return self.count(decode(payload, TransitionBatch))
+
+    def counters(self) -> dict:
+        """What a checkpoint keeps of the counting (the rest is rebuilt from the replay log)."""
+        return {
+            "received": dict(self.received),
+            "received_by_stream": dict(self.received_by_stream),
+            "received_by_device": dict(self.received_by_device),
+            "batches": dict(self.batches),
+            "next_seq": dict(self.next_seq),
+        }
+
+    def load_counters(self, counters: dict) -> None:
+        for name in ("received", "received_by_stream", "received_by_device", "batches"):
+            getattr(self, name).update(counters.get(name, {}))
+        self.next_seq.update(counters.get("next_seq", {}))
 
     @property
     def total(self) -> int:

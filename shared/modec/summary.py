@@ -23,11 +23,26 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
         "budget": budget,
     }
     if learner is not None:
-        # per actor process: what it sent less what the learner holds from that stream
+        # per actor process: what it sent less what the learner holds from that stream, less what
+        # it dropped itself while the learner was down (counted apart); a killed actor's last part
+        # is at most 2 s old, so what it sent after that is not counted anywhere
         by_stream = learner.get("transitions_received_by_stream", {})
         summary["transitions_lost"] = sum(
-            a["transitions_sent"] - by_stream.get(f"{a['actor_id']}/{a['incarnation']}", 0) for a in actors
+            max(
+                0,
+                a["transitions_sent"]
+                - a.get("offline_dropped", 0)
+                - by_stream.get(f"{a['actor_id']}/{a['incarnation']}", 0),
+            )
+            for a in actors
         )
+        audit = learner.get("replay_log", {})
+        summary["duplicates"] = audit.get("duplicates_stored")  # rows stored twice, read back from the log
+        summary["duplicates_dropped"] = learner.get("duplicates_dropped", 0)  # resends the learner already had
+    summary["offline_dropped"] = sum(a.get("offline_dropped", 0) for a in actors)
+    # what actors that ended by themselves never got acknowledged (a killed one's outbox died with it,
+    # and what of it the learner lacks is in transitions_lost)
+    summary["transitions_unacked"] = sum(a.get("transitions_unacked", 0) for a in actors if not a.get("running"))
     summary.update(extra or {})
     return summary
 
@@ -45,8 +60,10 @@ def markdown(summary: dict[str, Any]) -> str:
     ]
     for a in summary["actors"]:
         lat = a["latency_ms"]
+        name = a["actor_id"] + (f" (restart {a['restart']})" if a.get("restart") else "")
+        name += " (killed)" if a.get("running") else ""
         lines.append(
-            f"| {a['actor_id']} | {a['device']} | {a['env_steps']} | {a['transitions_sent']} | "
+            f"| {name} | {a['device']} | {a['env_steps']} | {a['transitions_sent']} | "
             f"{a['deadline_misses']} | {a['deadline_miss_rate']:.1%} | {a['episodes']} | {a['success_rate']:.1%} | "
             f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} | {a['full_network_latency_ms']:.2f} | "
             f"{a['weight_versions_applied']} | {a['budget_default_steps']} |"
@@ -66,6 +83,10 @@ def markdown(summary: dict[str, Any]) -> str:
             ),
             ("transitions rejected", learner["transitions_rejected"]),
             ("transitions lost", summary.get("transitions_lost", "n/a")),
+            (
+                "duplicates stored / resends dropped",
+                f"{summary.get('duplicates')} / {summary.get('duplicates_dropped')}",
+            ),
             ("updates", learner["updates"]),
             ("updates/s (update time only)", learner["updates_per_s"]),
             (
@@ -77,6 +98,18 @@ def markdown(summary: dict[str, Any]) -> str:
             ("transition publish-to-receive p50 / p99 (ms)", f"{tl['p50']:.2f} / {tl['p99']:.2f}"),
         ]
         lines += [f"| {k} | {v} |" for k, v in rows]
+    restarts = {name: n for name, n in (summary.get("restarts") or {}).items() if n}
+    if restarts or summary.get("chaos"):
+        lines += ["", "## Faults", ""]
+        lines.append("restarts: " + (", ".join(f"{n} {k}" for n, k in sorted(restarts.items())) or "none"))
+        for event in summary.get("chaos") or []:
+            back = event.get("recovered_after_s")
+            lines.append(
+                f"- {event['event']} at {event['at_s']} s: "
+                + (("serving again after " + f"{back} s") if back is not None else "not seen serving again")
+                if event["killed"]
+                else f"- {event['event']}: nothing running to kill"
+            )
     budget = summary.get("budget")
     if budget:
         presets = ", ".join(f"{a}={p} (per {budget['resample'][a]})" for a, p in sorted(budget["presets"].items()))

@@ -76,6 +76,26 @@ def test_actor_without_budget_service_uses_its_default_and_counts_the_steps(tmp_
     assert summary["deadline_misses"] >= 35
 
 
+def test_an_actor_follows_the_budget_service_again_once_it_is_back(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    running_learner = Running(learner(tmp_path, bus))
+    default = 123.0  # far from every Orin preset: the steps that used it are plain to see
+    service, telemetry = actor(tmp_path, bus, steps=1000, default_constraint_ms=default)
+    running_actor = Running(service)
+    assert wait_until(lambda: service.budget.default_steps >= 20, timeout=60)  # the budget service is down
+    budget = Running(BudgetService(BudgetSettings(**settings(tmp_path)), MemoryTransport(bus), RecordingTelemetry()))
+    running_actor.thread.join(120)  # it finishes its steps by itself
+    summary = running_actor.finish()
+    running_learner.finish()
+    budget.finish()
+    constraints = [v for _, v in telemetry.series["actor/orin-0/latency/constraint_ms"]]
+    defaults = summary["budget_default_steps"]
+    assert 20 <= defaults < 1000 and summary["budget_samples_received"] > 0
+    # the default while it was down, the service's samples (Orin's 10 to 14 ms presets) after
+    assert constraints[:defaults] == pytest.approx([default] * defaults)
+    assert all(8 <= c <= 20 for c in constraints[defaults:]) and len(constraints) == 1000
+
+
 def test_realtime_paces_the_actor_to_its_emulated_clock(tmp_path: Path) -> None:
     bus = MemoryBus()
     running_budget = Running(
@@ -105,7 +125,7 @@ def test_learner_resumes_and_a_restarted_actor_is_a_new_stream(tmp_path: Path) -
     second = learner(tmp_path, bus)
     assert second.resumed_from == learner_1["updates"]
     assert len(second.replay) == 120
-    assert second.version == learner_1["final_policy_version"]
+    assert second.version == learner_1["final_policy_version"] + 1  # versions only ever increase
     running = Running(second)
     summary_2 = run_actor(actor(tmp_path, bus, steps=80)[0])
     assert wait_until(lambda: second.ingest.total == 200, timeout=60)

@@ -18,7 +18,9 @@ SPEC = TransitionSpec.of(OBS_DIM, ACTION_DIM, executed=[Column("module_mask", "b
 KEYS = Keys("ingest")
 
 
-def sample(seq: int, actor_id: str = "orin-0", incarnation: str = "a", key_actor: str | None = None, **kw) -> Sample:
+def sample(
+    seq: int, actor_id: str = "orin-0", incarnation: str = "a", key_actor: str | None = None, resend_from: int = 0, **kw
+) -> Sample:
     columns = SPEC.allocate(ROWS)
     columns["policy_version"][:] = kw.pop("policy_version", 0)
     columns.update(kw.pop("columns", {}))
@@ -28,6 +30,7 @@ def sample(seq: int, actor_id: str = "orin-0", incarnation: str = "a", key_actor
         device=kw.pop("device", "orin"),
         policy=kw.pop("policy", "static"),
         seq=seq,
+        resend_from=resend_from,
         sent_at=100.0,
         columns=columns,
     )
@@ -47,16 +50,42 @@ def test_accepted_rows_carry_every_replay_column(ingest: Ingest) -> None:
     assert ingest.transport_percentiles()["p50"] == pytest.approx(2.0, abs=0.01)
 
 
-def test_gaps_are_counted_and_duplicates_dropped_per_stream(ingest: Ingest) -> None:
+def test_a_stream_is_taken_in_order_duplicates_and_batches_ahead_dropped(
+    ingest: Ingest, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level("INFO", "modec.ingest")  # resends are expected: info, not warnings
     assert ingest.accept(sample(0), 0) is not None
-    assert ingest.accept(sample(3), 0) is not None  # 1 and 2 never arrived
-    assert ingest.gaps == 2
-    assert ingest.accept(sample(3), 0) is None  # a repeat is dropped, not stored twice
-    assert ingest.accept(sample(1), 0) is None  # a late one behind the stream too
-    assert (ingest.total, ingest.rejected, ingest.messages_rejected) == (2 * ROWS, 2 * ROWS, 2)
+    assert ingest.accept(sample(3), 0) is None  # 1 and 2 not here yet: the actor resends from 1
+    assert ingest.out_of_order == 1 and "out of order" in caplog.text
+    assert ingest.accept(sample(1), 0) is not None
+    assert ingest.accept(sample(1), 0) is None  # a resend of what is stored is not stored twice
+    assert ingest.accept(sample(0), 0) is None
+    assert (ingest.duplicate_batches, ingest.duplicate_rows) == (2, 2 * ROWS) and "already stored" in caplog.text
+    assert ingest.accept(sample(2), 0) is not None and ingest.accept(sample(3), 0) is not None
+    assert (ingest.total, ingest.rejected, ingest.messages_rejected) == (4 * ROWS, 0, 0)
     # a restarted actor is a new stream: its batch 0 is welcome
     assert ingest.accept(sample(0, incarnation="b"), 0) is not None
-    assert ingest.received["orin-0"] == 3 * ROWS
+    assert ingest.received["orin-0"] == 5 * ROWS
+
+
+def test_batches_the_actor_dropped_are_skipped_not_waited_for(ingest: Ingest) -> None:
+    assert ingest.accept(sample(0), 0) is not None
+    # the actor's buffer overflowed while the learner was away: 1 to 4 are gone for good
+    assert ingest.accept(sample(5, resend_from=5), 0) is not None
+    assert ingest.skipped_batches == 4 and ingest.next_seq[stream_of("orin-0", "a")] == 6
+    assert ingest.accept(sample(6, resend_from=2), 0) is not None  # a stale resend_from changes nothing
+
+
+def test_counters_restore_from_a_checkpoint_and_the_log(ingest: Ingest) -> None:
+    payloads = [sample(i).payload for i in range(3)]
+    for i in range(2):
+        ingest.accept(sample(i), 0)
+    restored = Ingest(SPEC, "static")
+    restored.load_counters(ingest.counters())
+    rows = restored.restore(payloads[2])  # logged after the checkpoint
+    assert len(rows["reward"]) == ROWS and restored.total == 3 * ROWS
+    assert restored.accept(sample(1), 0) is None and restored.duplicate_batches == 1
+    assert restored.accept(sample(3), 0) is not None
 
 
 def test_lag_is_the_learners_version_less_the_actors(ingest: Ingest) -> None:

@@ -2,14 +2,18 @@
 
 The JSON is written last and names the sha256 of the safetensors file, so a crash between the two
 writes leaves a pair that ``load_checkpoint`` detects instead of silently resuming from a mix.
-Nothing here unpickles.
+With ``keep_previous`` the pair being replaced is first kept in ``previous/`` (hard links, then one
+directory rename), and ``load_checkpoint`` falls back to it when the newest pair is torn: a learner
+killed while checkpointing resumes from the checkpoint before. Nothing here unpickles.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +26,24 @@ from modec.files import atomic_write
 TENSORS_FILE = "checkpoint.safetensors"
 METADATA_FILE = "checkpoint.json"
 FORMAT_VERSION = 1
+PREVIOUS = "previous"
+
+log = logging.getLogger(__name__)
 
 
 def save_checkpoint(
-    directory: str | os.PathLike[str], tensors: dict[str, torch.Tensor], metadata: dict[str, Any]
+    directory: str | os.PathLike[str],
+    tensors: dict[str, torch.Tensor],
+    metadata: dict[str, Any],
+    keep_previous: bool = False,
 ) -> Path:
-    """Write ``tensors`` and JSON-able ``metadata`` into ``directory``; return the JSON's path."""
+    """Write ``tensors`` and JSON-able ``metadata`` into ``directory``; return the JSON's path.
+
+    ``keep_previous``: the checkpoint there now is kept in ``directory/previous/`` until this one
+    is complete (it stays there after: the next save replaces it)."""
     directory = Path(directory)
+    if keep_previous:
+        _keep_previous(directory)
     data = safetensors.torch.save({name: t.detach().contiguous() for name, t in tensors.items()})
     atomic_write(directory / TENSORS_FILE, lambda file: file.write(data))
     record = {
@@ -41,14 +56,49 @@ def save_checkpoint(
     return atomic_write(directory / METADATA_FILE, lambda file: file.write(text))
 
 
+def _keep_previous(directory: Path) -> None:
+    """Hard-link the current pair into ``previous/`` (a whole pair, or nothing, is ever there)."""
+    tensors_path, metadata_path = directory / TENSORS_FILE, directory / METADATA_FILE
+    if not (tensors_path.exists() and metadata_path.exists()):
+        return
+    try:
+        _load_pair(directory)  # a torn pair is not worth keeping over the previous one
+    except ConfigError:
+        return
+    staging, previous, old = directory / f".{PREVIOUS}.new", directory / PREVIOUS, directory / f".{PREVIOUS}.old"
+    for path in (staging, old):
+        shutil.rmtree(path, ignore_errors=True)
+    staging.mkdir()
+    for path in (tensors_path, metadata_path):
+        os.link(path, staging / path.name)
+    if previous.exists():
+        previous.rename(old)
+    staging.rename(previous)
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def load_checkpoint(
     directory: str | os.PathLike[str],
 ) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:
     """The ``(tensors, metadata)`` saved in ``directory``; None if there is no checkpoint.
 
-    Raises ConfigError if only one of the two files exists, or they do not belong together.
+    Raises ConfigError if only one of the two files exists, or they do not belong together, and
+    no whole previous checkpoint (``directory/previous/``) is there to fall back to.
     """
     directory = Path(directory)
+    try:
+        return _load_pair(directory)
+    except ConfigError as error:
+        previous = directory / PREVIOUS
+        if not (previous / METADATA_FILE).exists():
+            raise
+        loaded = _load_pair(previous)
+        log.warning("%s; resuming from the previous checkpoint in %s", error, previous)
+        return loaded
+
+
+def _load_pair(directory: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:
+    """The pair in ``directory`` itself (no fallback)."""
     tensors_path, metadata_path = directory / TENSORS_FILE, directory / METADATA_FILE
     if not tensors_path.exists() and not metadata_path.exists():
         return None

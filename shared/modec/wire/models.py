@@ -57,16 +57,22 @@ class TransitionBatch(Message):
     """
 
     KIND: ClassVar[str] = "transition_batch"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
     MAX_BYTES: ClassVar[int] = 16 * MiB
 
-    schema_version: int = Field(default=2, strict=True)
+    schema_version: int = Field(default=3, strict=True)
     kind: Literal["transition_batch"] = "transition_batch"
     actor_id: str
     incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
     policy: str = Field(min_length=1, max_length=64, description="the policy whose spec the columns follow")
-    seq: int = Field(ge=0, description="batch sequence number per actor incarnation, from 0, no gaps")
+    seq: int = Field(ge=0, le=MAX_COUNT, description="batch sequence number per actor incarnation, from 0, no gaps")
+    resend_from: int = Field(
+        default=0,
+        ge=0,
+        le=MAX_COUNT,
+        description="the oldest seq the actor still holds: every earlier batch was acknowledged or dropped",
+    )
     sent_at: float = Field(allow_inf_nan=False, description="unix time (s) at publication, for transport latency")
     columns: dict[str, Array] = Field(description="one array per transition column, rows first")
 
@@ -82,6 +88,8 @@ class TransitionBatch(Message):
         if not 0 < len(self.columns) <= MAX_COLUMNS:
             raise ValueError(f"a batch has 1 to {MAX_COLUMNS} columns, got {len(self.columns)}")
         reward = self.columns.get("reward")
+        if self.resend_from > self.seq:
+            raise ValueError(f"resend_from {self.resend_from} is past the batch's own seq {self.seq}")
         if reward is None or reward.ndim != 1 or reward.shape[0] < 1:
             raise ValueError("reward must be a non-empty 1-d array")
         n = reward.shape[0]
@@ -113,14 +121,23 @@ class Weights(Message):
 
 
 class Credits(Message):
-    """Flow control: the total env steps an actor may have taken so far (cumulative, idempotent)."""
+    """Flow control and acknowledgement, to one actor incarnation (cumulative, so idempotent).
+
+    ``granted_env_steps``: the total env steps the actor may have taken so far. ``acked_seq``:
+    every batch numbered below it is persisted in the learner's replay log (the actor may forget
+    them). ``learner_started_at`` tells a restarted learner from its predecessor.
+    """
 
     KIND: ClassVar[str] = "credits"
+    SCHEMA_VERSION: ClassVar[int] = 2
 
+    schema_version: int = Field(default=2, strict=True)
     kind: Literal["credits"] = "credits"
     actor_id: str
     incarnation: str = Field(min_length=1, max_length=64, description="the actor incarnation granted to")
     granted_env_steps: int = Field(ge=0, le=MAX_COUNT)
+    acked_seq: int = Field(default=0, ge=0, le=MAX_COUNT, description="batches below this seq are persisted")
+    learner_started_at: float = Field(default=0.0, allow_inf_nan=False, description="the granting learner's start")
 
 
 class BudgetRequest(Message):

@@ -1,6 +1,8 @@
 import json
+from pathlib import Path
 
 import pytest
+import safetensors.torch
 import torch
 
 import modec.sac.checkpoint as checkpoint
@@ -157,3 +159,18 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_temp_file(tmp_path):
         checkpoint.atomic_write(target, fail_halfway)
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["file.bin"]
+
+
+def test_a_torn_save_falls_back_to_the_previous_checkpoint(tmp_path: Path) -> None:
+    save_checkpoint(tmp_path, {"w": torch.zeros(2)}, {"n": 1}, keep_previous=True)
+    save_checkpoint(tmp_path, {"w": torch.ones(2)}, {"n": 2}, keep_previous=True)
+    assert load_checkpoint(tmp_path)[1] == {"n": 2}
+    assert load_checkpoint(tmp_path / "previous")[1] == {"n": 1}
+    # killed between the two files of the third save: new tensors, the json of the second
+    (tmp_path / TENSORS_FILE).write_bytes(safetensors.torch.save({"w": torch.full((2,), 3.0)}))
+    tensors, meta = load_checkpoint(tmp_path)
+    assert meta == {"n": 1} and tensors["w"].tolist() == [0.0, 0.0]
+    # the torn pair is not kept as previous: the next save keeps the whole one
+    save_checkpoint(tmp_path, {"w": torch.full((2,), 4.0)}, {"n": 4}, keep_previous=True)
+    assert load_checkpoint(tmp_path / "previous")[1] == {"n": 1}
+    assert load_checkpoint(tmp_path)[1] == {"n": 4}

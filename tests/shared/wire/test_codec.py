@@ -185,7 +185,7 @@ def test_budget_chunk_round_trip_is_bit_exact() -> None:
 
 def test_encoded_arrays_are_plain_msgpack_not_pickles() -> None:
     raw = msgpack.unpackb(encode(TransitionBatch(**transition_fields())), raw=False)
-    assert raw["kind"] == "transition_batch" and raw["schema_version"] == 2
+    assert raw["kind"] == "transition_batch" and raw["schema_version"] == TransitionBatch.SCHEMA_VERSION
     obs = raw["columns"]["obs"]
     assert obs == {"dtype": "<f4", "shape": [N, OBS_DIM], "data": obs["data"]}
     assert isinstance(obs["data"], bytes) and len(obs["data"]) == N * OBS_DIM * 4
@@ -276,7 +276,7 @@ def test_wrong_kind_is_invalid() -> None:
 
 def test_wrong_schema_version_is_a_mismatch() -> None:
     raw = Credits(actor_id="a", incarnation="c0ffee", granted_env_steps=1).model_dump(mode="python")
-    for version in (2, 0, None, "1"):
+    for version in (Credits.SCHEMA_VERSION + 1, 0, None, str(Credits.SCHEMA_VERSION)):
         raw["schema_version"] = version
         with pytest.raises(SchemaVersionMismatch):
             decode_raw(raw, Credits)
