@@ -24,6 +24,7 @@ from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
 from services.eval import EvalSettings
 from services.learner.settings import LearnerSettings
+from services.router import RouterSettings
 from services.up import SummarizeSettings, UpSettings
 from services.view import ViewSettings
 
@@ -78,6 +79,12 @@ def _evaluator(loaded: Loaded) -> int:
     return run_process(loaded, "evaluator", "main", EvaluatorService)
 
 
+def _router(loaded: Loaded) -> int:
+    from services.router import run_router
+
+    return run_router(loaded.settings)
+
+
 def _view(loaded: Loaded) -> int:
     from services.view import run_view
 
@@ -105,6 +112,7 @@ COMMANDS: dict[str, Command] = {
     "bench": Command(BenchSettings, _bench, "run the benchmark"),
     "summarize": Command(SummarizeSettings, _summarize, "merge a run folder's parts into its summary"),
     "view": Command(ViewSettings, _view, "open a run's recording in the Rerun viewer"),
+    "router": Command(RouterSettings, _router, "run a Zenoh router (scale-out: services join it as clients)"),
     "eval": Command(EvalSettings, _eval, "evaluate trained runs on a grid of devices x constraints x seeds"),
     "eval-actor": Command(EvalActorSettings, _eval_actor, "one evaluation actor (modec eval starts these)"),
     "evaluator": Command(EvaluatorSettings, _evaluator, "the evaluator of a training run (modec up starts it)"),
