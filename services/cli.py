@@ -23,6 +23,7 @@ from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
 from services.eval import EvalSettings
+from services.fuzz import FuzzSettings
 from services.learner.settings import LearnerSettings
 from services.router import RouterSettings
 from services.up import SummarizeSettings, UpSettings
@@ -57,6 +58,12 @@ def _bench(loaded: Loaded) -> int:
     from services.bench import run_bench
 
     return run_bench(loaded.settings)
+
+
+def _fuzz(loaded: Loaded) -> int:
+    from services.fuzz import run_fuzz
+
+    return run_fuzz(loaded.settings)
 
 
 def _eval(loaded: Loaded) -> int:
@@ -110,6 +117,7 @@ COMMANDS: dict[str, Command] = {
     "learner": Command(LearnerSettings, _learner, "run the learner"),
     "budget": Command(BudgetSettings, _budget, "run the budget service"),
     "bench": Command(BenchSettings, _bench, "run the benchmark"),
+    "fuzz": Command(FuzzSettings, _fuzz, "send hostile payloads to every service and check each is dropped"),
     "summarize": Command(SummarizeSettings, _summarize, "merge a run folder's parts into its summary"),
     "view": Command(ViewSettings, _view, "open a run's recording in the Rerun viewer"),
     "router": Command(RouterSettings, _router, "run a Zenoh router (scale-out: services join it as clients)"),

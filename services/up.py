@@ -31,7 +31,7 @@ from modec import summary as run_summary
 from modec.chaos import ChaosEvent, backoff_s, parse_chaos
 from modec.errors import ConfigError
 from modec.files import read_json, write_json_atomic
-from modec.keys import Keys, check_chunk
+from modec.keys import Keys, actor_id_of, check_chunk
 from modec.runtime import configure_logging, open_telemetry
 from modec.settings import (
     DEVICE_CHOICES,
@@ -494,15 +494,24 @@ class Progress:
         self.actors: dict[str, ActorStats] = {}
         self.learner: LearnerStats | None = None
         self.learner_at = 0.0  # monotonic time the latest learner stats came
+        self.rejected = 0  # stats messages dropped
         self.actor_ids = actor_ids
 
     def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
         for sample in samples_actor:
-            if (st := decode_or_none(sample.payload, ActorStats, sample.key)) is not None:
+            st = decode_or_none(sample.payload, ActorStats, sample.key)
+            if st is not None and st.actor_id != actor_id_of(sample.key):
+                log.warning("dropped stats of %r that arrived on %s", st.actor_id, sample.key)
+                st = None
+            if st is None:
+                self.rejected += 1
+            else:
                 self.actors[st.actor_id] = st
         for sample in samples_learner:
             if (ln := decode_or_none(sample.payload, LearnerStats, sample.key)) is not None:
                 self.learner, self.learner_at = ln, time.monotonic()
+            else:
+                self.rejected += 1
 
     def line(self, elapsed: float) -> str:
         parts = [f"[{elapsed:6.0f}s]"]

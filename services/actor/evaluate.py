@@ -101,7 +101,9 @@ class EvalActorService:
         while not stop.is_set() and self.weights.version < 0:
             for payload in self.transport.request_sync(self.keys.weights(), b"", timeout=1.0):
                 weights = decode_or_none(payload, Weights, self.keys.weights())
-                if weights is not None:
+                if weights is None:
+                    self.rejected += 1
+                else:
                     self.weights.load(weights, first=True)
             if self.weights.version < 0 and time.monotonic() > deadline:
                 raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
@@ -203,6 +205,7 @@ class EvaluatorService:
         self._env_used = False
         self.reports = 0
         self.rejected = 0
+        self.superseded = 0  # requests left for a newer one that waited with them
 
     def _fresh_env(self) -> MultiTaskEnv:
         """Every task once per evaluation, on the same held-out goals each time (built anew: about
@@ -254,8 +257,18 @@ class EvaluatorService:
                 if not valid:
                     continue
                 request = max(valid, key=lambda r: (r.learner_started_at, r.version))
+                for older in (r for r in valid if r is not request):  # only the newest is worth evaluating
+                    self.superseded += 1
+                    log.info(
+                        "dropped the eval request of version %d: %d waited with it", older.version, request.version
+                    )
                 started = time.monotonic()
-                report = self._evaluate(request)
+                try:
+                    report = self._evaluate(request)
+                except ValueError as exc:  # weights that do not load (another network, NaN): not evaluated
+                    self.rejected += 1
+                    log.warning("dropped the eval request of version %d: %s", request.version, exc)
+                    continue
                 self.transport.put(self.keys.eval_report(), encode(report))
                 self._renew_env()  # the next evaluation's env, built while none waits
                 self.reports += 1
@@ -272,4 +285,9 @@ class EvaluatorService:
             token.close()
             requests.close()
             self.env.close()
-        return {"actor_id": self.s.actor_id, "reports": self.reports, "rejected": self.rejected}
+        return {
+            "actor_id": self.s.actor_id,
+            "reports": self.reports,
+            "rejected": self.rejected,
+            "superseded": self.superseded,
+        }

@@ -128,8 +128,12 @@ class ActorService:
             if c is None:
                 self.rejected += 1
                 continue
-            if c.actor_id != self.s.actor_id or c.incarnation != self.incarnation:
+            if c.actor_id != self.s.actor_id:
+                self.rejected += 1
+                log.warning("dropped credits for %r on %s (this is %s)", c.actor_id, sample.key, self.s.actor_id)
                 continue
+            if c.incarnation != self.incarnation:
+                continue  # meant for an earlier process of this actor
             self.learner_heard_at = time.monotonic()
             if c.learner_started_at != self.learner_started_at:
                 if self.learner_started_at is not None and c.learner_started_at < self.learner_started_at:

@@ -60,20 +60,20 @@ class BudgetService:
                     log.info("actor %s (%s) gets budget spec %s", request.actor_id, request.device, name)
                 name, stream, mode = self._streams[request.actor_id]
             values = stream.take(request.start_seq, request.count, request.full_latency_ms)
-            with self._lock:
-                self.samples_sent[request.actor_id] += request.count
-        except (WireError, ValueError) as exc:
+            chunk = BudgetChunk(
+                actor_id=request.actor_id,
+                preset=name,
+                resample=mode,
+                start_seq=request.start_seq,
+                constraints_ms=values,
+            )
+        except (WireError, ValueError, OverflowError) as exc:  # pydantic's ValidationError is a ValueError
             with self._lock:
                 self.requests_rejected += 1
             log.warning("dropped a budget request on %s: %s", key, exc)
             return None
-        chunk = BudgetChunk(
-            actor_id=request.actor_id,
-            preset=name,
-            resample=mode,
-            start_seq=request.start_seq,
-            constraints_ms=values,
-        )
+        with self._lock:
+            self.samples_sent[request.actor_id] += request.count
         return encode(chunk)
 
     def run(self, stop: threading.Event) -> dict:

@@ -45,6 +45,7 @@ class BudgetClient:
         self.preset: str | None = None
         self.received = 0
         self.rejected = 0
+        self.stale = 0  # answers to a request already answered (retries)
         self.default_steps = 0
         self._current: float | None = None
         self._current_is_default = False
@@ -101,7 +102,13 @@ class BudgetClient:
             self.rejected += 1
             return
         with self._lock:
-            if chunk.actor_id != self.actor_id or chunk.start_seq != self._next_seq:
+            if chunk.actor_id != self.actor_id:
+                self.rejected += 1
+                log.warning("dropped constraints for %r on %s (this is %s)", chunk.actor_id, self._key, self.actor_id)
+                return
+            if chunk.start_seq != self._next_seq:
+                self.stale += 1
+                log.info("dropped constraints from %d on %s: expected %d", chunk.start_seq, self._key, self._next_seq)
                 return  # a late duplicate of a retried request
             self._samples.extend(float(v) for v in chunk.constraints_ms)
             self._next_seq += int(chunk.constraints_ms.size)

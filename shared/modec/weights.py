@@ -9,16 +9,20 @@ cannot use, and stops with a message if the very first weights do not fit its ne
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Iterable
 
 import safetensors
 import safetensors.torch
+import torch
 from torch import nn
 
 from modec.errors import ConfigError
 from modec.wire.models import Weights
 
 log = logging.getLogger(__name__)
+
+MAX_CLOCK_SKEW_S = 300.0  # how far ahead of this host's clock another host's may be
 
 Order = tuple[float, int]
 NONE: Order = (float("-inf"), -1)
@@ -57,6 +61,8 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
                 f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
                 f"the actor needs {tensor.dtype}{list(tensor.shape)}"
             )
+        if got.is_floating_point() and not bool(torch.isfinite(got).all()):
+            raise ValueError(f"policy weight {name!r} holds NaN or infinity")
     unexpected = sorted(name for name in loaded if name not in expected)
     if unexpected:
         raise WeightsMismatch(f"policy weights have {unexpected[0]!r}, which the actor does not")
@@ -71,6 +77,7 @@ class WeightsApplier:
         self.order: Order = NONE
         self.applied = 0
         self.rejected = 0
+        self.superseded = 0  # valid, but a newer version arrived with them
 
     @property
     def version(self) -> int:
@@ -82,14 +89,37 @@ class WeightsApplier:
         counted as rejected). Returns the weights applied, if any."""
         candidates = list(received)
         self.rejected += candidates.count(None)
-        newest = max((w for w in candidates if w is not None), key=order, default=None)
-        if newest is not None and order(newest) > self.order and self.load(newest):
-            return newest
-        return None
+        valid = [w for w in candidates if w is not None and not self._from_the_future(w)]
+        newest = max(valid, key=order, default=None)
+        for older in (w for w in valid if w is not newest):  # a burst: only the newest is worth loading
+            self.superseded += 1
+            log.info("dropped weights version %d: version %d came with it", older.version, newest.version)
+        if newest is None:
+            return None
+        if order(newest) <= self.order:  # a late or replayed message: what runs is as new
+            self.superseded += 1
+            log.info("dropped weights version %d: not newer than the version %d running", newest.version, self.version)
+            return None
+        return newest if self.load(newest) else None
+
+    def _from_the_future(self, weights: Weights) -> bool:
+        """A learner cannot have started later than now: such weights would outrank every real
+        version for ever (counted and dropped)."""
+        if weights.learner_started_at <= time.time() + MAX_CLOCK_SKEW_S:
+            return False
+        self.rejected += 1
+        log.warning(
+            "dropped weights version %d: its learner started at %.0f, in the future",
+            weights.version,
+            weights.learner_started_at,
+        )
+        return True
 
     def load(self, weights: Weights, first: bool = False) -> bool:
         """Load ``weights``; False (counted) if they do not fit. On the ``first`` load, weights of
         another network raise ConfigError: no later version would fit either."""
+        if first and self._from_the_future(weights):  # (offer filters them out before)
+            return False
         try:
             load_policy_state(self.network, weights.tensors)
         except ValueError as exc:

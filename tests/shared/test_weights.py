@@ -93,3 +93,29 @@ def test_applier_counts_weights_that_do_not_fit_and_stops_on_a_first_mismatch() 
         applier.load(other, first=True)
     assert applier.offer([other]) is None
     assert applier.rejected == 1 and applier.version == -1
+
+
+def test_weights_of_a_learner_started_in_the_future_are_dropped() -> None:
+    """Found by modec fuzz: a forged far-future start would outrank every real version for ever."""
+    import time
+
+    from modec.weights import WeightsApplier, policy_state_bytes
+    from modec.wire.models import Weights
+
+    network = torch.nn.Linear(2, 2)
+    applier = WeightsApplier(network)
+
+    def weights(started_at: float, version: int) -> Weights:
+        return Weights(
+            learner_started_at=started_at,
+            version=version,
+            learner_step=0,
+            policy="static",
+            published_at=time.time(),
+            tensors=policy_state_bytes(network),
+        )
+
+    assert applier.offer([weights(time.time() + 10**6, 1)]) is None and applier.rejected == 1
+    assert not applier.load(weights(time.time() + 10**6, 1), first=True)
+    real = weights(time.time(), 5)
+    assert applier.offer([real]) is real and applier.version == 5

@@ -7,7 +7,8 @@ check the message kind and schema version, then validate with pydantic.
 from __future__ import annotations
 
 import logging
-from typing import TypeVar
+import reprlib
+from typing import Any, TypeVar
 
 import msgpack
 from pydantic import ValidationError
@@ -23,6 +24,14 @@ from modec.wire.models import Message
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger(__name__)
+_brief = reprlib.Repr()
+_brief.maxlevel, _brief.maxstring, _brief.maxother = 2, 40, 40
+
+
+def brief(value: Any) -> str:
+    """A short repr of a value from the wire: a plain repr of a map nested a thousand deep
+    raises RecursionError (and a long one floods the log)."""
+    return _brief.repr(value)
 
 
 def encode(message: Message) -> bytes:
@@ -43,11 +52,11 @@ def decode(payload: bytes | bytearray, model: type[M], max_bytes: int | None = N
         raise MalformedPayload(f"{model.KIND}: top level must be a map, got {type(raw).__name__}")
     kind = raw.get("kind")
     if kind != model.KIND:
-        raise InvalidMessage(f"expected a {model.KIND!r} message, got kind {kind!r}")
+        raise InvalidMessage(f"expected a {model.KIND!r} message, got kind {brief(kind)}")
     version = raw.get("schema_version")
     if version != model.SCHEMA_VERSION:
         raise SchemaVersionMismatch(
-            f"{model.KIND} schema version {version!r}; this build speaks {model.SCHEMA_VERSION}"
+            f"{model.KIND} schema version {brief(version)}; this build speaks {model.SCHEMA_VERSION}"
         )
     try:
         return model.model_validate(raw)

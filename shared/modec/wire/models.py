@@ -148,7 +148,7 @@ class BudgetRequest(Message):
     kind: Literal["budget_request"] = "budget_request"
     actor_id: str
     device: str
-    start_seq: int = Field(ge=0)
+    start_seq: int = Field(ge=0, le=MAX_COUNT)
     count: int = Field(ge=1, le=65536)
     full_latency_ms: float = Field(gt=0, description="the device's full-network latency, for relative presets")
 
@@ -187,7 +187,7 @@ class ActorStats(Message):
     KIND: ClassVar[str] = "actor_stats"
 
     kind: Literal["actor_stats"] = "actor_stats"
-    actor_id: str
+    actor_id: str = Field(min_length=1, max_length=64)
     incarnation: str = Field(min_length=1, max_length=64, description="this run of the actor process")
     device: str
     env_step: int = Field(ge=0, le=MAX_COUNT)
@@ -196,8 +196,8 @@ class ActorStats(Message):
     transitions_sent: int = Field(ge=0, le=MAX_COUNT)
     deadline_misses: int = Field(ge=0, le=MAX_COUNT)
     budget_default_steps: int = Field(ge=0, le=MAX_COUNT)
-    policy_version: int
-    success_rate: float
+    policy_version: int = Field(ge=-1, le=MAX_COUNT, description="-1 before the first weights")
+    success_rate: float = Field(ge=0, le=1)
     done: bool = False
 
 
@@ -214,7 +214,7 @@ class LearnerStats(Message):
     updates: int = Field(ge=0)
     updates_due: int = Field(ge=0, description="updates the replay ratio asks for, given what was received")
     policy_version: int = Field(ge=0)
-    updates_per_s: float
+    updates_per_s: float = Field(ge=0, allow_inf_nan=False)
     phase: str = Field(default="", max_length=256, description="what the policy's learner is learning now")
 
 
