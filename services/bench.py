@@ -50,6 +50,13 @@ class BenchSettings(CommandSettings):
     transition_batch: int = Field(default=64, ge=1, description="transitions per message in the transport benchmark")
     transport_messages: int = Field(default=5000, ge=100, description="messages in the flat-out transport run")
     transport_rate_hz: float = Field(default=500.0, gt=0, description="message rate of the paced transport run")
+    load: bool = Field(
+        default=False, description="instead: a live learner under --load-factor x the default modec up's rate"
+    )
+    nominal_s: float = Field(default=60.0, ge=10, description="--load: how long the default modec up runs to measure")
+    load_s: float = Field(default=60.0, gt=0, description="--load: how long the load lasts")
+    load_factor: float = Field(default=10.0, gt=0, description="--load: offered rate as a multiple of the nominal")
+    load_streams: int = Field(default=30, ge=1, description="--load: synthetic actor streams sharing the load")
 
 
 def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
@@ -129,6 +136,13 @@ def weight_reach_ms(published: dict[str, float], applied: list[dict[str, float]]
 
 def run_bench(s: BenchSettings) -> int:
     s.out.mkdir(parents=True, exist_ok=True)
+    if s.load:
+        from services.bench_load import load_table, run_load
+
+        result = run_load(s.out, s.nominal_s, s.load_s, s.load_factor, s.load_streams, s.tasks)
+        print(load_table(result))
+        print(f"written: {s.out / 'load.json'}")
+        return 0 if result["load"]["lost"] == 0 else 1
     raw = raw_steps_per_s(s)
     config = SACConfig.preset(s.sac_preset)
     names = resolve_tasks(s.tasks)

@@ -85,6 +85,7 @@ class LearnerService:
             shutil.rmtree(log_dir)
         self.log = ReplayLog(log_dir, fsync=settings.replay_log_fsync)
         self._log_kept_from = 0  # log records the oldest checkpoint kept has not seen
+        self._queue_dropped_logged = 0
         self._acked: dict[str, int] = {}  # stream -> acked_seq last sent
         self._seen: dict[str, tuple[str, str, float]] = {}  # stream -> (actor, incarnation, last batch at)
         if settings.resume:
@@ -251,7 +252,10 @@ class LearnerService:
     def _take_stats(self, subscription: Subscription) -> None:
         for sample in subscription.drain():
             stats = decode_or_none(sample.payload, ActorStats, sample.key)
-            if stats is None or stats.actor_id != actor_id_of(sample.key):
+            if stats is not None and stats.actor_id != actor_id_of(sample.key):
+                log.warning("dropped stats of %r that arrived on %s", stats.actor_id, sample.key)
+                stats = None
+            if stats is None:
                 self.stats_rejected += 1
                 continue
             self.actors[stats.actor_id] = stats
@@ -433,7 +437,15 @@ class LearnerService:
         self.telemetry.scalar(learner_system_path("replay_size"), len(self.replay), times)
         self.telemetry.scalar(learner_system_path("transitions_received"), self.ingest.total, times)
         if getattr(self, "_transitions", None) is not None:
-            self.telemetry.scalar(learner_system_path("transition_queue_dropped"), self._transitions.dropped, times)
+            dropped = self._transitions.dropped
+            self.telemetry.scalar(learner_system_path("transition_queue_dropped"), dropped, times)
+            if dropped > self._queue_dropped_logged:
+                log.warning(
+                    "dropped %d transition batches: the queue of %d was full (their actors resend them)",
+                    dropped - self._queue_dropped_logged,
+                    self.s.transition_queue,
+                )
+                self._queue_dropped_logged = dropped
         stats = LearnerStats(
             learner_step=self.updates,
             transitions_received=self.ingest.total,
@@ -484,6 +496,7 @@ class LearnerService:
                 **self.log_audit,
             },
             "updates": self.updates,
+            "updates_due": self._updates_due(),  # what the replay ratio asks for, given what came
             "updates_per_s": round(self.updates / self._update_seconds, 2) if self._update_seconds else 0.0,
             # the first schedule's (SAC's, for every policy); each schedule's below
             "replay_ratio": self._ratio(self.plan.schedules[0], received),
