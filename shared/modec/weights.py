@@ -42,6 +42,11 @@ def policy_state_bytes(actor: nn.Module) -> bytes:
     return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
 
 
+def _sane(tensor: torch.Tensor, parameter: bool) -> bool:
+    """No NaN anywhere; no infinity in a parameter (a buffer may hold one: an unbounded latency)."""
+    return bool(torch.isfinite(tensor).all()) if parameter else not bool(torch.isnan(tensor).any())
+
+
 def load_policy_state(actor: nn.Module, data: bytes) -> None:
     """Load ``policy_state_bytes`` output into ``actor``; never unpickles.
 
@@ -52,6 +57,7 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
     except safetensors.SafetensorError as error:
         raise ValueError(f"policy weights are not valid safetensors: {error}") from error
     expected = actor.state_dict()
+    parameters = {name for name, _ in actor.named_parameters()}
     for name, tensor in expected.items():
         if name not in loaded:
             raise WeightsMismatch(f"policy weights lack {name!r}")
@@ -61,8 +67,8 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
                 f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
                 f"the actor needs {tensor.dtype}{list(tensor.shape)}"
             )
-        if got.is_floating_point() and not bool(torch.isfinite(got).all()):
-            raise ValueError(f"policy weight {name!r} holds NaN or infinity")
+        if got.is_floating_point() and not _sane(got, parameter=name in parameters):
+            raise ValueError(f"policy weight {name!r} holds {'NaN or infinity' if name in parameters else 'NaN'}")
     unexpected = sorted(name for name in loaded if name not in expected)
     if unexpected:
         raise WeightsMismatch(f"policy weights have {unexpected[0]!r}, which the actor does not")

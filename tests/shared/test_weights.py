@@ -119,3 +119,20 @@ def test_weights_of_a_learner_started_in_the_future_are_dropped() -> None:
     assert not applier.load(weights(time.time() + 10**6, 1), first=True)
     real = weights(time.time(), 5)
     assert applier.offer([real]) is real and applier.version == 5
+
+
+def test_a_buffer_may_hold_infinity_but_nothing_may_hold_nan() -> None:
+    """An unbounded latency is inf in DS-Net's and RL-AA's acting networks; NaN is never right."""
+    import safetensors.torch
+
+    from modec.weights import load_policy_state
+
+    network = torch.nn.Linear(2, 2)
+    network.register_buffer("bound_ms", torch.tensor([1.0, float("inf")]))
+    state = {k: v.clone() for k, v in network.state_dict().items()}
+    load_policy_state(network, safetensors.torch.save(state))  # inf in the buffer: fine
+    for name, value in (("bound_ms", float("nan")), ("weight", float("inf"))):
+        bad = {k: v.clone() for k, v in state.items()}
+        bad[name].view(-1)[0] = value
+        with pytest.raises(ValueError, match=name):
+            load_policy_state(network, safetensors.torch.save(bad))
