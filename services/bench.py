@@ -57,6 +57,9 @@ class BenchSettings(CommandSettings):
     load_s: float = Field(default=60.0, gt=0, description="--load: how long the load lasts")
     load_factor: float = Field(default=10.0, gt=0, description="--load: offered rate as a multiple of the nominal")
     load_streams: int = Field(default=30, ge=1, description="--load: synthetic actor streams sharing the load")
+    load_flow_control: bool = Field(
+        default=True, description="--load: the streams keep to the learner's credits, as actors do by default"
+    )
 
 
 def raw_steps_per_s(s: BenchSettings) -> dict[str, float]:
@@ -139,7 +142,7 @@ def run_bench(s: BenchSettings) -> int:
     if s.load:
         from services.bench_load import load_table, run_load
 
-        result = run_load(s.out, s.nominal_s, s.load_s, s.load_factor, s.load_streams, s.tasks)
+        result = run_load(s.out, s.nominal_s, s.load_s, s.load_factor, s.load_streams, s.tasks, s.load_flow_control)
         print(load_table(result))
         print(f"written: {s.out / 'load.json'}")
         return 0 if result["load"]["lost"] == 0 else 1

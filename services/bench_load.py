@@ -38,7 +38,7 @@ from modec.policies.networks import ModularNetConfig
 from modec.sources import to_argv
 from modec.transport import ZenohTransport, zenoh_config
 from modec.wire.codec import decode_or_none, encode
-from modec.wire.models import Credits, TransitionBatch
+from modec.wire.models import ActorStats, Credits, TransitionBatch
 from services.actor.service import OUTBOX_MARGIN_ROWS
 from services.learner.settings import LearnerSettings
 
@@ -115,7 +115,27 @@ class Stream:
         self.outbox = Outbox(capacity_rows, resend_after_s=5.0)
         self.seq = 0
         self.sent = 0
+        self.granted = 0
         self.waits = 0  # batches not offered: the outbox was full
+        self.credit_waits = 0  # batches not offered: beyond the learner's grant
+
+    def stats(self) -> bytes:
+        """What a real actor reports: the learner grants credits to the streams it hears from."""
+        return encode(
+            ActorStats(
+                actor_id=self.actor_id,
+                incarnation=self.incarnation,
+                device="orin",
+                env_step=self.sent,
+                target_env_steps=10**12,
+                episodes=0,
+                transitions_sent=self.sent,
+                deadline_misses=0,
+                budget_default_steps=0,
+                policy_version=0,
+                success_rate=0.0,
+            )
+        )
 
     def batch(self) -> bytes:
         columns = dict(self.columns)
@@ -150,8 +170,11 @@ def synthetic_columns(tasks: str, rng: np.random.Generator) -> dict[str, np.ndar
     return columns
 
 
-def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, offline_steps: int) -> dict:
-    """A learner process under ``rate`` transitions/s from ``streams`` synthetic actors."""
+def load_run(
+    out: Path, rate: float, seconds: float, streams: int, tasks: str, offline_steps: int, flow_control: bool
+) -> dict:
+    """A learner process under ``rate`` transitions/s from ``streams`` synthetic actors (which
+    keep to the learner's credits with ``flow_control``, as real actors do by default)."""
     from services.up import free_ports
 
     folder = out / "load"
@@ -181,6 +204,8 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
                     raise ModecError(f"the learner did not come up; see {folder / 'learner.log'}")
             fleet = [Stream(f"load-{i}", columns, capacity) for i in range(streams)]
             by_id = {(s.actor_id, s.incarnation): s for s in fleet}
+            for stream in fleet:
+                transport.put(keys.actor_stats(stream.actor_id), stream.stats())
             started = last_sample = time.monotonic()
             offered = 0
             while (now := time.monotonic()) - started < seconds:
@@ -188,10 +213,14 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
                     c = decode_or_none(sample.payload, Credits, sample.key)
                     if c is not None and (stream := by_id.get((c.actor_id, c.incarnation))) is not None:
                         stream.outbox.ack(c.acked_seq)
+                        stream.granted = max(stream.granted, c.granted_env_steps)
                 due = int(rate * (now - started) / BATCH) - offered  # batches behind the schedule
                 for _ in range(max(0, due)):
                     stream = fleet[offered % streams]
                     offered += 1
+                    if flow_control and stream.sent + BATCH > stream.granted:
+                        stream.credit_waits += 1
+                        continue
                     if stream.outbox.rows + BATCH > capacity:
                         stream.waits += 1
                         continue
@@ -203,6 +232,8 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
                     if stream.outbox.due():
                         stream.outbox.resend(lambda p, a=stream.actor_id: transport.put(keys.transitions(a), p))
                 if now - last_sample >= 1.0:
+                    for stream in fleet:
+                        transport.put(keys.actor_stats(stream.actor_id), stream.stats())
                     rss.sample({"learner": psutil.Process(learner.pid), "load": me})
                     part = read_json(folder / "parts" / "learner-main.json")
                     if (
@@ -246,6 +277,7 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
             }
     return {
         "streams": streams,
+        "flow_control": flow_control,
         "seconds": round(sending_s, 1),
         "offered_per_s": round(rate, 1),
         "sent_per_s": round(sent / sending_s, 1),
@@ -258,6 +290,7 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
             "learner_duplicates_dropped": summary["duplicates_dropped"],
             "learner_out_of_order_dropped": summary["out_of_order_batches_dropped"],
             "streams_waited_batches": sum(s.waits for s in fleet),
+            "streams_held_by_credits_batches": sum(s.credit_waits for s in fleet),
             "streams_resent_batches": sum(s.outbox.resends for s in fleet),
         },
         "learner_updates": summary["updates"],
@@ -269,10 +302,12 @@ def load_run(out: Path, rate: float, seconds: float, streams: int, tasks: str, o
     }
 
 
-def run_load(out: Path, nominal_s: float, load_s: float, factor: float, streams: int, tasks: str) -> dict:
+def run_load(
+    out: Path, nominal_s: float, load_s: float, factor: float, streams: int, tasks: str, flow_control: bool
+) -> dict:
     nominal = nominal_rate(out, nominal_s, ["--tasks", tasks])
     rate = factor * nominal["transitions_per_s"]
-    load = load_run(out, rate, load_s, streams, tasks, offline_steps=2000)
+    load = load_run(out, rate, load_s, streams, tasks, offline_steps=2000, flow_control=flow_control)
     result = {"nominal": nominal, "factor": factor, "load": load, "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(out / "load.json", result)
     return result
@@ -283,7 +318,11 @@ def load_table(r: dict) -> str:
     growth = lo["replay_full_rss_growth"]
     rows = [
         (f"nominal transitions/s at the learner (default modec up, {n['seconds']:g} s)", n["transitions_per_s"]),
-        (f"offered: {r['factor']:g} x nominal, {lo['streams']} streams, {lo['seconds']:g} s", lo["offered_per_s"]),
+        (
+            f"offered: {r['factor']:g} x nominal, {lo['streams']} streams "
+            f"({'keeping to' if lo['flow_control'] else 'ignoring'} the credits), {lo['seconds']:g} s",
+            lo["offered_per_s"],
+        ),
         ("sent transitions/s (new, not resends)", lo["sent_per_s"]),
         ("sent / accepted by the learner / lost", f"{lo['sent']} / {lo['accepted']} / {lo['lost']}"),
         ("duplicates stored", lo["duplicates_stored"]),
@@ -292,8 +331,8 @@ def load_table(r: dict) -> str:
             "{capacity} / {high_water} / {dropped}".format(**bp["learner_queue"]),
         ),
         (
-            "batches the streams held back (outbox full) / resent",
-            f"{bp['streams_waited_batches']} / {bp['streams_resent_batches']}",
+            "batches held back: no credit / outbox full; resent",
+            f"{bp['streams_held_by_credits_batches']} / {bp['streams_waited_batches']}; {bp['streams_resent_batches']}",
         ),
         (
             "learner updates done / due at its replay ratio (training behind) / replay size",

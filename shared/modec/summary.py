@@ -78,7 +78,7 @@ def markdown(summary: dict[str, Any]) -> str:
         )
         rows = [
             (
-                "transitions received (this run / with earlier sessions)",
+                "transitions received by the last learner process / in all (resumes and restarts included)",
                 f"{learner['transitions_received_session']} / {learner['transitions_received']}",
             ),
             ("transitions rejected", learner["transitions_rejected"]),
