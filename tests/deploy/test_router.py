@@ -174,8 +174,12 @@ def test_across_hosts_throughput_is_bounded_by_the_link_rate(hosts: Hosts) -> No
         limited = measured(first["t"] + 1.0, 3.0)
         assert 0.4 * rate_bytes_s < limited < 1.25 * rate_bytes_s, limited
         h.net.unlimit(h.pub_host, h.pub_dev)
-        unlimited = measured(time.time() + 0.3, 1.0)
-        assert unlimited > 3 * rate_bytes_s, (limited, unlimited)  # the limit was the bound, not the programs
+        # the limit was the bound, not the programs: once the backlog has drained (it may take a few
+        # windows on a busy machine), a second gets well past the rate
+        unlimited: list[float] = []
+        while len(unlimited) < 5 and not (unlimited and unlimited[-1] > 3 * rate_bytes_s):
+            unlimited.append(measured(time.time() + 0.3, 1.0))
+        assert max(unlimited) > 3 * rate_bytes_s, (limited, unlimited)
     finally:
         for program in reversed(programs):
             program.stop(timeout=5)
