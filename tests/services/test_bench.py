@@ -59,17 +59,16 @@ def test_weight_reach_counts_a_skipped_version_when_a_newer_one_lands() -> None:
     assert reach == pytest.approx([600.0, 9700.0])
 
 
-@pytest.mark.parametrize("flow_control", [True, False])
-def test_the_load_reaches_a_live_learner_and_nothing_is_lost(tmp_path: Path, flow_control: bool) -> None:
+def test_the_load_reaches_a_live_learner_and_nothing_is_lost(tmp_path: Path) -> None:
     """``modec bench --load``'s second half, at a small rate: what the streams send, the learner
-    holds; streams that keep to the credits are held back by them."""
+    holds; streams that keep to the credits are held back by them (without credits, the same path
+    is the chaos tests' and modec fuzz's)."""
     from services.bench_load import load_run
 
     load = load_run(
-        tmp_path, rate=3000.0, seconds=6.0, streams=4, tasks="reach-v3", offline_steps=2000, flow_control=flow_control
+        tmp_path, rate=3000.0, seconds=6.0, streams=4, tasks="reach-v3", offline_steps=2000, flow_control=True
     )
     assert load["sent"] > 0 and load["accepted"] == load["sent"] and load["lost"] == 0
     assert load["duplicates_stored"] == 0 and load["unacknowledged_at_end"] == 0
     assert load["peak_rss_mb"]["learner"] > 0
-    held = load["back_pressure"]["streams_held_by_credits_batches"]
-    assert held > 0 if flow_control else held == 0  # the tiny learner cannot train at 3000/s
+    assert load["back_pressure"]["streams_held_by_credits_batches"] > 0  # no learner trains at 3000/s here
