@@ -26,7 +26,7 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
         "--actors",
         "1",
         "--fleet-steps",
-        "300",
+        "600",  # long enough that a pushed weight version reaches the actor on a busy machine
         "--sac-preset",
         "tiny",
         "--sac-seconds",

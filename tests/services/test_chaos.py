@@ -86,9 +86,8 @@ def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_p
     for actor in summary["actors"]:
         versions = [int(v) for v in actor["weight_applied_at_by_version"]]
         assert versions == sorted(versions)
-    assert learner["final_policy_version"] > max(
-        int(v) for a in xavier[:1] for v in a["weight_applied_at_by_version"]
-    )
+    killed_applied = [int(v) for v in xavier[0]["weight_applied_at_by_version"]]  # none if killed early
+    assert learner["final_policy_version"] > max(killed_applied, default=xavier[0]["final_policy_version"])
     text = (tmp_path / "run" / "summary.md").read_text()
     assert "## Faults" in text and "xavier-0 (killed)" in text and "xavier-0 (restart 1)" in text
 
