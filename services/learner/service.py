@@ -16,7 +16,7 @@ from modec.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learne
 from modec.errors import ConfigError
 from modec.files import read_json, write_json_atomic
 from modec.flow_control import CreditController, TrainingPlan, progress_of
-from modec.ingest import Ingest, stream_of
+from modec.ingest import Ingest, replay_rows, stream_of
 from modec.keys import Keys, actor_id_of
 from modec.policies import EnvSpec, Schedule, get_builder
 from modec.replay_log import ReplayLog, audit
@@ -28,8 +28,8 @@ from modec.telemetry import Telemetry
 from modec.training_eval import EVAL_FIGURES, TrainingEvaluation
 from modec.transport import Sample, Subscription, Transport
 from modec.weights import policy_state_bytes
-from modec.wire.codec import decode_or_none, encode
-from modec.wire.models import ActorStats, Credits, EvalReport, LearnerStats, Weights
+from modec.wire.codec import decode, decode_or_none, encode
+from modec.wire.models import ActorStats, Credits, EvalReport, LearnerStats, TransitionBatch, Weights
 from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,7 @@ class LearnerService:
         self.log = ReplayLog(log_dir, fsync=settings.replay_log_fsync)
         self._log_kept_from = 0  # log records the oldest checkpoint kept has not seen
         self._queue_dropped_logged = 0
+        self._transitions: Subscription | None = None  # the transitions queue, while running
         self._acked: dict[str, int] = {}  # stream -> acked_seq last sent
         self._seen: dict[str, tuple[str, str, float]] = {}  # stream -> (actor, incarnation, last batch at)
         if settings.resume:
@@ -180,16 +181,13 @@ class LearnerService:
                 f"the checkpoint in {self.checkpoint_dir} needs replay log records from {from_record}, "
                 f"the log starts at {self.log.first_record}; use another --out or --no-resume"
             )
-        start = min(from_record, self.log.start_of_last(self.config.buffer_size))
         replay_from = self.log.start_of_last(self.config.buffer_size)
-        for index, payload in self.log.read(start):
-            if index >= from_record:
+        for index, payload in self.log.read(min(from_record, replay_from)):
+            if index >= from_record:  # after the checkpoint: counted again
                 rows = self.ingest.restore(payload)
                 self.recovered_from_log += 1
-            elif index >= replay_from:
-                rows = Ingest(self.spec, self.s.policy).restore(payload)
             else:
-                continue
+                rows = replay_rows(decode(payload, TransitionBatch))
             if index >= replay_from:
                 self.replay.add(rows)
         published = read_json(self.checkpoint_dir / "version.json")
@@ -436,7 +434,7 @@ class LearnerService:
         self.telemetry.scalar(learner_system_path("policy_lag_mean"), self.ingest.lag_mean(), times)
         self.telemetry.scalar(learner_system_path("replay_size"), len(self.replay), times)
         self.telemetry.scalar(learner_system_path("transitions_received"), self.ingest.total, times)
-        if getattr(self, "_transitions", None) is not None:
+        if self._transitions is not None:
             dropped = self._transitions.dropped
             self.telemetry.scalar(learner_system_path("transition_queue_dropped"), dropped, times)
             if dropped > self._queue_dropped_logged:
@@ -462,7 +460,7 @@ class LearnerService:
     def _queue_figures(self) -> dict[str, int]:
         """Back-pressure: batches that waited at most, and dropped because the queue was full
         (not acknowledged, so their actors resend them)."""
-        q = getattr(self, "_transitions", None)
+        q = self._transitions
         return {
             "capacity": self.s.transition_queue,
             "high_water": q.high_water if q else 0,

@@ -26,6 +26,12 @@ def stream_of(actor_id: str, incarnation: str) -> str:
     return f"{actor_id}/{incarnation}"
 
 
+def replay_rows(batch: TransitionBatch) -> dict[str, np.ndarray]:
+    """A batch's replay rows: its wire columns and the device it came from."""
+    device_id = device_index(batch.device)
+    return {**batch.columns, "device_id": np.full(batch.size, device_id, dtype=np.int8)}
+
+
 class Ingest:
     """Accepts TransitionBatch payloads; a bad one is counted in ``rejected`` and dropped."""
 
@@ -128,8 +134,7 @@ class Ingest:
         self.received_by_stream[stream] += batch.size
         self.received_by_device[batch.device] += batch.size
         self.batches[batch.actor_id] += 1
-        device_id = device_index(batch.device)
-        return {**batch.columns, "device_id": np.full(batch.size, device_id, dtype=np.int8)}
+        return replay_rows(batch)
 
     def restore(self, payload: bytes) -> dict[str, np.ndarray]:
         """Count a batch read back from the replay log (it was checked when it arrived)."""
