@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
@@ -40,15 +39,13 @@ from modec.settings import CommandSettings, TaskSet
 from modec.telemetry import RecordingTelemetry
 from modec.transport import ZenohTransport, zenoh_config
 from modec.weights import policy_state_bytes
+from modec.wire import examples
 from modec.wire.codec import decode, encode
+from modec.wire.examples import budget_chunk, budget_request, eval_report
 from modec.wire.models import (
-    ActorStats,
     BudgetChunk,
-    BudgetRequest,
     Credits,
-    EvalReport,
     EvalRequest,
-    LearnerStats,
     Weights,
 )
 from services.actor.evaluate import EvaluatorService, EvaluatorSettings
@@ -785,59 +782,12 @@ def _why(row: dict) -> str:
 
 
 def actor_stats(actor_id: str, env_step: int = 0) -> Any:
-    return ActorStats(
-        actor_id=actor_id,
-        incarnation="fuzz",
-        device="orin",
-        env_step=env_step,
-        target_env_steps=MARK,
-        episodes=0,
-        transitions_sent=0,
-        deadline_misses=0,
-        budget_default_steps=0,
-        policy_version=0,
-        success_rate=0.0,
-        done=True,  # the learner grants no credits to it
-    )
+    # done: the learner grants no credits to it
+    return examples.actor_stats(actor_id, env_step, target_env_steps=MARK, success_rate=0.0, done=True)
 
 
 def learner_stats(learner_step: int) -> Any:
-    return LearnerStats(
-        learner_step=learner_step,
-        transitions_received=0,
-        transitions_received_session=0,
-        transitions_rejected=0,
-        updates=0,
-        updates_due=0,
-        policy_version=0,
-        updates_per_s=0.0,
-    )
-
-
-def eval_report(learner_started_at: float, version: int) -> Any:
-    return EvalReport(
-        learner_started_at=learner_started_at,
-        version=version,
-        env_steps=0,
-        episodes=1,
-        success_rate=0.0,
-        mean_return=0.0,
-        miss_rate=0.0,
-    )
-
-
-def budget_request(actor_id: str, start_seq: int = 0) -> Any:
-    return BudgetRequest(actor_id=actor_id, device="orin", start_seq=start_seq, count=64, full_latency_ms=10.0)
-
-
-def budget_chunk(actor_id: str, start_seq: int) -> Any:
-    return BudgetChunk(
-        actor_id=actor_id,
-        preset="orin-12-2",
-        resample="step",
-        start_seq=start_seq,
-        constraints_ms=np.full(16, 12.0, dtype=np.float32),
-    )
+    return examples.learner_stats(learner_step, updates_per_s=0.0)
 
 
 # ---------------------------------------------------------------------------- the command

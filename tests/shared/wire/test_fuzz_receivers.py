@@ -28,7 +28,6 @@ import time
 import uuid
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from conftest import Running, wait_until
@@ -42,14 +41,13 @@ from modec.telemetry import RecordingTelemetry
 from modec.transport import MemoryBus, MemoryTransport, Sample, Subscription
 from modec.weights import WeightsApplier, policy_state_bytes
 from modec.wire.codec import decode, encode
+from modec.wire.examples import actor_stats, budget_chunk, budget_request, eval_report, learner_stats
 from modec.wire.models import (
-    ActorStats,
     BudgetChunk,
     BudgetRequest,
     Credits,
     EvalReport,
     EvalRequest,
-    LearnerStats,
     Weights,
 )
 from services.actor.evaluate import EvaluatorService, EvaluatorSettings
@@ -179,22 +177,6 @@ def test_replayed_and_out_of_order_batches_are_never_stored_twice(learner: Learn
     assert learner.replay.total_added == added + 4
 
 
-def actor_stats(actor_id: str = ACTOR, env_step: int = 0) -> ActorStats:
-    return ActorStats(
-        actor_id=actor_id,
-        incarnation="i0",
-        device="orin",
-        env_step=env_step,
-        target_env_steps=100,
-        episodes=0,
-        transitions_sent=0,
-        deadline_misses=0,
-        budget_default_steps=0,
-        policy_version=0,
-        success_rate=0.5,
-    )
-
-
 def delivered(key: str, *payloads: bytes) -> Subscription:
     subscription = Subscription()
     for payload in payloads:
@@ -206,35 +188,23 @@ def delivered(key: str, *payloads: bytes) -> Subscription:
 @given(data=st.data())
 def test_learner_drops_hostile_actor_stats(learner: LearnerService, caplog, data) -> None:
     key = KEYS.actor_stats(ACTOR)
-    case = data.draw(hostile(actor_stats(), key, families(), MAX_DEPTH), label="case")
+    case = data.draw(hostile(actor_stats(ACTOR), key, families(), MAX_DEPTH), label="case")
     before, rejected = dict(learner.actors), learner.stats_rejected
     caplog.clear()
     learner._take_stats(delivered(key, case.payload))
     assert learner.actors == before and all(learner.actors[a] is s for a, s in before.items()), case
     assert learner.stats_rejected == rejected + 1, case
     assert warned(caplog), case
-    valid = actor_stats(env_step=learner.stats_rejected)
+    valid = actor_stats(ACTOR, env_step=learner.stats_rejected)
     learner._take_stats(delivered(key, encode(valid)))
     assert learner.actors[ACTOR] == valid
-
-
-def eval_report(learner: LearnerService, version: int) -> EvalReport:
-    return EvalReport(
-        learner_started_at=learner.started_at,
-        version=version,
-        env_steps=0,
-        episodes=1,
-        success_rate=0.0,
-        mean_return=0.0,
-        miss_rate=0.0,
-    )
 
 
 @FUZZ
 @given(data=st.data())
 def test_learner_drops_hostile_eval_reports(learner: LearnerService, caplog, data) -> None:
     key = KEYS.eval_report()
-    case = data.draw(hostile(eval_report(learner, 10**6), key, max_depth=MAX_DEPTH), label="case")
+    case = data.draw(hostile(eval_report(learner.started_at, 10**6), key, max_depth=MAX_DEPTH), label="case")
     curve, rejected = len(learner.evaluation.curve), learner.evaluation.rejected
     caplog.clear()
     learner._evaluations(delivered(key, case.payload))
@@ -243,7 +213,7 @@ def test_learner_drops_hostile_eval_reports(learner: LearnerService, caplog, dat
     assert warned(caplog), case
     version = 1000 + curve
     learner.evaluation.pending[version] = params(learner.learner.network)
-    learner._evaluations(delivered(key, encode(eval_report(learner, version))))
+    learner._evaluations(delivered(key, encode(eval_report(learner.started_at, version))))
     assert learner.evaluation.curve[-1]["version"] == version
 
 
@@ -261,22 +231,18 @@ def test_the_weights_queryable_answers_whatever_the_query_holds(learner: Learner
 # ---------------------------------------------------------------------------- budget service
 
 
-def budget_request(actor_id: str = ACTOR, start_seq: int = 0) -> BudgetRequest:
-    return BudgetRequest(actor_id=actor_id, device="orin", start_seq=start_seq, count=64, full_latency_ms=10.0)
-
-
 @FUZZ
 @given(data=st.data())
 def test_budget_service_drops_hostile_requests(budget: BudgetService, caplog, data) -> None:
     key = KEYS.budget(ACTOR)
-    case = data.draw(hostile(budget_request(), key, max_depth=MAX_DEPTH), label="case")
+    case = data.draw(hostile(budget_request(ACTOR), key, max_depth=MAX_DEPTH), label="case")
     sent, rejected = dict(budget.samples_sent), budget.requests_rejected
     caplog.clear()
     assert budget.handle(key, case.payload) is None, case
     assert dict(budget.samples_sent) == sent, case
     assert budget.requests_rejected == rejected + 1, case
     assert warned(caplog), case
-    reply = budget.handle(key, encode(budget_request(start_seq=64)))
+    reply = budget.handle(key, encode(budget_request(ACTOR, start_seq=64)))
     assert reply is not None and decode(reply, BudgetChunk).start_seq == 64
 
 
@@ -361,16 +327,6 @@ def test_actor_drops_hostile_initial_weights_replies(actor: ActorService, actor_
         valid_reply.close()
 
 
-def budget_chunk(actor_id: str, start_seq: int) -> BudgetChunk:
-    return BudgetChunk(
-        actor_id=actor_id,
-        preset="orin-12-2",
-        resample="step",
-        start_seq=start_seq,
-        constraints_ms=np.full(16, 12.0, dtype=np.float32),
-    )
-
-
 def test_budget_client_drops_hostile_replies(caplog) -> None:
     from modec.budget_client import BudgetClient
 
@@ -441,19 +397,6 @@ def test_evaluator_drops_hostile_eval_requests(folder: Path, budget: BudgetServi
 # ---------------------------------------------------------------------------- modec up's progress line
 
 
-def learner_stats(updates: int = 0) -> LearnerStats:
-    return LearnerStats(
-        learner_step=updates,
-        transitions_received=0,
-        transitions_received_session=0,
-        transitions_rejected=0,
-        updates=updates,
-        updates_due=0,
-        policy_version=0,
-        updates_per_s=1.0,
-    )
-
-
 @FUZZ
 @given(data=st.data())
 def test_progress_drops_hostile_stats(caplog, data) -> None:
@@ -462,7 +405,7 @@ def test_progress_drops_hostile_stats(caplog, data) -> None:
     left_out = families()
     case = data.draw(
         st.one_of(
-            hostile(actor_stats(), actor_key, left_out, MAX_DEPTH).map(lambda h: (actor_key, h)),
+            hostile(actor_stats(ACTOR), actor_key, left_out, MAX_DEPTH).map(lambda h: (actor_key, h)),
             hostile(learner_stats(), learner_key, left_out, MAX_DEPTH).map(lambda h: (learner_key, h)),
         ),
         label="case",
@@ -473,8 +416,8 @@ def test_progress_drops_hostile_stats(caplog, data) -> None:
     progress.take(samples if key == actor_key else [], samples if key == learner_key else [])
     assert progress.actors == {} and progress.learner is None, h
     assert warned(caplog), h
-    progress.take([Sample(actor_key, encode(actor_stats()))], [Sample(learner_key, encode(learner_stats(3)))])
-    assert progress.actors[ACTOR] == actor_stats() and progress.learner == learner_stats(3)
+    progress.take([Sample(actor_key, encode(actor_stats(ACTOR)))], [Sample(learner_key, encode(learner_stats(3)))])
+    assert progress.actors[ACTOR] == actor_stats(ACTOR) and progress.learner == learner_stats(3)
 
 
 # ---------------------------------------------------------------------------- bugs modec fuzz found (fixed)
@@ -586,7 +529,7 @@ def test_a_field_nested_a_thousand_deep_is_dropped_not_raised(learner: LearnerSe
     """Found by modec fuzz: the codec's error message was a repr of the value (RecursionError)."""
     from modec.fuzz import _nesting, _pack_with, wire_form
 
-    payload = _pack_with(wire_form(eval_report(learner, 1)), (field,), _nesting("map", 1010))
+    payload = _pack_with(wire_form(eval_report(learner.started_at, 1)), (field,), _nesting("map", 1010))
     rejected = learner.evaluation.rejected
     learner._evaluations(delivered(KEYS.eval_report(), payload))
     assert learner.evaluation.rejected == rejected + 1 and warned(caplog)
