@@ -240,6 +240,9 @@ class ActorService:
         s = self.s
         weights_sub = self.transport.subscribe(self.keys.weights())
         credits_sub = self.transport.subscribe(self.keys.credits(s.actor_id))
+        wake = threading.Event()  # set by either subscription when something arrives
+        weights_sub.notify(wake)
+        credits_sub.notify(wake)
         token = self.transport.announce(self.keys.alive("actor", s.actor_id))
         started = time.monotonic()
         self.part.write(self.summary(0.0))  # a process killed at any point leaves its part
@@ -263,7 +266,11 @@ class ActorService:
                 if not self._may_step():
                     self._publish()  # the learner needs what we have before it grants or acknowledges more
                     waited = time.monotonic()
-                    self._read_credits(credits_sub, timeout=0.05)
+                    # woken by credits or by new weights, whichever comes first (weights are applied
+                    # at the top of the loop, not after the wait: weight delivery p99, issue 9)
+                    wake.wait(0.05)
+                    wake.clear()
+                    self._read_credits(credits_sub)
                     self.credit_wait_s += time.monotonic() - waited
                     if time.monotonic() - last_stats > s.stats_every_s:
                         self._publish_stats(done=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
@@ -52,6 +53,9 @@ class LearnerService:
         self.part = PartFile(None)  # run_process sets the real one
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
+        # Zenoh's callback threads stamp arrivals and queue them: they must get the GIL soon
+        # from a main thread that runs Python between torch ops (default interval: 5 ms)
+        sys.setswitchinterval(0.0005)
         torch.manual_seed(settings.seed)
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
@@ -239,6 +243,7 @@ class LearnerService:
         if rows is not None:
             self.log.append(sample.payload, len(rows["reward"]))  # persisted before it is acknowledged
             self.replay.add(rows)
+            self.ingest.stored(time.time())
         if self.ingest.last_stream is not None:  # taken or dropped as a repeat: acknowledge it
             self._seen[self.ingest.last_stream] = time.monotonic()
             self.ingest.last_stream = None
@@ -360,7 +365,11 @@ class LearnerService:
         return phase(self.ingest.total) if phase is not None else "train"
 
     def _train(self) -> bool:
-        """Do due updates, at most ``max_updates_per_loop`` per schedule; True if still behind."""
+        """Do due updates, at most ``max_updates_per_loop`` per schedule; True if still behind.
+
+        Between two updates it takes what arrived and grants what the updates earned: an update
+        is tens of ms, and neither a transition nor an actor waiting for credits should wait
+        for a run of them (collect-to-replay latency and credit waits, issue 9)."""
         due = self.plan.due(self.ingest.total, len(self.replay))
         behind = False
         for schedule in self.plan.schedules:
@@ -368,6 +377,9 @@ class LearnerService:
             behind |= pending > self.s.max_updates_per_loop
             for _ in range(min(pending, self.s.max_updates_per_loop)):
                 self._update(schedule, log_every=10)
+                if self._transitions is not None:
+                    self._take_transitions(self._transitions)
+                self._grant()
         return behind
 
     def run(self, stop: threading.Event) -> dict:
@@ -504,6 +516,7 @@ class LearnerService:
             "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
             "transport_latency_ms": self.ingest.transport_percentiles(),
+            "collect_to_replay_ms": self.ingest.collect_to_replay_percentiles(),
             "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),
             "replay_size": len(self.replay),
             "replay_capacity": self.config.buffer_size,

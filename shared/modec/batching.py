@@ -35,6 +35,7 @@ class TransitionBatcher:
         self._executed = spec.executed_names
         self._rows = 0
         self._first_at = 0.0
+        self._first_wall = 0.0
         self.seq = 0
 
     def __len__(self) -> int:
@@ -46,6 +47,7 @@ class TransitionBatcher:
             raise ValueError(f"the batch is full ({self.size} rows): take() it first")
         if not self._rows:
             self._first_at = time.monotonic()
+            self._first_wall = time.time()  # for the learner's collect-to-replay latency
         i, c = self._rows, self._columns
         c["env_step"][i] = record.env_step
         c["task_id"][i] = record.task_id
@@ -88,6 +90,7 @@ class TransitionBatcher:
             seq=self.seq,
             resend_from=min(resend_from, self.seq),
             sent_at=time.time(),
+            collected_at=self._first_wall,
             columns={name: array[:n].copy() for name, array in self._columns.items()},
         )
         self._rows = 0

@@ -50,6 +50,10 @@ class Ingest:
         self.last_stream: str | None = None  # stream of the last well-formed batch, taken or not
         self.next_seq: dict[str, int] = {}  # per stream
         self.transport_ms: deque[float] = deque(maxlen=100_000)
+        # the oldest row's collection to the batch's arrival in the replay: batching wait,
+        # transport and the learner's queue (``stored`` is told when the rows are in)
+        self.collect_to_replay_ms: deque[float] = deque(maxlen=100_000)
+        self._collected_at: float | None = None
         self.lag_sum = 0
         self.lag_max = 0
         self.lag_count = 0
@@ -117,6 +121,7 @@ class Ingest:
         rows = self.count(batch)
         arrived = sample.received_at or time.time()
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)
+        self._collected_at = batch.collected_at
         self.first_at = arrived if self.first_at is None else self.first_at
         self.last_at = arrived
         lag = policy_version - batch["policy_version"]
@@ -162,11 +167,17 @@ class Ingest:
     def lag_mean(self) -> float:
         return self.lag_sum / self.lag_count if self.lag_count else 0.0
 
+    def stored(self, at: float) -> None:
+        """The rows of the batch ``accept`` returned last are in the replay, at unix time ``at``."""
+        if self._collected_at is not None:
+            self.collect_to_replay_ms.append(max(0.0, (at - self._collected_at) * 1e3))
+            self._collected_at = None
+
     def transport_percentiles(self) -> dict[str, float]:
-        if not self.transport_ms:
-            return {"p50": 0.0, "p99": 0.0}
-        p50, p99 = np.percentile(np.asarray(self.transport_ms), [50, 99])
-        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+        return _percentiles(self.transport_ms)
+
+    def collect_to_replay_percentiles(self) -> dict[str, float]:
+        return _percentiles(self.collect_to_replay_ms)
 
     def msgs_per_s(self) -> float:
         """Transition messages per second between the first and the last arrival."""
@@ -174,3 +185,10 @@ class Ingest:
         if self.first_at is None or n < 2 or self.last_at <= self.first_at:
             return 0.0
         return (n - 1) / (self.last_at - self.first_at)
+
+
+def _percentiles(values: deque[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p99": 0.0}
+    p50, p99 = np.percentile(np.asarray(values), [50, 99])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}

@@ -53,8 +53,13 @@ class Subscription:
         # SimpleQueue.get can turn it into a wait forever (seen on SIGTERM at shutdown).
         self._queue: queue.Queue[Sample] = queue.Queue(maxsize)
         self._on_close = on_close
+        self._wake: threading.Event | None = None
         self.dropped = 0
         self.high_water = 0
+
+    def notify(self, event: threading.Event) -> None:
+        """Set ``event`` whenever a sample arrives: one wait can watch several subscriptions."""
+        self._wake = event
 
     def push(self, sample: Sample) -> None:
         try:
@@ -63,6 +68,8 @@ class Subscription:
             self.dropped += 1
             return
         self.high_water = max(self.high_water, self._queue.qsize())
+        if self._wake is not None:
+            self._wake.set()
 
     def get(self, timeout: float | None = None) -> Sample | None:
         """The next sample, waiting up to ``timeout`` seconds (None = forever); None on timeout."""

@@ -23,30 +23,45 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
         "reach-v3,button-press-v3",
         "--raw-steps",
         "200",
-        "--actors",
+        "--rounds",
         "1",
+        "--devices",
+        "orin",
         "--fleet-steps",
         "600",  # long enough that a pushed weight version reaches the actor on a busy machine
         "--sac-preset",
         "tiny",
         "--sac-seconds",
         "0.3",
+        "--sac-batches",
+        "32",
         "--transport-messages",
         "400",
     ]
     result = subprocess.run(args, capture_output=True, text=True, timeout=400)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     bench = json.loads((out / "bench.json").read_text())
-    assert bench["raw"]["steps_per_s"] > 0
-    assert bench["fleet"]["actors"] == 1 and bench["fleet"]["steps_per_s_total"] > 0
-    assert bench["fleet"]["transitions_lost"] == 0
-    assert bench["fleet_to_raw_per_process"] > 0
+    raw, fleet, sac = bench["raw"], bench["fleet"], bench["sac"]
+    assert raw["steps_per_s"] > 0 and raw["metaworld_steps_per_s"] > 0
+    assert raw["to_metaworld"] == round(raw["steps_per_s"] / raw["metaworld_steps_per_s"], 3)
+    assert fleet["actors"] == 1 and fleet["steps_per_s"] > 0
+    assert fleet["transitions_lost"] == 0
+    assert fleet["bound"]["steps_per_s"] >= fleet["bound"]["serial_learner_steps_per_s"] > 0
+    assert fleet["to_bound"] == round(fleet["steps_per_s"] / fleet["bound"]["steps_per_s"], 3)
+    assert fleet["transport_latency_ms"]["p99"] >= fleet["transport_latency_ms"]["p50"] > 0
+    # collect-to-replay includes the batching wait, so it is never below publish-to-receive
+    assert fleet["collect_to_replay_ms"]["p50"] >= fleet["transport_latency_ms"]["p50"]
     assert bench["transport"]["flat_out"]["received"] == bench["transport"]["flat_out"]["sent"] == 400
     assert bench["transport"]["paced"]["latency_ms"]["p99"] >= bench["transport"]["paced"]["latency_ms"]["p50"] > 0
-    assert bench["fleet"]["weight_reach_all_ms"]["versions"] > 0
+    assert fleet["weight_reach_all_ms"]["versions"] > 0
     for threads in ("threads_1", "threads_2"):
-        assert bench["sac"][threads]["updates_per_s"] > 0
-    assert "| raw env steps/s" in result.stdout
+        assert sac["updates_per_s"]["batch_32"][threads] > 0
+        assert sac["policy"]["updates_per_s"][threads] > 0
+    assert "to_sb3" not in sac  # no --sb3-python: not measured, and said so
+    goals = bench["goals"]
+    assert goals["sac.to_sb3.min"]["met"] is None and goals["raw.to_metaworld"]["met"] in (True, False)
+    assert set(goals) >= {"fleet.to_bound", "fleet.transport_latency_ms.p99", "fleet.weight_reach_all_ms.p99"}
+    assert "| raw env steps/s" in result.stdout and "| fleet.to_bound |" in result.stdout
 
 
 def test_weight_reach_counts_a_skipped_version_when_a_newer_one_lands() -> None:

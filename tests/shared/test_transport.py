@@ -311,3 +311,19 @@ def test_zenoh_liveliness_token_gone_after_session_close() -> None:
         del token
     finally:
         watcher.close()
+
+
+def test_notify_sets_one_event_for_several_subscriptions(memory_pair) -> None:
+    import threading
+
+    sender, receiver = memory_pair
+    a, b = receiver.subscribe("demo/a"), receiver.subscribe("demo/b")
+    wake = threading.Event()
+    a.notify(wake)
+    b.notify(wake)
+    sender.put("demo/b", b"x")
+    assert wake.wait(2.0)
+    wake.clear()
+    sender.put("demo/a", b"y")
+    assert wake.wait(2.0)
+    assert [s.payload for s in a.drain()] == [b"y"] and [s.payload for s in b.drain()] == [b"x"]

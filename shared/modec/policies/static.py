@@ -15,7 +15,8 @@ import torch
 from modec.devices import ExecutionTrace
 from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
-from modec.policies.networks import ModularNetConfig, make_base
+from modec.policies.inference import SoftModularForward, tanh_gaussian_action
+from modec.policies.networks import ModularNetConfig, SoftModularActor, make_base
 from modec.policies.twins import full_network_units, modular_base_units
 from modec.sac.config import SACConfig
 from modec.sac.learner import SAC_FIGURES, SACLearner
@@ -32,8 +33,11 @@ class StaticPolicy:
 
     name = "static"
 
-    def __init__(self, env: EnvSpec, config: ModularNetConfig | None = None) -> None:
+    def __init__(self, env: EnvSpec, config: ModularNetConfig | None = None, seed: int = 0) -> None:
         self.network = make_base(env, config or ModularNetConfig())
+        # on the state, the batch-1 forward runs in numpy on the network's own weights
+        self.forward = SoftModularForward(self.network) if isinstance(self.network, SoftModularActor) else None
+        self.rng = np.random.default_rng([seed, 0x57A])  # exploration noise
         config = self.network.config
         self.units = modular_base_units(config, env.n_tasks, env.action_dim)  # what the device charges
         self._units = MappingProxyType(full_network_units(config))
@@ -42,14 +46,18 @@ class StaticPolicy:
     def smallest_units(self) -> dict[str, dict[str, int]]:
         return dict(self._units)  # static cannot shrink
 
-    @torch.inference_mode()
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
         start = time.perf_counter()
-        mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0))
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        if self.forward is not None:
+            action = tanh_gaussian_action(*self.forward(obs), self.rng, deterministic)
+        else:
+            with torch.inference_mode():
+                mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0))
+                action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+            action = action.squeeze(0).numpy()
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=self._executed)
+        return PolicyOutput(action=action, trace=trace, executed=self._executed)
 
 
 class StaticBuilder:
@@ -65,7 +73,7 @@ class StaticBuilder:
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)], obs_dtype=env.obs_dtype)
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> StaticPolicy:
-        return StaticPolicy(env, net)
+        return StaticPolicy(env, net, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> SACLearner:
         return SACLearner(make_base(env, net), env, sac, seed)

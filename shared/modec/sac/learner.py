@@ -78,9 +78,10 @@ class SACLearner:
         return {
             "sac": self.config.model_dump(mode="json"),
             "schedules": {s.name: s.describe() for s in self.schedules},
+            # one fused Adam, a parameter group each (one backward and one step per update)
             "optimisers": {
-                "actor": f"Adam(lr={self.config.actor_lr}, fused)",
-                "critic": f"Adam(lr={self.config.critic_lr}, fused)",
-                "log_alpha": f"Adam(lr={self.config.alpha_lr}, fused)",
+                "actor": f"Adam(lr={self.config.actor_lr}, fused, one step with critic and log_alpha)",
+                "critic": f"Adam(lr={self.config.critic_lr}, fused, one step with actor and log_alpha)",
+                "log_alpha": f"Adam(lr={self.config.alpha_lr}, fused, one step with actor and critic)",
             },
         }

@@ -1,8 +1,16 @@
 """Soft actor-critic: twin Q, soft target updates and a learned temperature, one update at a time.
 
-Follows CleanRL's ``sac_continuous_action.py``. On this CPU an update is bound by how many ops it
-dispatches, not by arithmetic, so the two Q-networks are one batched network, the optimisers are
-fused, and the small ops are kept few.
+Reads like CleanRL's ``sac_continuous_action.py``, with one difference of order: the critic,
+actor and temperature losses are all taken from the networks as they are before the update, and
+one backward pass and one optimiser step apply all three (the order of the authors' own
+softlearning and of rlkit; CleanRL and SB3 step the critic first and let the actor read the
+stepped critic). The actor's loss reads the critic through detached copies of its parameters,
+so it moves only the actor, and the critic's loss only the critic.
+
+On this CPU a small update is bound by how many ops it dispatches more than by arithmetic: so the
+two Q-networks are one batched network, one fused Adam step covers every parameter (a parameter
+group each for actor, critic and temperature, with their own learning rates), and the small ops
+are kept few. ``python -m modec.sac.bench --sb3-python ...`` times it beside Stable-Baselines3.
 """
 
 from __future__ import annotations
@@ -14,7 +22,10 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.func import functional_call
 
+from modec.errors import ConfigError
+from modec.sac.adam import GroupAdam
 from modec.sac.config import SACConfig
 
 LOG_2 = math.log(2.0)
@@ -58,11 +69,15 @@ class TwinCritic(nn.Module):
             self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(bias))
 
-    def forward(self, obs: Tensor, action: Tensor) -> Tensor:
-        """Both Q-values, shape (2, batch)."""
+    def forward(self, obs: Tensor, action: Tensor, frozen: bool = False) -> Tensor:
+        """Both Q-values, shape (2, batch). ``frozen``: through detached parameters (gradients
+        reach the inputs, never the critic)."""
+        weights, biases = self.weights, self.biases
+        if frozen:
+            weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
         x = torch.cat([obs, action], dim=-1).expand(2, -1, -1)
-        last = len(self.weights) - 1
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+        last = len(weights) - 1
+        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
             x = torch.baddbmm(bias, x, weight)
             if i < last:
                 x = torch.relu(x)
@@ -98,10 +113,13 @@ class SAC:
         )
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(config.init_alpha), requires_grad=True)
-        # fused=True is valid on CPU and measured ~2.5x faster than foreach for these tensors.
-        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
+        # One Adam over three groups, stepped by the fused kernel directly (modec.sac.adam).
+        groups = [
+            {"name": "actor", "params": list(actor.parameters()), "lr": config.actor_lr},
+            {"name": "critic", "params": list(self.critic.parameters()), "lr": config.critic_lr},
+            {"name": "log_alpha", "params": [self.log_alpha], "lr": config.alpha_lr},
+        ]
+        self.optimizer = GroupAdam(groups)
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.num_updates = 0
@@ -109,6 +127,13 @@ class SAC:
     @property
     def alpha(self) -> float:
         return math.exp(self.log_alpha.item())
+
+    def _frozen_q(self, obs: Tensor, action: Tensor) -> Tensor:
+        """The critic's (2, B) Q-values through detached parameters: gradients reach ``action``."""
+        if isinstance(self.critic, TwinCritic):
+            return self.critic(obs, action, frozen=True)
+        detached = {name: p.detach() for name, p in self.critic.named_parameters()}
+        return functional_call(self.critic, detached, (obs, action))
 
     def update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
         """One gradient step of critic, actor and temperature, then the soft target update.
@@ -136,27 +161,21 @@ class SAC:
         q = self.critic(obs, action)
         # Sum over the two Qs of each one's mean squared error (CleanRL's qf1_loss + qf2_loss).
         critic_loss = F.mse_loss(q, q_target.expand_as(q), reduction="sum") / len(obs)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
 
-        # Actor: maximise min Q - alpha log pi at a fresh action, with the critic held fixed.
-        mean, log_std = self.actor(obs, *extra)
-        new_action, log_prob = sample_action(mean, log_std, self.generator)
-        self.critic.requires_grad_(False)  # no critic weight gradients: fewer ops in backward
-        q_new = torch.amin(self.critic(obs, new_action), dim=0)
-        self.critic.requires_grad_(True)
+        # Actor: maximise min Q - alpha log pi at a fresh action; the critic's parameters are
+        # read detached, so this loss moves the actor only.
+        new_action, log_prob = sample_action(*self.actor(obs, *extra), self.generator)
+        q_new = torch.amin(self._frozen_q(obs, new_action), dim=0)
         actor_loss = (alpha * log_prob - q_new).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
 
         # Temperature: raise alpha while the entropy is below target, lower it while above.
         mean_log_prob = log_prob.detach().mean()
         alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
-        self.alpha_optimizer.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_optimizer.step()
+
+        # Each loss reaches only its own parameters, so one backward gives every group its gradient.
+        self.optimizer.zero_grad()
+        (critic_loss + actor_loss + alpha_loss).backward()
+        self.optimizer.step()
 
         # Target critic: theta' <- theta' + tau * (theta - theta'), all tensors in one op.
         with torch.no_grad():
@@ -175,22 +194,23 @@ class SAC:
             "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(),
             "log_alpha": self.log_alpha.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
             "num_updates": self.num_updates,
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Restore what ``state_dict`` returned (possibly after a checkpoint round trip)."""
+        if "optimizer" not in state:
+            raise ConfigError(
+                "this SAC state has one optimiser per network (written by modec before one Adam covered "
+                "all three); resume it with that modec, or start afresh (another --out or --no-resume)"
+            )
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])

@@ -74,6 +74,11 @@ class TransitionBatch(Message):
         description="the oldest seq the actor still holds: every earlier batch was acknowledged or dropped",
     )
     sent_at: float = Field(allow_inf_nan=False, description="unix time (s) at publication, for transport latency")
+    collected_at: float | None = Field(
+        default=None,
+        allow_inf_nan=False,
+        description="unix time (s) the oldest row was collected (its step ended): collect-to-replay latency",
+    )
     columns: dict[str, Array] = Field(description="one array per transition column, rows first")
 
     @property

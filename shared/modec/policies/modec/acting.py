@@ -19,9 +19,10 @@ import torch
 from modec.costs import Unit, UnitCatalog, catalog, linear
 from modec.devices import ExecutionTrace
 from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.inference import SoftModularForward, tanh_gaussian_action
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import ModecNetwork, layer_counts
-from modec.policies.networks import ModularNetConfig
+from modec.policies.networks import ModularNetConfig, SoftModularActor
 from modec.policies.twins import adapter_unit, modular_base_units, module_unit, selector_unit
 from modec.sac.learning import sample_action
 
@@ -52,6 +53,9 @@ class ModecPolicy:
         self.config, self.device = net, device
         self.units = modec_units(env, net, modec)
         self.rng = np.random.default_rng([seed, 0xADA])  # budgets drawn while the adapter samples
+        self.noise = np.random.default_rng([seed, 0x57A])  # exploration noise
+        base = self.network.base  # on the state, its batch-1 forward runs in numpy on the same weights
+        self.forward = SoftModularForward(base) if isinstance(base, SoftModularActor) else None
         self._fixed = {"overhead": 1, "state_encoder": 1, "task_encoder": 1, "routing": 1, "actor_head": 1}
         self._selection = MappingProxyType({"selection_network": 1})
         self._adapter = MappingProxyType({"device_adapter": 1})
@@ -83,8 +87,11 @@ class ModecPolicy:
             choice = int(self.rng.integers(0, len(ks)))
         t2 = time.perf_counter()
         mask = masks[choice].reshape(cfg.layers, cfg.modules)
-        mean, log_std = self.network.base(x, mask)
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        if self.forward is not None:
+            action = tanh_gaussian_action(*self.forward(obs, mask.numpy()), self.noise, deterministic)
+        else:
+            mean, log_std = self.network.base(x, mask)
+            action = (torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]).squeeze(0).numpy()
         t3 = time.perf_counter()
         counts = mask.sum(1).tolist()
         base = {**self._fixed, **{module_unit(layer): int(n) for layer, n in enumerate(counts)}}
@@ -95,4 +102,4 @@ class ModecPolicy:
             executed_fraction=float(mask.sum()) / mask.numel(),
         )
         executed = {"module_mask": mask.numpy().copy(), "module_budget": np.int16(ks[choice])}
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+        return PolicyOutput(action=action, trace=trace, executed=executed)
