@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import sys
 import threading
 import time
 from pathlib import Path
@@ -53,9 +52,6 @@ class LearnerService:
         self.part = PartFile(None)  # run_process sets the real one
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
-        # Zenoh's callback threads stamp arrivals and queue them: they must get the GIL soon
-        # from a main thread that runs Python between torch ops (default interval: 5 ms)
-        sys.setswitchinterval(0.0005)
         torch.manual_seed(settings.seed)
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)

@@ -61,10 +61,10 @@ def test_in_time_steps_execute_the_policys_action_and_misses_hold_it(env, twin) 
     records = []
     for i, constraint in enumerate(constraints):
         obs = rollout.obs
-        # the policy's draw for this step, from the same torch RNG state the rollout will use
-        state = torch.get_rng_state()
+        # the policy's draw for this step, from the same noise state the rollout will use
+        state = rollout.policy.rng.bit_generator.state
         drawn = rollout.policy.act(obs, constraint).action
-        torch.set_rng_state(state)
+        rollout.policy.rng.bit_generator.state = state
         r = rollout.step(constraint, policy_version=4)
         records.append(r)
         assert r.env_step == i and rollout.env_step == i + 1

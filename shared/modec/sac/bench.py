@@ -30,8 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS
-from modec.sac.learning import SAC
+from modec.sac.learning import SAC, SAC_COLUMNS
 from modec.sac.replay import ReplayBuffer
 from modec.transitions import TransitionSpec
 

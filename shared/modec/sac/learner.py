@@ -13,9 +13,7 @@ from torch import Tensor, nn
 
 from modec.policies.base import EnvSpec, Schedule
 from modec.sac.config import SACConfig
-from modec.sac.learning import SAC
-
-SAC_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated")
+from modec.sac.learning import SAC, SAC_COLUMNS
 
 SAC_FIGURES: dict[str, tuple[str, str]] = {
     # figure -> (plot, unit): one unit per dashboard plot

@@ -28,6 +28,8 @@ from modec.errors import ConfigError
 from modec.sac.adam import GroupAdam
 from modec.sac.config import SACConfig
 
+SAC_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated")
+"""The replay columns an update reads (``SAC.update``'s minibatch)."""
 LOG_2 = math.log(2.0)
 HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
