@@ -230,6 +230,8 @@ def fleet(s: BenchSettings) -> dict:
         "learner_busy_fraction": round(update_s / learner["elapsed_s"], 3) if learner["elapsed_s"] else 0.0,
         "replay_ratio": learner["replay_ratio"],
         "transport_latency_ms": learner["transport_latency_ms"],
+        # the first 5 s of arrivals left out (modec.ingest.WARMUP_S): every process starting at once
+        "transport_latency_after_warmup_ms": learner.get("transport_latency_after_warmup_ms"),
         "collect_to_replay_ms": learner.get("collect_to_replay_ms"),
         "transition_msgs_per_s": learner.get("transition_msgs_per_s", 0.0),
         "transitions_lost": summary.get("transitions_lost"),
@@ -346,6 +348,7 @@ def table(r: dict) -> str:
     f, w, b = r["fleet"], r["fleet"]["weight_reach_all_ms"], r["fleet"]["bound"]
     raw, sac, transport = r["raw"], r["sac"], r["transport"]
     collect = f["collect_to_replay_ms"] or {"p50": None, "p99": None}
+    steady = f["transport_latency_after_warmup_ms"] or {"p50": None, "p99": None}
     rows = [
         (f"raw env steps/s, 1 process ({raw['policy']}: env + policy + charge)", raw["steps_per_s"]),
         ("bare Meta-World env steps/s, same tasks", raw["metaworld_steps_per_s"]),
@@ -373,6 +376,10 @@ def table(r: dict) -> str:
         (
             "transition publish-to-receive p50 / p99 (ms)",
             f"{f['transport_latency_ms']['p50']} / {f['transport_latency_ms']['p99']}",
+        ),
+        (
+            "the same after the first 5 s of arrivals p50 / p99 (ms)",
+            f"{steady['p50']} / {steady['p99']}",
         ),
         ("transition collect-to-replay p50 / p99 (ms, batching wait included)", f"{collect['p50']} / {collect['p99']}"),
         ("weight version reaches every actor p50 / p99 (ms)", f"{w['p50']} / {w['p99']} ({w['versions']} versions)"),

@@ -512,6 +512,7 @@ class LearnerService:
             "weight_published_at_by_version": {str(v): t for v, t in self.published_at.items()},
             "policy_lag": {"mean": round(self.ingest.lag_mean(), 3), "max": self.ingest.lag_max},
             "transport_latency_ms": self.ingest.transport_percentiles(),
+            "transport_latency_after_warmup_ms": self.ingest.transport_steady_percentiles(),
             "collect_to_replay_ms": self.ingest.collect_to_replay_percentiles(),
             "transition_msgs_per_s": round(self.ingest.msgs_per_s(), 2),
             "replay_size": len(self.replay),

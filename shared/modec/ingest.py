@@ -20,6 +20,8 @@ from modec.wire.models import TransitionBatch
 
 log = logging.getLogger(__name__)
 
+WARMUP_S = 5.0  # arrivals this long after the first are the steady state (transport latency)
+
 
 def stream_of(actor_id: str, incarnation: str) -> str:
     """One actor process's stream of batches: a restarted actor numbers its batches from 0 again."""
@@ -50,6 +52,9 @@ class Ingest:
         self.last_stream: str | None = None  # stream of the last well-formed batch, taken or not
         self.next_seq: dict[str, int] = {}  # per stream
         self.transport_ms: deque[float] = deque(maxlen=100_000)
+        # the same, only for batches that arrived WARMUP_S after the first: a run's first seconds
+        # (every process starting at once) hold most of its worst latencies
+        self.transport_steady_ms: deque[float] = deque(maxlen=100_000)
         # the oldest row's collection to the batch's arrival in the replay: batching wait,
         # transport and the learner's queue (``stored`` is told when the rows are in)
         self.collect_to_replay_ms: deque[float] = deque(maxlen=100_000)
@@ -123,6 +128,8 @@ class Ingest:
         self.transport_ms.append((arrived - batch.sent_at) * 1e3)
         self._collected_at = batch.collected_at
         self.first_at = arrived if self.first_at is None else self.first_at
+        if arrived - self.first_at >= WARMUP_S:
+            self.transport_steady_ms.append(self.transport_ms[-1])
         self.last_at = arrived
         lag = policy_version - batch["policy_version"]
         self.lag_sum += int(lag.sum())
@@ -175,6 +182,10 @@ class Ingest:
 
     def transport_percentiles(self) -> dict[str, float]:
         return _percentiles(self.transport_ms)
+
+    def transport_steady_percentiles(self) -> dict[str, float]:
+        """Publish-to-receive after the first ``WARMUP_S`` seconds of arrivals."""
+        return _percentiles(self.transport_steady_ms)
 
     def collect_to_replay_percentiles(self) -> dict[str, float]:
         return _percentiles(self.collect_to_replay_ms)

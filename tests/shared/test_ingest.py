@@ -31,10 +31,11 @@ def sample(
         policy=kw.pop("policy", "static"),
         seq=seq,
         resend_from=resend_from,
-        sent_at=100.0,
+        sent_at=kw.pop("sent_at", 100.0),
+        collected_at=kw.pop("collected_at", None),
         columns=columns,
     )
-    return Sample(KEYS.transitions(key_actor or actor_id), encode(batch), received_at=100.002)
+    return Sample(KEYS.transitions(key_actor or actor_id), encode(batch), received_at=kw.pop("received_at", 100.002))
 
 
 @pytest.fixture
@@ -115,3 +116,24 @@ def test_a_batch_that_does_not_fit_is_counted_and_dropped_with_its_reason(
 def test_undecodable_bytes_count_as_one(ingest: Ingest) -> None:
     assert ingest.accept(Sample(KEYS.transitions("orin-0"), b"\x00garbage"), 0) is None
     assert (ingest.rejected, ingest.messages_rejected) == (1, 1)
+
+
+def test_latencies_after_the_warm_up_and_from_collection_to_the_replay(ingest: Ingest) -> None:
+    from modec.ingest import WARMUP_S
+
+    # (sent, arrived): 50 ms in the run's first second, 1 ms and 3 ms once it is warm
+    arrivals = [(100.0, 100.05), (100.1 + WARMUP_S, 100.101 + WARMUP_S), (101.0 + WARMUP_S, 101.003 + WARMUP_S)]
+    for seq, (sent, arrived) in enumerate(arrivals):
+        assert ingest.accept(sample(seq, sent_at=sent, received_at=arrived, collected_at=sent - 0.02), 0) is not None
+        ingest.stored(arrived + 0.01)  # in the replay 10 ms after it arrived
+    assert ingest.transport_percentiles()["p99"] > 45.0  # the warm-up one counts here
+    steady = ingest.transport_steady_percentiles()
+    assert steady["p50"] == pytest.approx(2.0, abs=0.01) and steady["p99"] < 3.01
+    # collected 20 ms before sending: 20 + transport + 10 ms, i.e. 80, 31 and 33 ms
+    assert ingest.collect_to_replay_percentiles()["p50"] == pytest.approx(33.0, abs=0.01)
+
+
+def test_collect_to_replay_is_not_counted_for_a_batch_without_its_collection_time(ingest: Ingest) -> None:
+    assert ingest.accept(sample(0), 0) is not None  # an older actor: no collected_at
+    ingest.stored(100.01)
+    assert ingest.collect_to_replay_percentiles() == {"p50": 0.0, "p99": 0.0}
