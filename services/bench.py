@@ -3,7 +3,8 @@ table and written to bench.json under stable keys.
 
 * ``raw``: env steps/s of one process (env + policy forward + latency charge, no transport)
   against the bare Meta-World step (``gym.make("Meta-World/MT1")``, random actions) on the same
-  tasks, alternated for ``--rounds`` rounds, the fastest round of each: ``raw.to_metaworld``;
+  tasks, alternated for ``--rounds`` rounds before the fleet and one after, the fastest round of
+  each: ``raw.to_metaworld`` (the policy network's update is timed the same way, for the bound);
 * ``sac``: our update (replay sampling included) on the MLP [256, 256] network at batch 60, 128
   and 256 with 1 and 2 threads (``sac.updates_per_s.batch_B.threads_T``), beside
   Stable-Baselines3's when ``--sb3-python`` names an interpreter that has it (``sac.to_sb3``);
@@ -131,53 +132,67 @@ def raw_steps_per_s(s: BenchSettings) -> float:
         env.close()
 
 
-def raw_figures(s: BenchSettings) -> dict:
-    """Raw actor step against the bare Meta-World step, alternated, fastest round of each."""
+def raw_rounds(s: BenchSettings, rounds: int, into: dict[str, list[float]]) -> None:
+    """``rounds`` alternations of the bare Meta-World step and the raw actor step, appended."""
     torch.set_num_threads(1)
-    raw, bare = [], []
-    for _ in range(s.rounds):
-        bare.append(metaworld_steps_per_s(resolve_tasks(s.tasks), s.raw_steps, s.seed))
-        raw.append(raw_steps_per_s(s))
-    best_raw, best_bare = max(raw), max(bare)
+    for _ in range(rounds):
+        into.setdefault("metaworld_steps_per_s", []).append(
+            metaworld_steps_per_s(resolve_tasks(s.tasks), s.raw_steps, s.seed)
+        )
+        into.setdefault("steps_per_s", []).append(raw_steps_per_s(s))
+
+
+def raw_figures(s: BenchSettings, runs: dict[str, list[float]]) -> dict:
+    """The fastest round of each side, and their ratio."""
+    best_raw, best_bare = max(runs["steps_per_s"]), max(runs["metaworld_steps_per_s"])
     return {
         "steps_per_s": round(best_raw, 1),
         "ms_per_step": round(1e3 / best_raw, 4),
         "metaworld_steps_per_s": round(best_bare, 1),
         "metaworld_ms_per_step": round(1e3 / best_bare, 4),
         "to_metaworld": round(best_raw / best_bare, 3),
-        "rounds": {"steps_per_s": [round(r, 1) for r in raw], "metaworld_steps_per_s": [round(b, 1) for b in bare]},
+        "rounds": {name: [round(r, 1) for r in values] for name, values in runs.items()},
         "steps": s.raw_steps,
         "policy": s.policy,
     }
 
 
-def sac_figures(s: BenchSettings) -> dict:
-    """The SAC comparison on the MLP network, and the policy network's update (for the bound)."""
-    comparison = side_by_side(s.sb3_python, s.sac_batches, (1, 2), s.sac_seconds, s.rounds, s.sac_preset)
+def policy_update_rounds(s: BenchSettings, rounds: int, into: dict[str, list[float]]) -> None:
+    """``rounds`` timings of the policy network's own update at the preset's batch, 1 and 2 threads."""
     config = SACConfig.preset(s.sac_preset)
-    names = resolve_tasks(s.tasks)
-    obs_dim = STATE_DIM + len(names)
+    obs_dim = STATE_DIM + len(resolve_tasks(s.tasks))
     replay = filled_replay(obs_dim, 4)
 
     def actor(o: int, a: int) -> torch.nn.Module:
         return get_builder(s.policy).make_policy(EnvSpec(o, a), ModularNetConfig()).network
 
-    policy: dict[str, float] = {}
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        runs = [
-            measure_updates_per_s(
+    for _ in range(rounds):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            rate = measure_updates_per_s(
                 config=config, actor_factory=actor, obs_dim=obs_dim, seconds=s.sac_seconds, replay=replay
             )["updates_per_s"]
-            for _ in range(s.rounds)
-        ]
-        policy[f"threads_{threads}"] = round(max(runs), 1)
+            into.setdefault(f"threads_{threads}", []).append(rate)
     torch.set_num_threads(1)
+
+
+def policy_figures(s: BenchSettings, runs: dict[str, list[float]]) -> dict:
+    return {
+        "name": s.policy,
+        "batch_size": SACConfig.preset(s.sac_preset).batch_size,
+        "updates_per_s": {threads: round(max(values), 1) for threads, values in runs.items()},
+        "rounds": {threads: [round(r, 1) for r in values] for threads, values in runs.items()},
+    }
+
+
+def sac_figures(s: BenchSettings, policy_runs: dict[str, list[float]]) -> dict:
+    """The SAC comparison on the MLP network, and the policy network's update (for the bound)."""
+    comparison = side_by_side(s.sb3_python, s.sac_batches, (1, 2), s.sac_seconds, s.rounds, s.sac_preset)
     figures = {
         "network": comparison["network"],
         "updates_per_s": comparison["ours"],
         "rounds": comparison["ours_rounds"],
-        "policy": {"name": s.policy, "batch_size": config.batch_size, "updates_per_s": policy},
+        "policy": policy_figures(s, policy_runs),
         "gpu": torch.cuda.is_available(),
     }
     if "sb3" in comparison:
@@ -310,8 +325,13 @@ def run_bench(s: BenchSettings) -> int:
         print(load_table(result))
         print(f"written: {s.out / 'load.json'}")
         return 0 if result["load"]["lost"] == 0 else 1
-    raw = raw_figures(s)
-    sac = sac_figures(s)
+    # The isolated costs bracket the fleet: ``rounds`` before it and one after, the fastest kept
+    # (this machine's speed drifts by 20% and more within minutes).
+    raw_runs: dict[str, list[float]] = {}
+    policy_runs: dict[str, list[float]] = {}
+    raw_rounds(s, s.rounds, raw_runs)
+    policy_update_rounds(s, s.rounds, policy_runs)
+    sac = sac_figures(s, policy_runs)
     from services.bench_transport import run_pair
     from services.up import free_ports
 
@@ -323,6 +343,10 @@ def run_bench(s: BenchSettings) -> int:
         ),
     }
     fleet_figures = fleet(s)
+    raw_rounds(s, 1, raw_runs)
+    policy_update_rounds(s, 1, policy_runs)
+    raw = raw_figures(s, raw_runs)
+    sac["policy"] = policy_figures(s, policy_runs)
     limits = bound(raw, sac, SACConfig.preset(s.sac_preset).replay_ratio)
     fleet_figures["bound"] = limits
     fleet_figures["to_bound"] = round(fleet_figures["steps_per_s"] / limits["steps_per_s"], 3)

@@ -44,6 +44,9 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
     raw, fleet, sac = bench["raw"], bench["fleet"], bench["sac"]
     assert raw["steps_per_s"] > 0 and raw["metaworld_steps_per_s"] > 0
     assert raw["to_metaworld"] == round(raw["steps_per_s"] / raw["metaworld_steps_per_s"], 3)
+    # isolated costs bracket the fleet: --rounds 1 before it, one after, the fastest kept
+    assert len(raw["rounds"]["steps_per_s"]) == 2 and raw["steps_per_s"] == max(raw["rounds"]["steps_per_s"])
+    assert len(sac["policy"]["rounds"]["threads_1"]) == 2
     assert fleet["actors"] == 1 and fleet["steps_per_s"] > 0
     assert fleet["transitions_lost"] == 0
     assert fleet["bound"]["steps_per_s"] >= fleet["bound"]["serial_learner_steps_per_s"] > 0
