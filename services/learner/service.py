@@ -112,7 +112,7 @@ class LearnerService:
             learner_step=self.updates,
             policy=self.s.policy,
             published_at=time.time(),
-            tensors=policy_state_bytes(self.learner.network),
+            tensors=policy_state_bytes(self.learner.network, self.s.weights_wire),
         )
         payload = encode(weights)
         self.published_at[self.version] = weights.published_at

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import SettingsConfigDict
 
@@ -30,6 +32,10 @@ class LearnerTuning(BaseModel):
         default=512, ge=1, description="transition batches waiting at most; past it they are dropped (and resent)"
     )
     ack_every_s: float = Field(default=0.2, gt=0, description="how often the learner acknowledges persisted batches")
+    weights_wire: Literal["float16", "float32"] = Field(
+        default="float16",
+        description="how published weights travel: float16 halves the bytes (the learner keeps float32)",
+    )
 
 
 class LearnerSettings(LearnerTuning, TrainingEvalGroup, TrainingSettings, ExperimentSettings, ServiceSettings):

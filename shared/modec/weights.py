@@ -37,9 +37,28 @@ class WeightsMismatch(ValueError):
     """Valid weights for another network: keys, shapes or dtypes differ from the actor's."""
 
 
-def policy_state_bytes(actor: nn.Module) -> bytes:
-    """The actor's weights as safetensors bytes: what the learner publishes to actors."""
-    return safetensors.torch.save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
+WIRE_DTYPES = ("float32", "float16")
+"""How floating parameters may travel: as they are, or in half precision (half the bytes)."""
+
+
+def policy_state_bytes(actor: nn.Module, wire: str = "float32") -> bytes:
+    """The actor's weights as safetensors bytes: what the learner publishes to actors.
+
+    ``wire="float16"`` sends float32 parameters in half precision (the learner keeps float32;
+    :func:`load_policy_state` widens them again). Buffers always travel as they are, and so does
+    a parameter that half precision cannot hold (a value beyond 65504 would become infinite).
+    """
+    if wire not in WIRE_DTYPES:
+        raise ValueError(f"weights wire dtype {wire!r}: choose one of {WIRE_DTYPES}")
+    parameters = {name for name, _ in actor.named_parameters()}
+    tensors = {}
+    for name, value in actor.state_dict().items():
+        value = value.detach()
+        if wire == "float16" and name in parameters and value.dtype == torch.float32:
+            half = value.to(torch.float16)
+            value = half if bool(torch.isfinite(half).all()) or not bool(torch.isfinite(value).all()) else value
+        tensors[name] = value.contiguous()
+    return safetensors.torch.save(tensors)
 
 
 def _sane(tensor: torch.Tensor, parameter: bool) -> bool:
@@ -48,7 +67,8 @@ def _sane(tensor: torch.Tensor, parameter: bool) -> bool:
 
 
 def load_policy_state(actor: nn.Module, data: bytes) -> None:
-    """Load ``policy_state_bytes`` output into ``actor``; never unpickles.
+    """Load ``policy_state_bytes`` output into ``actor``; never unpickles. A float32 parameter
+    may arrive in half precision (``wire="float16"``): it is widened as it is copied in.
 
     Raises ValueError naming the first key, shape or dtype that does not match ``actor``.
     """
@@ -62,7 +82,8 @@ def load_policy_state(actor: nn.Module, data: bytes) -> None:
         if name not in loaded:
             raise WeightsMismatch(f"policy weights lack {name!r}")
         got = loaded[name]
-        if got.shape != tensor.shape or got.dtype != tensor.dtype:
+        widened = got.dtype == torch.float16 and tensor.dtype == torch.float32 and name in parameters
+        if got.shape != tensor.shape or (got.dtype != tensor.dtype and not widened):
             raise WeightsMismatch(
                 f"policy weight {name!r} is {got.dtype}{list(got.shape)}, "
                 f"the actor needs {tensor.dtype}{list(tensor.shape)}"

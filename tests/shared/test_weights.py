@@ -5,6 +5,7 @@ from __future__ import annotations
 import pickle
 
 import pytest
+import safetensors.torch
 import torch
 from conftest import TinyActor
 from torch import nn
@@ -136,3 +137,42 @@ def test_a_buffer_may_hold_infinity_but_nothing_may_hold_nan() -> None:
         bad[name].view(-1)[0] = value
         with pytest.raises(ValueError, match=name):
             load_policy_state(network, safetensors.torch.save(bad))
+
+
+def _soft_modular(seed: int):
+    from modec.policies.networks import ModularNetConfig, SoftModularActor
+
+    torch.manual_seed(seed)
+    network = SoftModularActor(49, 4, ModularNetConfig())
+    with torch.no_grad():
+        for p in network.parameters():  # larger than at initialisation, as after training
+            p.normal_(0.0, 0.1)
+    return network
+
+
+def test_half_precision_weights_halve_the_bytes_and_keep_actions_within_1e_2():
+    source, target = _soft_modular(0), _soft_modular(1)
+    half, full = policy_state_bytes(source, "float16"), policy_state_bytes(source)
+    assert len(half) < 0.55 * len(full)
+    load_policy_state(target, half)
+    assert all(p.dtype == torch.float32 for p in target.parameters())  # widened on the actor
+    obs = torch.randn(256, 49, generator=torch.Generator().manual_seed(2))
+    obs[:, 39:] = torch.nn.functional.one_hot(torch.arange(256) % 10, 10).float()
+    with torch.no_grad():
+        want, got = torch.tanh(source(obs)[0]), torch.tanh(target(obs)[0])
+    difference = (want - got).abs().max().item()
+    assert 0.0 < difference < 1e-2  # lossy, but the actions stay within 1e-2 of float32's
+
+
+def test_half_precision_keeps_a_parameter_it_cannot_hold_and_every_buffer_exact():
+    network = TinyActor(OBS_DIM, ACTION_DIM)
+    with torch.no_grad():
+        next(network.parameters()).fill_(1e5)  # beyond float16's 65504
+    network.register_buffer("bound_ms", torch.tensor([1.2345678, float("inf")]))
+    loaded = safetensors.torch.load(policy_state_bytes(network, "float16"))
+    first = next(name for name, _ in network.named_parameters())
+    assert loaded[first].dtype == torch.float32 and loaded["bound_ms"].dtype == torch.float32
+    assert torch.equal(loaded["bound_ms"], network.bound_ms)
+    assert all(t.dtype == torch.float16 for n, t in loaded.items() if n not in (first, "bound_ms"))
+    with pytest.raises(ValueError, match="float16"):
+        policy_state_bytes(network, "bfloat16")
