@@ -32,8 +32,10 @@ class LearnerTuning(BaseModel):
         default=512, ge=1, description="transition batches waiting at most; past it they are dropped (and resent)"
     )
     ack_every_s: float = Field(default=0.2, gt=0, description="how often the learner acknowledges persisted batches")
-    weights_wire: Literal["float16", "float32"] = Field(
-        default="float16",
+    # float32 by default: on loopback float16 did not change how soon weights reach the actors
+    # (p99 48.0 against 47.1 to 50.9 ms), so the exact wire stays the default (issue 9)
+    weights_wire: Literal["float32", "float16"] = Field(
+        default="float32",
         description="how published weights travel: float16 halves the bytes (the learner keeps float32)",
     )
 
