@@ -12,6 +12,7 @@ import logging
 import time
 from collections.abc import Iterable
 
+import numpy as np
 import safetensors
 import safetensors.torch
 import torch
@@ -62,8 +63,12 @@ def policy_state_bytes(actor: nn.Module, wire: str = "float32") -> bytes:
 
 
 def _sane(tensor: torch.Tensor, parameter: bool) -> bool:
-    """No NaN anywhere; no infinity in a parameter (a buffer may hold one: an unbounded latency)."""
-    return bool(torch.isfinite(tensor).all()) if parameter else not bool(torch.isnan(tensor).any())
+    """No NaN anywhere; no infinity in a parameter (a buffer may hold one: an unbounded latency).
+
+    Checked in numpy: on this CPU ``torch.isfinite(t).all()`` over the static network's 24
+    tensors took 2.5 ms of an actor's 3.5 ms weights load, numpy's 0.28 ms (issue 9)."""
+    values = (tensor.float() if tensor.dtype == torch.bfloat16 else tensor).numpy()
+    return bool(np.isfinite(values).all()) if parameter else not bool(np.isnan(values).any())
 
 
 def load_policy_state(actor: nn.Module, data: bytes) -> None:
