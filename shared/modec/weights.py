@@ -57,7 +57,7 @@ def policy_state_bytes(actor: nn.Module, wire: str = "float32") -> bytes:
         value = value.detach()
         if wire == "float16" and name in parameters and value.dtype == torch.float32:
             half = value.to(torch.float16)
-            value = half if bool(torch.isfinite(half).all()) or not bool(torch.isfinite(value).all()) else value
+            value = half if _sane(half, parameter=True) else value  # beyond float16's range: as it is
         tensors[name] = value.contiguous()
     return safetensors.torch.save(tensors)
 

@@ -18,6 +18,7 @@ import torch
 
 from modec.envs import STATE_DIM
 from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN, SoftModularActor
+from modec.sac.learning import sample_action
 
 
 def _silu(x: np.ndarray) -> np.ndarray:
@@ -113,3 +114,23 @@ def tanh_gaussian_action(
         return np.tanh(mean).astype(np.float32, copy=False)
     noise = rng.standard_normal(mean.shape, dtype=np.float32)
     return np.tanh(mean + np.exp(log_std) * noise).astype(np.float32, copy=False)
+
+
+def draw_action(
+    network: torch.nn.Module,
+    forward: SoftModularForward | None,
+    obs: np.ndarray,
+    rng: np.random.Generator,
+    deterministic: bool = False,
+    mask: torch.Tensor | None = None,
+) -> np.ndarray:
+    """The action for one ``obs`` from an acting network ``(obs, mask) -> (mean, log_std)``:
+    through ``forward`` (numpy, noise from ``rng``) where there is one, else through torch
+    (pixel networks; noise from torch's generator). ``mask``: the bool (L, M) modules to run."""
+    if forward is not None:
+        return tanh_gaussian_action(*forward(obs, None if mask is None else mask.numpy()), rng, deterministic)
+    with torch.inference_mode():
+        extra = () if mask is None else (mask,)
+        mean, log_std = network(torch.from_numpy(obs).unsqueeze(0), *extra)
+        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+    return action.squeeze(0).numpy()

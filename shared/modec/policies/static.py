@@ -10,17 +10,15 @@ import time
 from types import MappingProxyType
 
 import numpy as np
-import torch
 
 from modec.devices import ExecutionTrace
 from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
-from modec.policies.inference import SoftModularForward, tanh_gaussian_action
+from modec.policies.inference import SoftModularForward, draw_action
 from modec.policies.networks import ModularNetConfig, SoftModularActor, make_base
 from modec.policies.twins import full_network_units, modular_base_units
 from modec.sac.config import SACConfig
 from modec.sac.learner import SAC_FIGURES, SACLearner
-from modec.sac.learning import sample_action
 from modec.transitions import Column, TransitionSpec
 
 
@@ -48,13 +46,7 @@ class StaticPolicy:
 
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
         start = time.perf_counter()
-        if self.forward is not None:
-            action = tanh_gaussian_action(*self.forward(obs), self.rng, deterministic)
-        else:
-            with torch.inference_mode():
-                mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0))
-                action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
-            action = action.squeeze(0).numpy()
+        action = draw_action(self.network, self.forward, obs, self.rng, deterministic)
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
         return PolicyOutput(action=action, trace=trace, executed=self._executed)

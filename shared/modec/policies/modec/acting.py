@@ -19,12 +19,11 @@ import torch
 from modec.costs import Unit, UnitCatalog, catalog, linear
 from modec.devices import ExecutionTrace
 from modec.policies.base import EnvSpec, PolicyOutput
-from modec.policies.inference import SoftModularForward, tanh_gaussian_action
+from modec.policies.inference import SoftModularForward, draw_action
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import ModecNetwork, layer_counts
 from modec.policies.networks import ModularNetConfig, SoftModularActor
 from modec.policies.twins import adapter_unit, modular_base_units, module_unit, selector_unit
-from modec.sac.learning import sample_action
 
 
 def cpu_selector_unit(obs_dim: int, config: ModularNetConfig, hidden: int) -> Unit:
@@ -87,11 +86,7 @@ class ModecPolicy:
             choice = int(self.rng.integers(0, len(ks)))
         t2 = time.perf_counter()
         mask = masks[choice].reshape(cfg.layers, cfg.modules)
-        if self.forward is not None:
-            action = tanh_gaussian_action(*self.forward(obs, mask.numpy()), self.noise, deterministic)
-        else:
-            mean, log_std = self.network.base(x, mask)
-            action = (torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]).squeeze(0).numpy()
+        action = draw_action(self.network.base, self.forward, obs, self.noise, deterministic, mask)
         t3 = time.perf_counter()
         counts = mask.sum(1).tolist()
         base = {**self._fixed, **{module_unit(layer): int(n) for layer, n in enumerate(counts)}}
