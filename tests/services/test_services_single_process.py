@@ -256,8 +256,9 @@ def test_broken_first_weights_are_dropped_not_fatal(tmp_path: Path) -> None:
 
 
 def test_learner_clamps_a_wild_progress_report(tmp_path: Path) -> None:
+    from modec.wire import examples
     from modec.wire.codec import decode, encode
-    from modec.wire.models import ActorStats, Credits
+    from modec.wire.models import Credits
 
     bus = MemoryBus()
     service = learner(tmp_path, bus)
@@ -265,19 +266,7 @@ def test_learner_clamps_a_wild_progress_report(tmp_path: Path) -> None:
     stats_sub = service.transport.subscribe(service.keys.actor_stats_all())
     credits_sub = transport.subscribe(service.keys.credits("orin-0"))
     for env_step in (0, 2**52):  # the second report claims far more steps than were granted
-        stats = ActorStats(
-            actor_id="orin-0",
-            incarnation="i1",
-            device="orin",
-            env_step=env_step,
-            target_env_steps=10,
-            episodes=0,
-            transitions_sent=0,
-            deadline_misses=0,
-            budget_default_steps=0,
-            policy_version=0,
-            success_rate=0.0,
-        )
+        stats = examples.actor_stats("orin-0", env_step, incarnation="i1", target_env_steps=10, success_rate=0.0)
         transport.put(service.keys.actor_stats("orin-0"), encode(stats))
         service._take_stats(stats_sub)
         service._grant()
