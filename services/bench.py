@@ -24,10 +24,11 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from modec.devices import get_profile
@@ -63,16 +64,32 @@ class BenchSettings(CommandSettings):
     raw_steps: int = Field(default=3000, ge=100, description="steps of each single-process measurement")
     rounds: int = Field(default=2, ge=1, description="rounds of the raw and SAC measurements (fastest kept)")
     devices: list[DeviceName] = Field(
-        default=["nano", "xavier", "orin"], description="the fleet's actors, one per entry (modec up's default)"
+        default=["nano", "xavier", "orin"],
+        min_length=1,
+        description="the fleet's actors, one per entry (modec up's default)",
     )
     fleet_steps: int = Field(default=6000, ge=100, description="env steps per actor in the fleet measurement")
     sac_preset: SacPreset = Field(default="small", description="SAC preset (batch size, replay ratio) of the fleet")
     sac_seconds: float = Field(default=3.0, gt=0, description="how long to time each SAC configuration")
-    sac_batches: list[int] = Field(default=[60, 128, 256], description="batch sizes of the SAC comparison")
+    sac_batches: list[Annotated[int, Field(ge=1)]] = Field(
+        default=[60, 128, 256], min_length=1, description="batch sizes of the SAC comparison"
+    )
     sb3_python: str | None = Field(
         default=None, description="a Python with stable-baselines3 (a scratch venv): time its update beside ours"
     )
     seed: int = Field(default=0, ge=0, description="seed")
+
+    @field_validator("sb3_python")
+    @classmethod
+    def _runnable(cls, value: str | None) -> str | None:
+        if value is not None and not (shutil.which(value) or os.access(value, os.X_OK)):
+            raise ValueError(
+                f"{value!r} is not a Python this machine can run; make a scratch venv with "
+                "'python3 -m venv /tmp/sb3-venv && /tmp/sb3-venv/bin/pip install torch==2.13.0 stable-baselines3' "
+                "and give --sb3-python /tmp/sb3-venv/bin/python"
+            )
+        return value
+
     transition_batch: int = Field(default=64, ge=1, description="transitions per message in the transport benchmark")
     transport_messages: int = Field(default=5000, ge=100, description="messages in the flat-out transport run")
     transport_rate_hz: float = Field(default=500.0, gt=0, description="message rate of the paced transport run")
