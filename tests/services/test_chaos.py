@@ -52,7 +52,8 @@ def check_nothing_lost(summary: dict) -> None:
 
 
 def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_path: Path) -> None:
-    steps = 2000
+    # long enough that the run outlasts the last kill (22 s) and its restart at this fleet's speed
+    steps = 3000
     summary, done = up(
         tmp_path,
         "--devices",
@@ -61,6 +62,8 @@ def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_p
         str(steps),
         "--chaos",
         "kill:xavier-0@10,kill:learner@16,kill:budget@22",
+        "--sac.buffer-size",
+        "10000",  # every transition stays in the replay (tiny's 5000 would overwrite some)
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert summary["status"] == "finished"
