@@ -649,6 +649,8 @@ class Harness:
 
         def dealt_with(r: Receiver, counted0: int, kept0: int) -> int:
             counted = r.counted() - counted0 if r.counted else self.lines.count(phase.name, r.thread)
+            # a receiver counts a drop, then logs it: a drop counted is dealt with once its line is in too
+            counted = min(counted, self.lines.count(phase.name, r.thread))
             return counted + r.kept() - kept0
 
         if phase.sentinel is not None:
