@@ -22,6 +22,7 @@ from services.actor.evaluate import EvalActorSettings, EvaluatorSettings
 from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
+from services.encoders import EncoderReportSettings, EncoderTrainSettings, FramesSettings
 from services.eval import EvalSettings
 from services.fuzz import FuzzSettings
 from services.learner.settings import LearnerSettings
@@ -64,6 +65,24 @@ def _fuzz(loaded: Loaded) -> int:
     from services.fuzz import run_fuzz
 
     return run_fuzz(loaded.settings)
+
+
+def _frames(loaded: Loaded) -> int:
+    from services.encoders import run_frames
+
+    return run_frames(loaded.settings)
+
+
+def _encoders_train(loaded: Loaded) -> int:
+    from services.encoders import run_train
+
+    return run_train(loaded.settings)
+
+
+def _encoders_report(loaded: Loaded) -> int:
+    from services.encoders import run_report
+
+    return run_report(loaded.settings)
 
 
 def _eval(loaded: Loaded) -> int:
@@ -124,7 +143,14 @@ COMMANDS: dict[str, Command] = {
     "eval": Command(EvalSettings, _eval, "evaluate trained runs on a grid of devices x constraints x seeds"),
     "eval-actor": Command(EvalActorSettings, _eval_actor, "one evaluation actor (modec eval starts these)"),
     "evaluator": Command(EvaluatorSettings, _evaluator, "the evaluator of a training run (modec up starts it)"),
+    "frames": Command(FramesSettings, _frames, "mine Meta-World frames for the image encoders (seed 002)"),
+    "encoders train": Command(EncoderTrainSettings, _encoders_train, "train one image encoder on mined frames"),
+    "encoders report": Command(
+        EncoderReportSettings, _encoders_report, "tables, reconstructions and latency of encoders"
+    ),
 }
+GROUPS = {name.split()[0] for name in COMMANDS if " " in name}
+"""Commands of two words (``modec encoders train NAME``)."""
 SETTINGS = {name: command.settings for name, command in COMMANDS.items()}
 
 
@@ -149,12 +175,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(usage())
         return 0
-    command = COMMANDS.get(args[0])
+    words = 2 if args[0] in GROUPS and len(args) > 1 else 1
+    name = " ".join(args[:words])
+    command = COMMANDS.get(name)
     if command is None:
-        print(f"modec: unknown command {args[0]!r}\n\n{usage()}", file=sys.stderr)
+        print(f"modec: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     try:
-        loaded = load(command.settings, args[1:], prog=f"modec {args[0]}")
+        loaded = load(command.settings, args[words:], prog=f"modec {name}")
         return command.run(loaded)
     except BadSettings as exc:
         for path, message, source in exc.problems:

@@ -40,6 +40,9 @@ class Telemetry(Protocol):
     ) -> None:
         """Many values of one metric at once (cheap per step); ``wall_times`` in unix seconds."""
 
+    def image(self, path: str, pixels: np.ndarray, times: Mapping[str, int]) -> None:
+        """An RGB image (H, W, 3) uint8 at the given timeline positions (reconstructions, frames)."""
+
     def style(self, styles: Mapping[str, Style]) -> None:
         """Name, colour and kind (line or points) of each series, logged once."""
 
@@ -87,6 +90,12 @@ class RerunTelemetry:
             path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
         )
 
+    def image(self, path: str, pixels: np.ndarray, times: Mapping[str, int]) -> None:
+        for timeline, position in times.items():
+            self.rec.set_time(timeline, sequence=int(position))
+        self.rec.set_time(WALL_TIME, timestamp=time.time())
+        self.rec.log(path, self._rr.Image(np.ascontiguousarray(pixels)))
+
     def style(self, styles: Mapping[str, Style]) -> None:
         rr = self._rr
         for path, style in styles.items():
@@ -111,6 +120,7 @@ class RecordingTelemetry:
 
     def __init__(self) -> None:
         self.series: dict[str, list[tuple[dict[str, int], float]]] = defaultdict(list)
+        self.images: dict[str, list[tuple[dict[str, int], np.ndarray]]] = defaultdict(list)
         self.styles: dict[str, Style] = {}
         self.tabs: list[Tab] = []
         self.closed = False
@@ -128,6 +138,9 @@ class RecordingTelemetry:
     ) -> None:
         for step, value in zip(steps, values, strict=True):
             self.series[path].append(({timeline: int(step)}, float(value)))
+
+    def image(self, path: str, pixels: np.ndarray, times: Mapping[str, int]) -> None:
+        self.images[path].append((dict(times), np.array(pixels)))
 
     def style(self, styles: Mapping[str, Style]) -> None:
         self.styles.update(styles)

@@ -14,7 +14,7 @@ MODEC = [sys.executable, "-m", "services.cli"]
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_every_command_has_help(command: str) -> None:
-    result = subprocess.run([*MODEC, command, "--help"], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([*MODEC, *command.split(), "--help"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert f"usage: modec {command}" in result.stdout
 
@@ -41,6 +41,17 @@ def test_top_level_help_lists_every_command() -> None:
         (["actor", "--actor-id", "x y"], "actor_id 'x y'"),
         (["learner", "--zenoh.mode", "bogus"], "bad setting 'zenoh.mode'"),
         (["budget", "--budget-presets", '{"orin": "nope"}'], "unknown budget spec 'nope'"),
+        (["frames", "--every", "0"], "bad setting 'every'"),
+        (["frames", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
+        (["encoders", "train", "pca"], "bad setting 'name'"),
+        (["encoders", "train", "vae", "--encoder-preset", "huge"], "unknown encoder preset 'huge'"),
+        (
+            ["encoders", "train", "vae", "--encoder.image-size", "40"],
+            "encoder.image_size = 40: must be a multiple of 16",
+        ),
+        (["encoders", "train", "vae", "--frames", "/nonexistent"], "is not a frame set"),
+        (["encoders", "report", "--encoders", "/nonexistent"], "holds no encoder checkpoint"),
+        (["encoders"], "unknown command 'encoders'"),
     ],
 )
 def test_bad_settings_stop_the_start_with_a_message(

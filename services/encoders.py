@@ -1,0 +1,167 @@
+"""``modec frames`` and ``modec encoders train NAME | report``: seed 002's offline encoders.
+
+``modec frames`` mines a frame set from Meta-World (:mod:`modec.encoders.frames`);
+``modec encoders train NAME`` trains one encoder on it (:mod:`modec.encoders.training`), writing
+``<out>/<NAME>.safetensors``, ``<out>/<NAME>.json`` and the Rerun recording
+``<out>/<NAME>.rrd``; ``modec encoders report`` tabulates every checkpoint of a folder
+(:mod:`modec.encoders.report`).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import ClassVar
+
+from pydantic import Field, model_validator
+from pydantic_settings import CliPositionalArg, SettingsConfigDict
+
+from modec.encoders.config import EncoderConfig, EncoderName
+from modec.progress import ProgressBar
+from modec.runtime import configure_logging
+from modec.settings import CommandSettings, TaskSet, _lay_over_preset
+
+log = logging.getLogger("modec.encoders")
+
+
+class FramesSettings(CommandSettings):
+    """Mine frames from Meta-World for the encoders: scripted experts and random play."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_FRAMES_")
+
+    out: Path = Field(default=Path("runs/frames"), description="folder the frame set is written to (must be new)")
+    frames: int = Field(default=14_235, ge=2, description="frames in all (the seed's 14,235)")
+    image_size: int = Field(default=64, ge=16, description="frame side in px: the actors' render size (seed: 128)")
+    tasks: TaskSet = Field(default="seed10", description="tasks to play, round-robin over episodes")
+    episode_steps: int = Field(default=150, ge=1, le=500, description="steps per episode")
+    every: int = Field(default=3, ge=1, description="keep a frame every this many steps")
+    expert_share: float = Field(default=2 / 3, ge=0, le=1, description="share of episodes the scripted expert plays")
+    expert_noise: float = Field(default=0.3, ge=0, description="std of the Gaussian noise on the expert's actions")
+    val_share: float = Field(default=0.3, gt=0, lt=1, description="share of frames held out (whole episodes)")
+    seed: int = Field(default=0, ge=0, description="seed of goals, players, noise and the split")
+    workers: int = Field(default=2, ge=1, description="mining processes (one renderer each)")
+    log_level: str = Field(default="INFO", description="logging level")
+
+
+class EncoderTrainSettings(CommandSettings):
+    """Train one encoder on a frame set; checkpoint as safetensors, losses to Rerun."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_ENCODERS_")
+    PRESET_GROUPS: ClassVar[dict[str, str]] = {"encoder": "encoder_preset"}
+
+    name: CliPositionalArg[EncoderName] = Field(description="the encoder to train")
+    frames: Path = Field(default=Path("runs/frames"), description="frame set folder (written by modec frames)")
+    out: Path = Field(default=Path("runs/encoders"), description="folder for NAME.safetensors, NAME.json, NAME.rrd")
+    encoder_preset: str = Field(
+        default="small", description="encoder preset, the starting point of --encoder.*: small, seed"
+    )
+    encoder: EncoderConfig = Field(
+        default_factory=EncoderConfig, description="encoder settings (defaults: the preset's)"
+    )
+    seed: int = Field(default=0, ge=0, description="seed of initialisation, minibatches and noise")
+    threads: int = Field(default=2, ge=1, description="torch CPU threads")
+    max_minutes: float | None = Field(
+        default=None, gt=0, description="stop training after this long (saved as it stands)"
+    )
+    rerun: bool = Field(default=True, description="write the Rerun recording NAME.rrd beside the checkpoint")
+    rerun_url: str | None = Field(default=None, description="stream to a Rerun viewer at this URL instead")
+    log_level: str = Field(default="INFO", description="logging level")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset_under_overrides(cls, data: object) -> object:
+        return _lay_over_preset(data, "encoder", "encoder_preset", EncoderConfig, "small")
+
+
+class EncoderReportSettings(CommandSettings):
+    """Tables 1 and 2 on our frames, reconstructions as PNG, encoder latency per device."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_ENCODERS_")
+
+    encoders: Path = Field(default=Path("runs/encoders"), description="folder of checkpoints (modec encoders train)")
+    frames: Path = Field(default=Path("runs/frames"), description="frame set whose held-out frames are reconstructed")
+    out: Path | None = Field(default=None, description="report folder; none: <encoders>/report")
+    log_level: str = Field(default="INFO", description="logging level")
+
+
+def run_frames(s: FramesSettings) -> int:
+    from modec.encoders.frames import MiningPlan, mine, task_names
+
+    configure_logging(s.log_level)
+    plan = MiningPlan(
+        tasks=task_names(s.tasks),
+        frames=s.frames,
+        image_size=s.image_size,
+        episode_steps=s.episode_steps,
+        every=s.every,
+        expert_share=s.expert_share,
+        expert_noise=s.expert_noise,
+        val_share=s.val_share,
+        seed=s.seed,
+    )
+    bar = ProgressBar(s.frames, "frames")
+    manifest = mine(plan, s.out, workers=s.workers, progress=lambda done, total: bar.update(done))
+    bar.close()
+    print(
+        f"{manifest['frames']} frames ({manifest['splits']['train']} train, {manifest['splits']['val']} val) at "
+        f"{manifest['image_size']} px in {len(manifest['shards'])} shards: {s.out}"
+    )
+    return 0
+
+
+def run_train(s: EncoderTrainSettings) -> int:
+    import torch
+
+    from modec.encoders.frames import FrameSet
+    from modec.encoders.training import train_encoder
+    from modec.telemetry import RecordingTelemetry, RerunTelemetry
+
+    configure_logging(s.log_level)
+    torch.set_num_threads(s.threads)
+    frames = FrameSet.load(s.frames)
+    s.out.mkdir(parents=True, exist_ok=True)
+    if s.rerun or s.rerun_url:
+        telemetry = RerunTelemetry(f"encoder-{s.name}-{s.seed}", rrd_path=s.out / f"{s.name}.rrd", url=s.rerun_url)
+    else:
+        telemetry = RecordingTelemetry()
+    bar: ProgressBar | None = None
+
+    def progress(step: int, total: int, note: str) -> None:
+        nonlocal bar
+        bar = bar or ProgressBar(total, s.name)
+        bar.update(step, note)
+
+    try:
+        summary = train_encoder(
+            s.name,
+            s.encoder,
+            frames,
+            s.out,
+            seed=s.seed,
+            telemetry=telemetry,
+            max_seconds=None if s.max_minutes is None else 60.0 * s.max_minutes,
+            progress=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+        telemetry.close()
+    fall = 1.0 - summary["val_loss"] / summary["val_loss_start"]
+    print(
+        f"{s.name}: {summary['epochs']} epochs in {summary['wall_s']:.0f} s, validation loss "
+        f"{summary['val_loss_start']:.4g} -> {summary['val_loss']:.4g} ({fall:.0%} lower); "
+        f"{summary['parameters']['total']:,} parameters ({summary['parameters']['on_device']:,} on the device): "
+        f"{s.out / (s.name + '.safetensors')}"
+    )
+    return 0
+
+
+def run_report(s: EncoderReportSettings) -> int:
+    from modec.encoders.report import write_report
+
+    configure_logging(s.log_level)
+    out = s.out or s.encoders / "report"
+    report = write_report(s.encoders, s.frames, out)
+    print(report["markdown"])
+    print(f"written: {out / 'report.md'}, {out / 'report.json'} and {len(report['pngs'])} PNGs")
+    return 0

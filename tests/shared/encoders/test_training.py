@@ -1,0 +1,120 @@
+"""Every encoder learns on real frames: its validation loss falls by at least 20% within 30 s
+(simclr-resnet50 excepted, see its test); checkpoints round-trip; the report is written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from modec.encoders import EncoderConfig, make_model
+from modec.encoders.checkpoint import load_checkpoint, read_metadata
+from modec.encoders.frames import FrameSet
+from modec.encoders.training import as_float, train_encoder
+from modec.errors import ConfigError
+from modec.telemetry import RecordingTelemetry
+
+BUDGET_S = 30.0
+# the tiny preset these tests train: 16 px frames, small batches; epochs enough that the
+# autoencoders' later phases (VCAE's flow) run within the budget too
+TINY = {"image_size": 16, "latent_size": 16, "batch_size": 32, "epochs": 1000, "flow_epochs": 3, "crop_scale_min": 0.9}
+EPOCHS = {"vcae-maf": 12}
+
+
+def trained(name: str, frame_set: FrameSet, out: Path) -> tuple[dict, RecordingTelemetry]:
+    """Trained until its validation loss is a fifth down (once its last phase has begun), or 30 s."""
+    torch.set_num_threads(2)
+    config = EncoderConfig(**{**TINY, "epochs": EPOCHS.get(name, TINY["epochs"])})
+    telemetry = RecordingTelemetry()
+    last_phase = make_model(name, config).PHASES[-1]
+
+    def fallen(history: list[dict]) -> bool:
+        return (
+            history[-1]["phase"] == last_phase and history[-1]["val"]["val_loss"] <= 0.8 * history[0]["val"]["val_loss"]
+        )
+
+    summary = train_encoder(
+        name, config, frame_set, out, seed=0, telemetry=telemetry, max_seconds=BUDGET_S, stop=fallen
+    )
+    return summary, telemetry
+
+
+@pytest.mark.parametrize("name", ["vae", "beta-vae", "aae", "wae-mmd", "vcae-maf", "jigsaw-vae", "simclr-resnet18"])
+def test_validation_loss_falls_by_a_fifth_within_30_s(name: str, frame_set: FrameSet, tmp_path: Path) -> None:
+    summary, telemetry = trained(name, frame_set, tmp_path)
+    assert summary["wall_s"] < BUDGET_S + 15  # the last epoch's validation comes after the budget
+    assert summary["val_loss"] <= 0.8 * summary["val_loss_start"], summary["history"][-1]
+    # what the user sees: losses and reconstructions in the recording, history and checkpoint on disk
+    assert telemetry.series[f"encoders/{name}/val/val_loss"]
+    assert any(path.startswith(f"encoders/{name}/train/") for path in telemetry.series)
+    assert bool(telemetry.images) == (not name.startswith("simclr"))
+    written = json.loads((tmp_path / f"{name}.json").read_text())
+    assert written["val_loss"] == summary["val_loss"] and written["history"][0]["phase"] == "start"
+    if name == "vcae-maf":  # its flow was trained after the autoencoder, and learned
+        flow = [h for h in summary["history"] if h["phase"] == "flow"]
+        assert flow and flow[-1]["val"]["flow_nll"] < summary["history"][0]["val"]["flow_nll"]
+
+
+def test_simclr_resnet50_learns_but_slower_than_30_s_allow_here(frame_set: FrameSet, tmp_path: Path) -> None:
+    """ResNet-50 from scratch takes about 330 ms a step here (16 px, 64 views): in 30 s its held-out
+    NT-Xent falls 2 to 9% (measured), not the 20% of the others. Held to falling at all."""
+    summary, _ = trained("simclr-resnet50", frame_set, tmp_path)
+    assert summary["val_loss"] < summary["val_loss_start"]
+
+
+def test_a_checkpoint_holds_what_the_actor_needs_and_encodes_as_trained(frame_set: FrameSet, tmp_path: Path) -> None:
+    config = EncoderConfig(**{**TINY, "epochs": 2})
+    train_encoder("wae-mmd", config, frame_set, tmp_path, seed=0)
+    path = tmp_path / "wae-mmd.safetensors"
+    meta = read_metadata(path)
+    assert (meta["name"], meta["latent_size"], meta["image_size"]) == ("wae-mmd", 16, 16)
+    assert meta["config"] == config and meta["info"]["epochs"] == 2
+    model, _ = load_checkpoint(path)
+    x = as_float(frame_set.val[:4])
+    again, _ = load_checkpoint(path)
+    assert torch.equal(model.encode(x), again.encode(x)) and not model.training
+
+
+def test_a_file_that_is_not_an_encoder_checkpoint_is_named(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    other = tmp_path / "weights.safetensors"
+    save_file({"w": torch.zeros(2)}, str(other))
+    with pytest.raises(ConfigError, match="not a modec encoder checkpoint"):
+        read_metadata(other)
+    (tmp_path / "junk.safetensors").write_bytes(b"not safetensors")
+    with pytest.raises(ConfigError, match="not a safetensors file"):
+        read_metadata(tmp_path / "junk.safetensors")
+    with pytest.raises(ConfigError, match="does not exist"):
+        read_metadata(tmp_path / "none.safetensors")
+
+
+def test_frames_of_another_size_stop_the_training_with_the_fix(frame_set: FrameSet, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="modec frames --image-size 64"):
+        train_encoder("vae", EncoderConfig(image_size=64), frame_set, tmp_path)
+    big_batch = EncoderConfig(**{**TINY, "batch_size": len(frame_set.train) + 1})
+    with pytest.raises(ConfigError, match="batch_size"):
+        train_encoder("vae", big_batch, frame_set, tmp_path)
+
+
+def test_the_report_tabulates_every_checkpoint_and_writes_pngs(frame_set: FrameSet, mined, tmp_path: Path) -> None:
+    from modec.encoders.report import write_report
+
+    for name in ("vae", "simclr-resnet18"):
+        train_encoder(name, EncoderConfig(**{**TINY, "epochs": 1}), frame_set, tmp_path / "enc", seed=0)
+    report = write_report(tmp_path / "enc", mined[0], tmp_path / "report")
+    names = [r["name"] for r in report["rows"]]
+    assert names == ["vae", "simclr-resnet18"]
+    vae, simclr = report["rows"]
+    assert simclr["latency_ms"]["orin"] > vae["latency_ms"]["orin"] > 0  # a ResNet-18 costs more than 4 convs
+    assert vae["latency_ms"]["nano"] == pytest.approx(3 * vae["latency_ms"]["orin"])
+    assert vae["obs_bytes"]["pixels"] == 3 * 16 * 16 + 4 and vae["obs_bytes"]["latent"] == 4 * 16 + 4 * 4
+    assert "| vae |" in report["markdown"] and (tmp_path / "report" / "report.md").is_file()
+    import matplotlib.pyplot as plt
+
+    grid = plt.imread(tmp_path / "report" / "recon-vae.png")
+    assert grid.shape[:2] == (32, 8 * 16)
+    assert np.asarray(plt.imread(tmp_path / "report" / "reconstructions.png")).std() > 0
