@@ -114,7 +114,7 @@ def acting_weights(run: Path, which: str) -> tuple[LearnerSettings, bytes, int]:
     if meta.get("kind") == "acting":  # learner/best: the evaluated acting network alone
         return settings, safetensors.torch.save(tensors), int(meta["version"])
     builder = get_builder(settings.policy).configure(settings)
-    env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+    env = EnvSpec.of_settings(settings)
     learner = builder.make_learner(env, settings.net, settings.sac, settings.seed)
     learner.load_state_dict(unflatten_state(tensors, meta["learner"]))
     return settings, policy_state_bytes(learner.network), int(meta["version"])
@@ -172,6 +172,7 @@ def run_eval(s: EvalSettings) -> int:
                     policy=settings.policy,
                     tasks=settings.tasks,
                     obs=settings.obs,
+                    encoder=settings.encoder,
                     visit=visit,
                     net=settings.net,
                     **settings.policy_settings(),

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from modec.budget_client import BudgetClient
 from modec.devices import COMPONENTS, get_profile
+from modec.encoders.frozen import encoding_ms, observation_env
 from modec.envs import MultiTaskEnv, resolve_tasks
 from modec.errors import ConfigError, TransportError
 from modec.keys import Keys
@@ -57,7 +58,7 @@ def evaluation_env(settings: ActorSettings, task_ids: list[int], seed: int) -> M
         image_size=settings.net.image_size,
     )
     env.build_all()
-    return env
+    return observation_env(env, settings.encoder)
 
 
 class EvalCell(BaseModel):
@@ -91,7 +92,7 @@ class EvalActorService:
             raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
         self.task_ids = [self.task_names.index(t) for t in visit]
         self.episodes = settings.episodes or len(self.task_ids)  # per cell and seed: as set, or one per task
-        self.env_spec = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+        self.env_spec = EnvSpec.of_settings(settings)
         self.builder = get_builder(settings.policy).configure(settings)
         self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
         self.weights = WeightsApplier(self.policy.network)
@@ -112,7 +113,10 @@ class EvalActorService:
         env = evaluation_env(self.s, visit_order(self.task_ids, cell.seed, self.episodes), EVAL_SEED_OFFSET + cell.seed)
         rollout = Rollout(env, self.policy, self.device, seed=EVAL_SEED_OFFSET + cell.seed, deterministic=True)
         full = full_latency_ms(self.policy, self.device, rollout.obs, np.random.default_rng(0))
-        smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units)
+        full += encoding_ms(env, self.device)
+        smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units) + encoding_ms(
+            env, self.device
+        )
         budget = BudgetClient(self.transport, self.keys, cell.stream, self.s.device, full, default_ms=full)
         if not budget.prefetch(wait_s=10.0):
             raise TransportError(f"no constraints for {cell.stream} from the budget service")
@@ -196,11 +200,12 @@ class EvaluatorService:
         self.task_names = resolve_tasks(settings.tasks)
         self.env = self._fresh_env()
         builder = get_builder(settings.policy).configure(settings)
-        env_spec = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+        env_spec = EnvSpec.of_settings(settings)
         self.policy = builder.make_policy(env_spec, settings.net, settings.device, settings.seed)
         # the full network's latency does not depend on what it sees: a blank observation leaves the env unused
         blank = np.zeros(self.env.obs_dim, dtype=np.uint8 if self.env.pixels else np.float32)
         full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))
+        full += encoding_ms(self.env, self.device)
         self.budget = BudgetClient(transport, self.keys, settings.actor_id, settings.device, full, default_ms=full)
         self._env_used = False
         self.reports = 0

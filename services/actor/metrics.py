@@ -26,6 +26,8 @@ class ActorMetrics:
         self._recent_misses: deque[bool] = deque(maxlen=MISS_RATE_WINDOW)
         # bounded whatever the run's length: a sample of every step's latency, the newest versions
         self.total_latency_ms = Reservoir(100_000)
+        self.component_sums: dict[str, float] = dict.fromkeys(COMPONENTS, 0.0)
+        self.decisions = 0
         self.weight_apply_ms: Recent[int, float] = Recent(1000)  # pushed version -> publish-to-apply delay
         self.weight_applied_at: Recent[int, float] = Recent(1000)  # pushed version -> unix time applied
 
@@ -50,6 +52,9 @@ class ActorMetrics:
         self._add("miss_rate", r.env_step, sum(self._recent_misses) / len(self._recent_misses), now)
         self._add("executed_fraction", r.env_step, r.executed_fraction, now)
         self.total_latency_ms.add(r.latency.total_ms)
+        for component in COMPONENTS:
+            self.component_sums[component] += latency[component]
+        self.decisions += 1
 
     def episode_end(self, env_step: int, episode_return: float, success: bool) -> None:
         now = time.time()
@@ -70,6 +75,10 @@ class ActorMetrics:
         for path, (steps, values, times) in self._columns.items():
             self.telemetry.columns(path, "env_step", steps, values, times)
         self._columns.clear()
+
+    def component_means(self) -> dict[str, float]:
+        """Mean charged latency of each component over every decision, ms."""
+        return {c: round(total / max(1, self.decisions), 4) for c, total in self.component_sums.items()}
 
     def latency_percentiles(self) -> dict[str, float]:
         if not len(self.total_latency_ms):

@@ -14,6 +14,7 @@ import torch
 from modec.batching import TransitionBatcher
 from modec.budget_client import BudgetClient
 from modec.devices import COMPONENTS, DeviceProfile, get_profile
+from modec.encoders.frozen import encoding_ms, observation_env
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
 from modec.errors import TransportError
 from modec.keys import Keys
@@ -64,6 +65,7 @@ class ActorService:
             image_size=settings.net.image_size,
         )
         self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
+        self.env = observation_env(self.env, settings.encoder)  # --encoder: the policy sees latents
         self.device = get_profile(settings.device)
         builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec.of_env(self.env)
@@ -71,6 +73,7 @@ class ActorService:
         self.weights = WeightsApplier(self.policy.network)
         self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
         self.full_latency_ms = full_latency_ms(self.policy, self.device, self.rollout.obs, np.random.default_rng(0))
+        self.full_latency_ms += encoding_ms(self.env, self.device)
         self.budget = BudgetClient(
             transport,
             self.keys,
@@ -99,6 +102,7 @@ class ActorService:
         self.part = PartFile(None)  # run_process sets the real one
         self.granted = 0
         self.transitions_sent = 0
+        self.transition_bytes_sent = 0  # encoded batches, first sends only
         self.deadline_misses = 0
         self.rejected = 0
         self.credit_wait_s = 0.0
@@ -192,6 +196,7 @@ class ActorService:
             if not self.transitions_sent:
                 log.info("actor %s sent its first %d transitions", self.s.actor_id, batch.size)
             self.transitions_sent += batch.size
+            self.transition_bytes_sent += len(payload)
 
     def _resend_if_due(self) -> None:
         if self.outbox.due() and not self._learner_down():
@@ -337,6 +342,11 @@ class ActorService:
             "latency_ms": self.metrics.latency_percentiles(),
             "full_network_latency_ms": round(self.full_latency_ms, 4),
             "latency_components": list(COMPONENTS),
+            "latency_mean_ms": self.metrics.component_means(),
+            "obs": "latent" if self.s.encoder is not None else self.s.obs,
+            "encoder": None if self.s.encoder is None else str(self.s.encoder),
+            "obs_dim": self.env.obs_dim,
+            "bytes_per_transition": round(self.transition_bytes_sent / max(1, self.transitions_sent), 1),
             "weight_versions_applied": self.weights.applied,
             "final_policy_version": self.policy_version,
             "weight_apply_delay_ms": {

@@ -54,7 +54,7 @@ class LearnerService:
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed)
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
-        self.env = EnvSpec.of_tasks(settings.tasks, settings.obs, settings.net.image_size)
+        self.env = EnvSpec.of_settings(settings)
         self.builder = builder = get_builder(settings.policy).configure(settings)
         self.figures = run_figures(settings.policy)
         telemetry.style(learner_styles(self.figures))

@@ -101,6 +101,15 @@ class LatencyBreakdown:
     def total_ms(self) -> float:
         return self.encoder_ms + self.selection_ms + self.adapter_ms + self.base_ms
 
+    def __add__(self, other: LatencyBreakdown) -> LatencyBreakdown:
+        """Two charges of one decision (the frame's encoding and the policy), component by component."""
+        return LatencyBreakdown(
+            self.encoder_ms + other.encoder_ms,
+            self.selection_ms + other.selection_ms,
+            self.adapter_ms + other.adapter_ms,
+            self.base_ms + other.base_ms,
+        )
+
     def as_dict(self) -> dict[str, float]:
         return {
             "encoder": self.encoder_ms,

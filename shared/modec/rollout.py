@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from modec.devices import DeviceProfile, LatencyBreakdown, apply_deadline
-from modec.envs import MultiTaskEnv
+from modec.envs import MultiTaskEnv  # or an EncodedEnv (modec.encoders.frozen), which charges its encoding
 from modec.policies import ActingPolicy
 
 
@@ -71,6 +71,9 @@ class Rollout:
         self.episode_started = False
         decision = self.policy.act(self.obs, constraint_ms, deterministic=self.deterministic)
         latency = self.device.charge(decision.trace, self.rng)
+        encoding = getattr(self.env, "encoding_trace", None)  # a frozen encoder made this obs (--encoder)
+        if encoding is not None:
+            latency = self.device.charge(encoding, self.rng) + latency
         action, missed = apply_deadline(decision.action, self.previous_action, latency.total_ms, constraint_ms)
         task_id = self.env.task_id
         result = self.env.step(action)

@@ -229,6 +229,13 @@ class ExperimentSettings(BaseModel):
         default="state", description="observation: the 39-d state, or the corner camera at --net.image-size px"
     )
     net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
+    encoder: Path | None = Field(
+        default=None,
+        description=(
+            "checkpoint of modec encoders train: with --obs pixels the actors run it frozen on their frames "
+            "(charged as the encoder latency) and the policy learns from its latent"
+        ),
+    )
     modec_preset: str = Field(
         default="small",
         description=f"modec policy preset, the starting point of --modec.*: {', '.join(MODEC_PRESETS)}",
@@ -258,6 +265,14 @@ class ExperimentSettings(BaseModel):
         ):
             data = _lay_over_preset(data, group, f"{group}_preset", model, "small")
         return data
+
+    @model_validator(mode="after")
+    def _encoder_fits(self) -> Any:
+        if self.encoder is not None:
+            from modec.encoders.frozen import check_encoder
+
+            check_encoder(self.encoder, self.obs, self.net.image_size)
+        return self
 
     def policy_settings(self) -> dict[str, Any]:
         """Every policy's preset and settings, as these settings hold them (to pass on whole)."""

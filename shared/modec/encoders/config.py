@@ -63,7 +63,7 @@ class EncoderConfig(BaseModel):
     conv_channels: tuple[int, ...] = Field((32, 32, 64, 64), description="autoencoder: the 4 convs' channels")
     fc_hidden: tuple[int, ...] = Field((192, 128), description="autoencoder: the fc widths before the latent")
     batch_size: int = Field(128, description="frames per gradient step (SimCLR: images, each seen twice)")
-    epochs: int = Field(30, description="passes over the training frames")
+    epochs: int = Field(10, description="passes over the training frames")
     lr: float = Field(1e-3, description="Adam learning rate")
     # beta-VAE
     gamma: float = Field(1000.0, description="beta-vae: weight of |KL - C|")

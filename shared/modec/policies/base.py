@@ -33,12 +33,15 @@ class EnvSpec:
     """The sizes a policy is built for: the observation and the action.
 
     State observations are float32: the 39-dim state, then the task one-hot. Pixel observations
-    (``image_size`` > 0) are uint8: the 3 x S x S frame, then the task one-hot.
+    (``image_size`` > 0) are uint8: the 3 x S x S frame, then the task one-hot. Encoded ones
+    (``latent_size`` > 0, ``--encoder``) are float32: a frozen encoder's latent of the frame, then
+    the task one-hot; a policy treats the latent as its state.
     """
 
     obs_dim: int
     action_dim: int = ACTION_DIM
     image_size: int = 0
+    latent_size: int = 0
 
     @property
     def pixels(self) -> bool:
@@ -49,21 +52,41 @@ class EnvSpec:
         return "uint8" if self.pixels else "float32"
 
     @property
+    def state_dim(self) -> int:
+        """What comes before the one-hot in a non-pixel observation: the state or the latent."""
+        return self.latent_size or STATE_DIM
+
+    @property
     def n_tasks(self) -> int:
-        return self.obs_dim - (3 * self.image_size**2 if self.pixels else STATE_DIM)
+        return self.obs_dim - (3 * self.image_size**2 if self.pixels else self.state_dim)
 
     @classmethod
     def of_env(cls, env: Any) -> EnvSpec:
-        """The spec of a :class:`modec.envs.MultiTaskEnv`."""
-        return cls(obs_dim=env.obs_dim, action_dim=env.action_dim, image_size=env.image_size if env.pixels else 0)
+        """The spec of a :class:`modec.envs.MultiTaskEnv` (or of one seen through an encoder)."""
+        latent = getattr(env, "latent_size", 0)
+        image = env.image_size if env.pixels else 0
+        return cls(obs_dim=env.obs_dim, action_dim=env.action_dim, image_size=image, latent_size=latent)
 
     @classmethod
-    def of_tasks(cls, tasks: str, obs: str = "state", image_size: int = 64) -> EnvSpec:
-        """The spec of a task-set setting (``seed10``, ``mt10``, ``a,b,c``) and observation kind."""
+    def of_tasks(cls, tasks: str, obs: str = "state", image_size: int = 64, latent_size: int = 0) -> EnvSpec:
+        """The spec of a task-set setting (``seed10``, ``mt10``, ``a,b,c``) and observation kind;
+        ``latent_size`` > 0: pixels seen through an encoder of that latent."""
         n = len(resolve_tasks(tasks))
+        if latent_size > 0:
+            return cls(obs_dim=latent_size + n, latent_size=latent_size)
         if obs == "pixels":
             return cls(obs_dim=3 * image_size**2 + n, image_size=image_size)
         return cls(obs_dim=STATE_DIM + n)
+
+    @classmethod
+    def of_settings(cls, settings: Any) -> EnvSpec:
+        """The spec of a run's settings (``tasks``, ``obs``, ``net.image_size``, ``encoder``)."""
+        latent = 0
+        if getattr(settings, "encoder", None) is not None:
+            from modec.encoders.frozen import check_encoder
+
+            latent = check_encoder(settings.encoder, settings.obs, settings.net.image_size)["latent_size"]
+        return cls.of_tasks(settings.tasks, settings.obs, settings.net.image_size, latent)
 
 
 @dataclass(frozen=True)

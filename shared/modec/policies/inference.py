@@ -16,7 +16,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from modec.envs import STATE_DIM
 from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN, SoftModularActor
 from modec.sac.learning import sample_action
 
@@ -62,9 +61,10 @@ class SoftModularForward:
     def __call__(self, obs: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
         w, b = self.state_encoder
-        state = _silu(obs[:STATE_DIM] @ w + b)
+        d = self.network.state_dim
+        state = _silu(obs[:d] @ w + b)
         w, b = self.task_encoder
-        task = _silu(obs[STATE_DIM:] @ w + b)
+        task = _silu(obs[d:] @ w + b)
         (w0, b0), (w1, b1), (w2, b2) = self.routing
         trunk = _silu(state @ w0 + b0) * task
         logits = _silu(trunk @ w1 + b1) @ w2 + b2

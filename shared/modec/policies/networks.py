@@ -66,21 +66,25 @@ class ModularNetConfig(BaseModel):
 class SoftModularActor(nn.Module):
     """The actor: ``forward(obs, mask) -> (mean, log_std)`` of a tanh-Gaussian policy.
 
-    ``obs`` is the 39-dim state followed by the task one-hot. ``mask`` is None (the full network),
+    ``obs`` is the ``state_dim`` state (Meta-World's 39, or an encoder's latent) followed by the
+    task one-hot. ``mask`` is None (the full network),
     a bool (L, M) tensor shared by every row (unselected modules are not computed: the acting
     path), or a bool (B, L, M) tensor, one mask per row (the training path: every module is
     computed and the unselected ones get zero routing weight, so each row's output and gradients
     are those of its own masked network).
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, config: ModularNetConfig | None = None) -> None:
+    def __init__(
+        self, obs_dim: int, action_dim: int, config: ModularNetConfig | None = None, state_dim: int = STATE_DIM
+    ) -> None:
         super().__init__()
         self.config = config = config or ModularNetConfig()
-        n_tasks = obs_dim - STATE_DIM
+        self.state_dim = state_dim
+        n_tasks = obs_dim - state_dim
         if n_tasks < 1:
-            raise ValueError(f"obs_dim {obs_dim} must be 39 state dims plus a task one-hot")
+            raise ValueError(f"obs_dim {obs_dim} must be {state_dim} state dims plus a task one-hot")
         m, rh = config.modules, config.routing_hidden
-        self.state_encoder = nn.Linear(STATE_DIM, config.encoder_width)
+        self.state_encoder = nn.Linear(state_dim, config.encoder_width)
         self.task_encoder = nn.Linear(n_tasks, rh)
         # on the state, one fc stands in for the pixel routing network's convs (routing_channels):
         # each added layer would cost the batch-1 forward more than it computes
@@ -141,8 +145,8 @@ class SoftModularActor(nn.Module):
 
     def encode(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """The state embedding the first modules read, and the routing logits."""
-        state = F.silu(self.state_encoder(obs[:, :STATE_DIM]))
-        task = F.silu(self.task_encoder(obs[:, STATE_DIM:]))
+        state = F.silu(self.state_encoder(obs[:, : self.state_dim]))
+        task = F.silu(self.task_encoder(obs[:, self.state_dim :]))
         return state, self.routing(self.routing_trunk(state) * task)
 
     def _per_row(self, state: Tensor, logits: Tensor, mask: Tensor) -> Tensor:
@@ -179,4 +183,4 @@ def make_base(env, config: ModularNetConfig) -> nn.Module:
         if config.image_size != env.image_size:
             raise ValueError(f"net.image_size {config.image_size} differs from the observation's {env.image_size}")
         return PixelModularActor(env.n_tasks, env.action_dim, config)
-    return SoftModularActor(env.obs_dim, env.action_dim, config)
+    return SoftModularActor(env.obs_dim, env.action_dim, config, state_dim=env.state_dim)

@@ -1,0 +1,103 @@
+"""Actors with ``--obs pixels --encoder PATH``: the frozen encoder runs on every frame (charged as
+the ``encoder`` component), latents travel over real Zenoh, and the learner trains on them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from modec.devices import get_profile
+from modec.encoders import EncoderConfig, make_model
+from modec.encoders.checkpoint import save_checkpoint
+from modec.encoders.frozen import EncodedEnv, FrozenEncoder, check_encoder
+from modec.envs import MultiTaskEnv
+from modec.errors import ConfigError
+from modec.policies import EnvSpec, get_builder
+from modec.policies.networks import ModularNetConfig
+from modec.rollout import Rollout
+
+MODEC = [sys.executable, "-m", "services.cli"]
+SIZE, LATENT = 16, 8
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An (untrained) autoencoder written as ``modec encoders train`` writes one."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("encoder") / "vae.safetensors"
+    model = make_model("vae", EncoderConfig(image_size=SIZE, latent_size=LATENT))
+    save_checkpoint(path, model, {"epochs": 0})
+    return path
+
+
+def test_the_policy_sees_the_latent_and_the_decision_pays_the_encoding(checkpoint: Path) -> None:
+    env = EncodedEnv(
+        MultiTaskEnv(("reach-v3", "button-press-v3"), [1], seed=0, obs="pixels", image_size=SIZE),
+        FrozenEncoder(checkpoint),
+    )
+    spec = EnvSpec.of_env(env)
+    assert (spec.obs_dim, spec.latent_size, spec.n_tasks, spec.obs_dtype) == (LATENT + 2, LATENT, 2, "float32")
+    policy = get_builder("static").make_policy(spec, ModularNetConfig(image_size=SIZE), "orin", 0)
+    device = get_profile("orin")
+    rollout = Rollout(env, policy, device, seed=0)
+    obs = rollout.obs
+    assert obs.shape == (LATENT + 2,) and obs.dtype == np.float32 and obs[LATENT:].tolist() == [0.0, 1.0]
+    record = rollout.step(constraint_ms=1e6, policy_version=0)
+    nominal = env.encoder.nominal_ms(device)
+    assert 0 < nominal < 2  # four small convs and three fc layers on Orin
+    assert record.latency.encoder_ms == pytest.approx(nominal, rel=0.5)  # jitter around it
+    assert record.latency.total_ms > record.latency.base_ms  # the encoding counts against the constraint
+    tight = rollout.step(constraint_ms=record.latency.base_ms, policy_version=0)  # enough for the policy alone
+    assert tight.deadline_miss
+    env.close()
+
+
+def test_an_encoder_that_does_not_fit_the_run_stops_the_start(checkpoint: Path) -> None:
+    with pytest.raises(ConfigError, match="--obs pixels"):
+        check_encoder(checkpoint, "state", SIZE)
+    with pytest.raises(ConfigError, match=f"--net.image-size {SIZE}"):
+        check_encoder(checkpoint, "pixels", 64)
+
+
+def test_up_trains_on_latents_over_zenoh(checkpoint: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    common = ["--devices", "orin", "--tasks", "reach-v3", "--sac-preset", "tiny", "--eval.every", "0", "--no-rerun"]
+    result = subprocess.run(
+        [
+            *MODEC,
+            "up",
+            "--steps",
+            "120",
+            "--run-id",
+            "up-latent",
+            "--out",
+            str(out),
+            *common,
+            "--obs",
+            "pixels",
+            "--net.image-size",
+            str(SIZE),
+            "--encoder",
+            str(checkpoint),
+            "--actor.transition-batch",
+            "20",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    (actor,) = summary["actors"]
+    assert summary["status"] == "finished" and summary["transitions_lost"] == 0
+    assert actor["obs"] == "latent" and actor["obs_dim"] == LATENT + 1
+    assert actor["latency_mean_ms"]["encoder"] > 0
+    assert summary["learner"]["transitions_received"] == 120 and summary["learner"]["updates"] > 0
+    # a latent transition is a fraction of a pixel one (3 x 16 x 16 bytes of frame, twice, before)
+    assert actor["bytes_per_transition"] < 3 * SIZE * SIZE
