@@ -22,7 +22,7 @@ from services.actor.evaluate import EvalActorSettings, EvaluatorSettings
 from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
-from services.encoders import EncoderReportSettings, EncoderTrainSettings, FramesSettings
+from services.encoders import EncoderCompareSettings, EncoderReportSettings, EncoderTrainSettings, FramesSettings
 from services.eval import EvalSettings
 from services.fuzz import FuzzSettings
 from services.learner.settings import LearnerSettings
@@ -83,6 +83,12 @@ def _encoders_report(loaded: Loaded) -> int:
     from services.encoders import run_report
 
     return run_report(loaded.settings)
+
+
+def _encoders_compare(loaded: Loaded) -> int:
+    from services.encoders import run_compare
+
+    return run_compare(loaded.settings)
 
 
 def _eval(loaded: Loaded) -> int:
@@ -147,6 +153,9 @@ COMMANDS: dict[str, Command] = {
     "encoders train": Command(EncoderTrainSettings, _encoders_train, "train one image encoder on mined frames"),
     "encoders report": Command(
         EncoderReportSettings, _encoders_report, "tables, reconstructions and latency of encoders"
+    ),
+    "encoders compare": Command(
+        EncoderCompareSettings, _encoders_compare, "SAC on raw pixels against SAC on each encoder's latents"
     ),
 }
 GROUPS = {name.split()[0] for name in COMMANDS if " " in name}

@@ -84,6 +84,28 @@ class EncoderReportSettings(CommandSettings):
     log_level: str = Field(default="INFO", description="logging level")
 
 
+class EncoderCompareSettings(CommandSettings):
+    """SAC on raw pixels against SAC on each encoder's latents: modec up per configuration and seed."""
+
+    model_config = SettingsConfigDict(env_prefix="MODEC_ENCODERS_")
+
+    encoders: Path = Field(default=Path("runs/encoders"), description="folder of checkpoints (modec encoders train)")
+    names: list[EncoderName] = Field(default=[], description="encoders to compare; empty means every checkpoint found")
+    raw: bool = Field(default=True, description="also SAC on raw pixels (the conv networks learned end to end)")
+    seeds: int = Field(default=3, ge=1, description="seeds per configuration")
+    steps: int = Field(default=6000, ge=1, description="env steps per run (one actor)")
+    tasks: TaskSet = Field(default="reach-v3", description="task set of every run")
+    device: str = Field(default="orin", description="the one actor's device")
+    max_episode_steps: int = Field(default=200, ge=1, le=500, description="episode length")
+    eval_every: int = Field(default=1000, ge=1, description="env steps between evaluations: the curve's points")
+    eval_episodes: int = Field(default=5, ge=1, description="episodes per evaluation")
+    up_args: list[str] = Field(
+        default=[], description='further options for every modec up, e.g. ["--sac.batch-size", "64"]'
+    )
+    out: Path = Field(default=Path("runs/encoders-compare"), description="folder for runs/, compare.json, .md, .png")
+    log_level: str = Field(default="INFO", description="logging level")
+
+
 def run_frames(s: FramesSettings) -> int:
     from modec.encoders.frames import MiningPlan, mine, task_names
 
@@ -153,6 +175,79 @@ def run_train(s: EncoderTrainSettings) -> int:
         f"{summary['parameters']['total']:,} parameters ({summary['parameters']['on_device']:,} on the device): "
         f"{s.out / (s.name + '.safetensors')}"
     )
+    return 0
+
+
+def run_compare(s: EncoderCompareSettings) -> int:
+    import json
+    import subprocess
+    import sys
+    import time
+
+    from modec.encoders.checkpoint import read_metadata
+    from modec.encoders.compare import RAW, aggregate, markdown, plot
+    from modec.errors import ConfigError
+    from modec.files import read_json, write_json_atomic
+
+    configure_logging(s.log_level)
+    found = {p.stem: p for p in sorted(s.encoders.glob("*.safetensors"))}
+    names = list(s.names) or list(found)
+    missing = [n for n in names if n not in found]
+    if missing:
+        raise ConfigError(f"no checkpoint for {missing} in {s.encoders} (train them with modec encoders train NAME)")
+    sizes = {n: read_metadata(found[n])["image_size"] for n in names}
+    if len(set(sizes.values())) > 1:
+        raise ConfigError(f"the encoders take frames of different sizes {sizes}: compare encoders of one size")
+    image_size = next(iter(sizes.values()), 64)
+    configs: dict[str, list[str]] = {RAW: []} if s.raw else {}
+    configs |= {n: ["--encoder", str(found[n].resolve())] for n in names}
+    if not configs:
+        raise ConfigError("nothing to compare: give encoders (--names) or keep --raw")
+    common = [
+        "--steps", str(s.steps), "--devices", s.device, "--tasks", s.tasks, "--obs", "pixels",
+        "--net.image-size", str(image_size), "--actor.max-episode-steps", str(s.max_episode_steps),
+        "--eval.every", str(s.eval_every), "--eval.episodes", str(s.eval_episodes), "--no-rerun", *s.up_args,
+    ]  # fmt: skip
+    runs: dict[str, list[Path]] = {c: [] for c in configs}
+    total, done = len(configs) * s.seeds, 0
+    for seed in range(s.seeds):  # seed by seed: an interrupted comparison has every configuration's early seeds
+        for config, extra in configs.items():
+            folder = s.out / "runs" / f"{config}-s{seed}"
+            runs[config].append(folder)
+            done += 1
+            summary = folder / "summary.json"
+            if summary.is_file() and read_json(summary).get("status") == "finished":
+                log.info("[%d/%d] %s seed %d: done before, kept", done, total, config, seed)
+                continue
+            argv = [
+                "up",
+                *common,
+                *extra,
+                "--seed",
+                str(seed),
+                "--run-id",
+                f"cmp-{config}-s{seed}",
+                "--out",
+                str(folder),
+            ]
+            if folder.exists():
+                argv.append("--resume")
+            log.info("[%d/%d] %s seed %d: modec %s", done, total, config, seed, " ".join(argv))
+            started = time.monotonic()
+            result = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True)
+            if result.returncode != 0:
+                raise ConfigError(
+                    f"modec up for {config} seed {seed} failed ({result.returncode}): {result.stderr[-2000:]}"
+                )
+            log.info("[%d/%d] %s seed %d: %.0f s", done, total, config, seed, time.monotonic() - started)
+    table = aggregate(runs)
+    s.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(s.out / "compare.json", {"settings": json.loads(s.model_dump_json()), "table": table})
+    text = markdown(table, s.steps, s.tasks)
+    (s.out / "compare.md").write_text(text)
+    plot(table, s.out / "compare.png", f"SAC on {s.tasks}: raw pixels against encoder latents ({s.seeds} seeds)")
+    print(text)
+    print(f"written: {s.out / 'compare.md'}, compare.json and compare.png")
     return 0
 
 

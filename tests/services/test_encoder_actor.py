@@ -65,35 +65,21 @@ def test_an_encoder_that_does_not_fit_the_run_stops_the_start(checkpoint: Path) 
         check_encoder(checkpoint, "pixels", 64)
 
 
-def test_up_trains_on_latents_over_zenoh(checkpoint: Path, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    common = ["--devices", "orin", "--tasks", "reach-v3", "--sac-preset", "tiny", "--eval.every", "0", "--no-rerun"]
+def test_compare_trains_on_latents_over_zenoh_and_tabulates_the_curves(checkpoint: Path, tmp_path: Path) -> None:
+    """``modec encoders compare`` runs ``modec up`` (real processes, real Zenoh) with the encoder on
+    the actor, then reads the run's evaluation curve into the table and the plot."""
+    out = tmp_path / "compare"
+    tiny = ["--sac-preset", "tiny", "--actor.transition-batch", "20"]
     result = subprocess.run(
-        [
-            *MODEC,
-            "up",
-            "--steps",
-            "120",
-            "--run-id",
-            "up-latent",
-            "--out",
-            str(out),
-            *common,
-            "--obs",
-            "pixels",
-            "--net.image-size",
-            str(SIZE),
-            "--encoder",
-            str(checkpoint),
-            "--actor.transition-batch",
-            "20",
-        ],
+        [*MODEC, "encoders", "compare", "--encoders", str(checkpoint.parent), "--no-raw", "--seeds", "1",
+         "--steps", "120", "--eval-every", "60", "--eval-episodes", "1", "--max-episode-steps", "30",
+         "--up-args", json.dumps(tiny), "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=300,
-    )
+    )  # fmt: skip
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "runs" / "vae-s0" / "summary.json").read_text())
     (actor,) = summary["actors"]
     assert summary["status"] == "finished" and summary["transitions_lost"] == 0
     assert actor["obs"] == "latent" and actor["obs_dim"] == LATENT + 1
@@ -101,3 +87,8 @@ def test_up_trains_on_latents_over_zenoh(checkpoint: Path, tmp_path: Path) -> No
     assert summary["learner"]["transitions_received"] == 120 and summary["learner"]["updates"] > 0
     # a latent transition is a fraction of a pixel one (3 x 16 x 16 bytes of frame, twice, before)
     assert actor["bytes_per_transition"] < 3 * SIZE * SIZE
+    table = json.loads((out / "compare.json").read_text())["table"]
+    curve = [p["env_steps"] for p in summary["learner"]["eval"]["curve"]]
+    assert list(table) == ["vae"] and table["vae"]["env_steps"] == curve and curve
+    assert table["vae"]["encoder_ms"] == actor["latency_mean_ms"]["encoder"]
+    assert "| vae | 1 |" in (out / "compare.md").read_text() and (out / "compare.png").stat().st_size > 0
