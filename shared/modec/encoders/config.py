@@ -62,7 +62,10 @@ class EncoderConfig(BaseModel):
     latent_size: int = Field(64, description="size of the latent the actor sends")
     conv_channels: tuple[int, ...] = Field((32, 32, 64, 64), description="autoencoder: the 4 convs' channels")
     fc_hidden: tuple[int, ...] = Field((192, 128), description="autoencoder: the fc widths before the latent")
-    batch_size: int = Field(128, description="frames per gradient step (SimCLR: images, each seen twice)")
+    batch_size: int = Field(128, description="frames per gradient step")
+    contrastive_batch_size: int | None = Field(
+        None, description="simclr: frames per step (each seen twice); none means batch_size"
+    )
     epochs: int = Field(10, description="passes over the training frames")
     lr: float = Field(1e-3, description="Adam learning rate")
     # beta-VAE
@@ -106,6 +109,8 @@ class EncoderConfig(BaseModel):
         for name in ("batch_size", "epochs", "capacity_steps", "flow_blocks", "flow_hidden", "projection_hidden"):
             if getattr(self, name) < 1:
                 fail(name, ">= 1")
+        if self.contrastive_batch_size is not None and self.contrastive_batch_size < 2:
+            fail("contrastive_batch_size", ">= 2 (a frame's negatives are the batch's other frames)")
         if self.batch_size < 2:
             fail("batch_size", ">= 2 (MMD, batch statistics and contrastive pairs need two frames)")
         for name in ("lr", "gamma", "noise_std", "target_variance", "mmd_weight", "prior_variance", "temperature"):
@@ -121,6 +126,12 @@ class EncoderConfig(BaseModel):
             fail("crop_scale_min", "in (0, 1]")
         return self
 
+    def batch_for(self, name: str) -> int:
+        """The minibatch of encoder ``name``: SimCLR's own where one is set."""
+        if name.startswith("simclr") and self.contrastive_batch_size is not None:
+            return self.contrastive_batch_size
+        return self.batch_size
+
     @classmethod
     def preset(cls, name: str) -> EncoderConfig:
         if name not in cls.PRESETS:
@@ -132,6 +143,8 @@ EncoderConfig.PRESETS.update(
     {
         "small": EncoderConfig(),
         # the seed's: 128 px Donkey-Car-sized frames, batch 1024 (SimCLR 512, Table 3), 3000 epochs
-        "seed": EncoderConfig(image_size=128, batch_size=1024, epochs=3000, capacity_steps=100_000),
+        "seed": EncoderConfig(
+            image_size=128, batch_size=1024, contrastive_batch_size=512, epochs=3000, capacity_steps=100_000
+        ),
     }
 )

@@ -65,7 +65,7 @@ def row_of(path: Path, frames: FrameSet) -> tuple[dict[str, Any], np.ndarray | N
         raise ConfigError(f"{path} takes {size} px frames but {frames.image_size} px frames were given")
     history_path = path.with_suffix(".json")
     history = read_json(history_path) if history_path.is_file() else {}
-    val = validate(model, frames.val, meta["config"].batch_size, step=10**9)
+    val = validate(model, frames.val, meta["config"].batch_for(meta["name"]), step=10**9)
     unit = encoder_unit(model, size)
     units = catalog([unit])
     grid = frames.val[np.linspace(0, len(frames.val) - 1, 8).astype(int)]

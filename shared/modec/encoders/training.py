@@ -111,9 +111,10 @@ def train_encoder(
             f"the frames are {frames.image_size} px but encoder.image_size is {config.image_size}: mine frames at "
             f"that size (modec frames --image-size {config.image_size}) or set --encoder.image-size {frames.image_size}"
         )
-    if len(frames.train) < config.batch_size:
+    batch_size = config.batch_for(name)
+    if len(frames.train) < batch_size:
         raise ConfigError(
-            f"encoder.batch_size = {config.batch_size} is more than the {len(frames.train)} training frames: "
+            f"encoder.batch_size = {batch_size} is more than the {len(frames.train)} training frames: "
             "lower it or mine more frames"
         )
     telemetry = telemetry if telemetry is not None else RecordingTelemetry()
@@ -125,15 +126,15 @@ def train_encoder(
     checkpoint, summary_path = out / f"{name}.safetensors", out / f"{name}.json"
     grid_frames = frames.val[np.linspace(0, len(frames.val) - 1, GRID_FRAMES).astype(int)]
     root = f"encoders/{name}"
-    steps_per_epoch = len(frames.train) // config.batch_size
+    steps_per_epoch = len(frames.train) // batch_size
     total = sum(model.phase_epochs(p) for p in model.PHASES) * steps_per_epoch
     started, step, epoch, stopped_early = time.monotonic(), 0, 0, False
 
     def record_epoch(phase: str, train: dict[str, float], epoch_s: float) -> dict[str, Any]:
-        calibration = minibatches(frames.train, config.batch_size, np.random.default_rng(seed + 1))
-        batches = -(-CALIBRATION_FRAMES // config.batch_size)
+        calibration = minibatches(frames.train, batch_size, np.random.default_rng(seed + 1))
+        batches = -(-CALIBRATION_FRAMES // batch_size)
         model.calibrate([as_float(b) for _, b in zip(range(batches), calibration, strict=False)])
-        val = validate(model, frames.val, config.batch_size, step)
+        val = validate(model, frames.val, batch_size, step)
         entry = {"phase": phase, "epoch": epoch, "step": step, "epoch_s": epoch_s, "wall_s": time.monotonic() - started}
         entry |= {"train": train, "val": val}
         for key, value in val.items():
@@ -148,7 +149,7 @@ def train_encoder(
     for phase in model.PHASES:
         for _ in range(model.phase_epochs(phase)):
             epoch_started, sums, count = time.monotonic(), defaultdict(float), 0
-            for batch in minibatches(frames.train, config.batch_size, rng):
+            for batch in minibatches(frames.train, batch_size, rng):
                 stats = model.train_step(as_float(batch), step, phase)
                 step, count = step + 1, count + 1
                 for key, value in stats.items():
