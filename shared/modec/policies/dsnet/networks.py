@@ -151,10 +151,10 @@ class SlimmableActor(nn.Module):
     layer 2 (two fc, norm), the fc layers, then the action's mean and log-std.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, config: DSNetConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, config: DSNetConfig, state_dim: int = STATE_DIM) -> None:
         super().__init__()
-        if obs_dim <= STATE_DIM:
-            raise ValueError(f"obs_dim {obs_dim} must be {STATE_DIM} state dims plus a task one-hot")
+        if obs_dim <= state_dim:
+            raise ValueError(f"obs_dim {obs_dim} must be {state_dim} state dims plus a task one-hot")
         self.config = config
         c1, c2 = config.block_widths
         widths = [config.encoder_width, c1, c1, c2, c2, *config.fc_widths]
@@ -189,7 +189,7 @@ def make_actor(env, config: DSNetConfig, image_size: int) -> nn.Module:
                 f"set --net.image-size {env.image_size}"
             )
         return SlimmablePixelActor(env.n_tasks, env.action_dim, config, image_size)
-    return SlimmableActor(env.obs_dim, env.action_dim, config)
+    return SlimmableActor(env.obs_dim, env.action_dim, config, state_dim=env.state_dim)
 
 
 __all__ = [
