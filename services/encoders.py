@@ -134,6 +134,7 @@ def run_frames(s: FramesSettings) -> int:
 def run_train(s: EncoderTrainSettings) -> int:
     import torch
 
+    from modec.dashboard import encoder_tab
     from modec.encoders.frames import FrameSet
     from modec.encoders.training import train_encoder
     from modec.telemetry import RecordingTelemetry, RerunTelemetry
@@ -143,7 +144,13 @@ def run_train(s: EncoderTrainSettings) -> int:
     frames = FrameSet.load(s.frames)
     s.out.mkdir(parents=True, exist_ok=True)
     if s.rerun or s.rerun_url:
-        telemetry = RerunTelemetry(f"encoder-{s.name}-{s.seed}", rrd_path=s.out / f"{s.name}.rrd", url=s.rerun_url)
+        telemetry = RerunTelemetry(
+            f"encoder-{s.name}-{s.seed}",
+            rrd_path=s.out / f"{s.name}.rrd",
+            url=s.rerun_url,
+            application_id="modec-encoders",  # its own layout: opening it beside a run's files changes neither
+        )
+        telemetry.send_blueprint([encoder_tab(s.name)])
     else:
         telemetry = RecordingTelemetry()
     bar: ProgressBar | None = None

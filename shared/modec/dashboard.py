@@ -51,6 +51,7 @@ class Plot:
 
     title: str
     contents: tuple[str, ...]
+    image: bool = False  # an image view (its contents are image entities) instead of a time series
 
 
 @dataclass(frozen=True)
@@ -241,11 +242,28 @@ def layout(actor_ids: Sequence[str], figures: Mapping[str, Mapping[str, tuple[st
     return [*(actor_tab(a) for a in actor_ids), learner_tab(figures), weights_tab(actor_ids), budget_tab(actor_ids)]
 
 
+def encoder_tab(name: str) -> Tab:
+    """The tab of one encoder's offline training (``modec encoders train NAME``)."""
+    root = f"encoders/{name}"
+    return Tab(
+        name,
+        (
+            Plot("validation loss (the model's objective on held-out frames)", (f"{root}/val/val_loss",)),
+            Plot("training figures (every 10 steps)", (f"{root}/train/**",)),
+            Plot("validation figures (each epoch)", (f"{root}/val/**",)),
+            Plot("held-out frames (top) and their reconstructions (bottom)", (f"{root}/reconstructions",), image=True),
+        ),
+        grid=True,
+    )
+
+
 def blueprint(tabs: Iterable[Tab]):  # -> rerun.blueprint.Blueprint
     """The Rerun blueprint of ``tabs``, on the shared wall-clock timeline."""
     import rerun.blueprint as rrb
 
-    def view(plot: Plot) -> rrb.TimeSeriesView:
+    def view(plot: Plot) -> rrb.TimeSeriesView | rrb.Spatial2DView:
+        if plot.image:
+            return rrb.Spatial2DView(name=plot.title, origin="/", contents=[f"+ /{path}" for path in plot.contents])
         return rrb.TimeSeriesView(
             name=plot.title,
             origin="/",

@@ -55,11 +55,13 @@ class Telemetry(Protocol):
 class RerunTelemetry:
     """Logs to Rerun: to ``rrd_path`` (a file) or to a viewer at ``url``."""
 
-    def __init__(self, run_id: str, rrd_path: Path | None = None, url: str | None = None) -> None:
+    def __init__(
+        self, run_id: str, rrd_path: Path | None = None, url: str | None = None, application_id: str = APPLICATION_ID
+    ) -> None:
         import rerun as rr
 
         self._rr = rr
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+        self.rec = rr.RecordingStream(application_id, recording_id=run_id)
         if url:
             self.rec.connect_grpc(url)
         elif rrd_path is not None:

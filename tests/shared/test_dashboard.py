@@ -56,3 +56,15 @@ def walk(node):
     if isinstance(node, rrb.Container):
         for child in node.contents:
             yield from walk(child)
+
+
+def test_an_encoders_tab_shows_its_losses_and_reconstructions() -> None:
+    import rerun.blueprint as rrb
+
+    from modec.dashboard import blueprint, encoder_tab
+
+    tab = encoder_tab("vae")
+    assert [p.image for p in tab.plots] == [False, False, False, True]
+    assert all(c.startswith("encoders/vae/") for p in tab.plots for c in p.contents)
+    grid = blueprint([tab]).root_container.contents[0]
+    assert isinstance(grid.contents[-1], rrb.Spatial2DView)
