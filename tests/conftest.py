@@ -94,3 +94,20 @@ class Running:
             raise self.error
         assert self.result is not None
         return self.result
+
+
+@pytest.fixture(scope="session")
+def mined(tmp_path_factory: pytest.TempPathFactory):  # -> (folder, manifest)
+    """A small real frame set (tests/shared/encoders/frames_plan.py), mined once per session."""
+    from modec.encoders.frames import mine
+    from tests.shared.encoders.frames_plan import PLAN
+
+    folder = tmp_path_factory.mktemp("frames") / "set"
+    return folder, mine(PLAN, folder, workers=2)
+
+
+@pytest.fixture(scope="session")
+def frame_set(mined):  # -> modec.encoders.frames.FrameSet
+    from modec.encoders.frames import FrameSet
+
+    return FrameSet.load(mined[0])

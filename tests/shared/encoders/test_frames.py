@@ -8,7 +8,7 @@ import pytest
 
 from modec.encoders.frames import MANIFEST, FrameSet, MiningPlan, mine, minibatches
 from modec.errors import ConfigError
-from tests.shared.encoders.conftest import PLAN
+from tests.shared.encoders.frames_plan import PLAN
 
 
 def test_the_manifest_counts_every_frame_and_splits_30_percent_by_whole_episodes(mined, frame_set) -> None:
