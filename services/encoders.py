@@ -102,6 +102,9 @@ class EncoderCompareSettings(CommandSettings):
     up_args: list[str] = Field(
         default=[], description='further options for every modec up, e.g. ["--sac.batch-size", "64"]'
     )
+    raw_args: list[str] = Field(
+        default=[], description='further options for the raw-pixel runs only, e.g. ["--net.modules", "2"]'
+    )
     out: Path = Field(default=Path("runs/encoders-compare"), description="folder for runs/, compare.json, .md, .png")
     log_level: str = Field(default="INFO", description="logging level")
 
@@ -206,14 +209,15 @@ def run_compare(s: EncoderCompareSettings) -> int:
     if len(set(sizes.values())) > 1:
         raise ConfigError(f"the encoders take frames of different sizes {sizes}: compare encoders of one size")
     image_size = next(iter(sizes.values()), 64)
-    configs: dict[str, list[str]] = {RAW: []} if s.raw else {}
+    configs: dict[str, list[str]] = {RAW: list(s.raw_args)} if s.raw else {}
     configs |= {n: ["--encoder", str(found[n].resolve())] for n in names}
     if not configs:
         raise ConfigError("nothing to compare: give encoders (--names) or keep --raw")
     common = [
         "--steps", str(s.steps), "--devices", s.device, "--tasks", s.tasks, "--obs", "pixels",
         "--net.image-size", str(image_size), "--actor.max-episode-steps", str(s.max_episode_steps),
-        "--eval.every", str(s.eval_every), "--eval.episodes", str(s.eval_episodes), "--no-rerun", *s.up_args,
+        "--eval.every", str(s.eval_every), "--eval.episodes", str(s.eval_episodes), "--no-rerun",
+        "--offline-steps", "0", *s.up_args,
     ]  # fmt: skip
     runs: dict[str, list[Path]] = {c: [] for c in configs}
     total, done = len(configs) * s.seeds, 0
@@ -247,12 +251,13 @@ def run_compare(s: EncoderCompareSettings) -> int:
                     f"modec up for {config} seed {seed} failed ({result.returncode}): {result.stderr[-2000:]}"
                 )
             log.info("[%d/%d] %s seed %d: %.0f s", done, total, config, seed, time.monotonic() - started)
-    table = aggregate(runs)
+    table = aggregate(runs, s.eval_every)
     s.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(s.out / "compare.json", {"settings": json.loads(s.model_dump_json()), "table": table})
     text = markdown(table, s.steps, s.tasks)
     (s.out / "compare.md").write_text(text)
-    plot(table, s.out / "compare.png", f"SAC on {s.tasks}: raw pixels against encoder latents ({s.seeds} seeds)")
+    seeds = f"{s.seeds} seed{'s' if s.seeds > 1 else ''}"
+    plot(table, s.out / "compare.png", f"SAC on {s.tasks}: raw pixels against encoder latents ({seeds})")
     print(text)
     print(f"written: {s.out / 'compare.md'}, compare.json and compare.png")
     return 0

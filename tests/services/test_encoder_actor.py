@@ -88,7 +88,8 @@ def test_compare_trains_on_latents_over_zenoh_and_tabulates_the_curves(checkpoin
     # a latent transition is a fraction of a pixel one (3 x 16 x 16 bytes of frame, twice, before)
     assert actor["bytes_per_transition"] < 3 * SIZE * SIZE
     table = json.loads((out / "compare.json").read_text())["table"]
-    curve = [p["env_steps"] for p in summary["learner"]["eval"]["curve"]]
-    assert list(table) == ["vae"] and table["vae"]["env_steps"] == curve and curve
+    nominal = sorted({60 * (p["env_steps"] // 60) for p in summary["learner"]["eval"]["curve"]})
+    assert list(table) == ["vae"] and table["vae"]["env_steps"] == nominal and nominal
+    assert summary["learner"]["replay_ratio"]["achieved"] > 0 and actor["offline_steps_taken"] == 0
     assert table["vae"]["encoder_ms"] == actor["latency_mean_ms"]["encoder"]
     assert "| vae | 1 |" in (out / "compare.md").read_text() and (out / "compare.png").stat().st_size > 0

@@ -3,8 +3,10 @@
 Every configuration (``raw``: the pixel network and its conv critic learned end to end; or one
 encoder checkpoint, frozen on the actor) is trained by ``modec up`` for the same env steps on
 each seed; the learning curve is the run's evaluation during training (deterministic episodes on
-held-out goals, every ``eval_every`` env steps), so return and success are read at the same env
-steps for every configuration. This module turns the runs' ``summary.json`` into the table
+held-out goals, every ``eval_every`` env steps), read at the same nominal env steps for every
+configuration. Every run keeps SAC's replay ratio exactly (``--offline-steps 0``: an actor never
+steps past its credits), so a slow learner (raw pixels) gets as many updates per env step as a
+fast one and only takes longer. This module turns the runs' ``summary.json`` into the table
 (final and mean-over-the-curve return, success, wall time, mean ± std over seeds) and the plot.
 """
 
@@ -21,38 +23,56 @@ from modec.files import read_json
 RAW = "raw"
 
 
-def curve_of(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The evaluation points of a finished run, by env steps."""
-    return sorted(summary["learner"]["eval"]["curve"], key=lambda p: p["env_steps"])
+def curve_of(summary: Mapping[str, Any], every: int) -> dict[int, dict[str, Any]]:
+    """A finished run's evaluation points by their nominal env steps (a multiple of ``every``):
+    a request goes out at the first batch past each multiple, so the reported env steps run a
+    batch over it; an evaluation the evaluator skipped (a newer request came while it was busy)
+    is simply absent."""
+    points: dict[int, dict[str, Any]] = {}
+    for point in sorted(summary["learner"]["eval"]["curve"], key=lambda p: p["env_steps"]):
+        points.setdefault(every * (point["env_steps"] // every), point)
+    return points
 
 
-def aggregate(runs: Mapping[str, Sequence[Path]]) -> dict[str, Any]:
-    """Per configuration: the seeds' curves on common env steps, and their summary figures."""
+def aggregate(runs: Mapping[str, Sequence[Path]], every: int) -> dict[str, Any]:
+    """Per configuration: the mean and std over seeds at each nominal env step (``n``: the seeds
+    that have it), and the summary figures over the steps every seed has."""
     table: dict[str, Any] = {}
     for config, folders in runs.items():
         summaries = [read_json(Path(f) / "summary.json") for f in folders]
-        curves = [curve_of(s) for s in summaries]
-        common = sorted(set.intersection(*(set(p["env_steps"] for p in c) for c in curves))) if curves else []
-        returns = np.array([[p["mean_return"] for p in c if p["env_steps"] in common] for c in curves])
-        success = np.array([[p["success_rate"] for p in c if p["env_steps"] in common] for c in curves])
+        curves = [curve_of(s, every) for s in summaries]
+        steps = sorted(set().union(*curves)) if curves else []
+        common = [k for k in steps if all(k in c for c in curves)]
         if not common:
-            table[config] = {"seeds": len(curves), "env_steps": [], "error": "no evaluation point common to the seeds"}
+            table[config] = {
+                "seeds": len(curves),
+                "env_steps": steps,
+                "error": "no evaluation point common to the seeds",
+            }
             continue
+
+        def at(key: str, k: int, curves: list[dict[int, dict[str, Any]]] = curves) -> list[float]:
+            return [c[k][key] for c in curves if k in c]
+
+        returns = np.array([[c[k]["mean_return"] for k in common] for c in curves])
+        success = np.array([[c[k]["success_rate"] for k in common] for c in curves])
+        actors = [s["actors"][0] for s in summaries]
         table[config] = {
             "seeds": len(curves),
-            "env_steps": common,
-            "return_mean": returns.mean(0).tolist(),
-            "return_std": returns.std(0).tolist(),
-            "success_mean": success.mean(0).tolist(),
-            "success_std": success.std(0).tolist(),
+            "env_steps": steps,
+            "n": [len(at("mean_return", k)) for k in steps],
+            "return_mean": [float(np.mean(at("mean_return", k))) for k in steps],
+            "return_std": [float(np.std(at("mean_return", k))) for k in steps],
+            "success_mean": [float(np.mean(at("success_rate", k))) for k in steps],
+            "success_std": [float(np.std(at("success_rate", k))) for k in steps],
+            "final_env_steps": common[-1],
             "final_return": (float(returns[:, -1].mean()), float(returns[:, -1].std())),
             "curve_return": (float(returns.mean(1).mean()), float(returns.mean(1).std())),
             "final_success": (float(success[:, -1].mean()), float(success[:, -1].std())),
+            "updates": float(np.mean([s["learner"]["updates"] for s in summaries])),
             "wall_s": float(np.mean([s.get("wall_s", float("nan")) for s in summaries])),
-            "bytes_per_transition": float(np.mean([s["actors"][0].get("bytes_per_transition", 0) for s in summaries])),
-            "encoder_ms": float(
-                np.mean([s["actors"][0].get("latency_mean_ms", {}).get("encoder", 0.0) for s in summaries])
-            ),
+            "bytes_per_transition": float(np.mean([a.get("bytes_per_transition", 0) for a in actors])),
+            "encoder_ms": float(np.mean([a.get("latency_mean_ms", {}).get("encoder", 0.0) for a in actors])),
         }
     return table
 
@@ -61,22 +81,24 @@ def markdown(table: Mapping[str, Any], steps: int, tasks: str) -> str:
     lines = [
         f"# SAC on raw pixels against SAC on encoder latents ({tasks}, {steps} env steps per run)",
         "",
-        "Mean ± std over seeds of the evaluation during training (deterministic, held-out goals).",
+        "Mean ± std over seeds of the evaluation during training (deterministic, held-out goals); "
+        "final: the last evaluation every seed has, at the env steps given; over the curve: the mean of "
+        "the evaluations every seed has.",
         "",
-        "| configuration | seeds | final return | return over the curve | final success | "
-        "bytes / transition | encoder ms (charged) | wall s / run |",
-        "|---|---|---|---|---|---|---|---|",
+        "| configuration | seeds | final return (at env steps) | return over the curve | final success | "
+        "updates | bytes / transition | encoder ms (charged) | wall s / run |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     ranked = sorted(table.items(), key=lambda kv: -kv[1].get("curve_return", (-np.inf,))[0])
     for config, row in ranked:
         if "error" in row:
-            lines.append(f"| {config} | {row['seeds']} | {row['error']} | | | | | |")
+            lines.append(f"| {config} | {row['seeds']} | {row['error']} | | | | | | |")
             continue
         lines.append(
-            f"| {config} | {row['seeds']} | {row['final_return'][0]:.1f} ± {row['final_return'][1]:.1f} | "
-            f"{row['curve_return'][0]:.1f} ± {row['curve_return'][1]:.1f} | "
-            f"{row['final_success'][0]:.2f} ± {row['final_success'][1]:.2f} | {row['bytes_per_transition']:.0f} | "
-            f"{row['encoder_ms']:.2f} | {row['wall_s']:.0f} |"
+            f"| {config} | {row['seeds']} | {row['final_return'][0]:.1f} ± {row['final_return'][1]:.1f} "
+            f"({row['final_env_steps']}) | {row['curve_return'][0]:.1f} ± {row['curve_return'][1]:.1f} | "
+            f"{row['final_success'][0]:.2f} ± {row['final_success'][1]:.2f} | {row['updates']:.0f} | "
+            f"{row['bytes_per_transition']:.0f} | {row['encoder_ms']:.2f} | {row['wall_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -96,7 +118,7 @@ def plot(table: Mapping[str, Any], path: Path, title: str) -> None:
         for ax, key in ((top, "return"), (bottom, "success")):
             mean, std = np.asarray(row[f"{key}_mean"]), np.asarray(row[f"{key}_std"])
             style = {"color": "black", "linewidth": 2.5} if config == RAW else {}
-            (line,) = ax.plot(steps, mean, label=config, **style)
+            (line,) = ax.plot(steps, mean, marker="o", markersize=4, label=config, **style)
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
     top.set_ylabel("evaluation return")
     bottom.set_ylabel("evaluation success")
