@@ -65,7 +65,9 @@ def row_of(path: Path, frames: FrameSet) -> tuple[dict[str, Any], np.ndarray | N
         raise ConfigError(f"{path} takes {size} px frames but {frames.image_size} px frames were given")
     history_path = path.with_suffix(".json")
     history = read_json(history_path) if history_path.is_file() else {}
-    val = validate(model, frames.val, meta["config"].batch_for(meta["name"]), step=10**9)
+    # the step its schedules reached (beta-VAE's capacity C): the objective it was trained to
+    step = meta["info"].get("step", (history.get("history") or [{}])[-1].get("step", 0))
+    val = validate(model, frames.val, meta["config"].batch_for(meta["name"]), step=step)
     unit = encoder_unit(model, size)
     units = catalog([unit])
     grid = frames.val[np.linspace(0, len(frames.val) - 1, 8).astype(int)]
@@ -74,6 +76,7 @@ def row_of(path: Path, frames: FrameSet) -> tuple[dict[str, Any], np.ndarray | N
         "parameters": parameter_counts(model),
         "seed_parameters": SEED_PARAMETERS.get(meta["name"], "1.9 M"),
         "val_loss": val["val_loss"],
+        "recon": val.get("recon"),
         "val": val,
         "seed_val_loss": SEED_VAL_LOSS.get(meta["name"], SEED_SIMCLR.get(meta["name"])),
         "epochs": meta["info"].get("epochs"),
@@ -106,12 +109,15 @@ def _markdown(rows: list[dict[str, Any]], frames: FrameSet) -> str:
         "",
         "## Table 2: validation loss",
         "",
-        "Autoencoders: squared error summed over a frame's pixels (values in [0, 1]); SimCLR: NT-Xent.",
+        "Validation loss: each model's own objective on the held-out frames (the seed's \"cumulative loss\"); "
+        "reconstruction: the term every autoencoder shares, squared error summed over a frame's pixels "
+        "(values in [0, 1]). SimCLR: NT-Xent of two views.",
         "",
-        "| encoder | validation loss | epochs | training wall time (s) | seed (Table 2 / 3) |",
-        "|---|---|---|---|---|",
+        "| encoder | validation loss | reconstruction | epochs | training wall time (s) | seed (Table 2 / 3) |",
+        "|---|---|---|---|---|---|",
         *(
-            f"| {r['name']} | {r['val_loss']:.2f} | {r['epochs']} | "
+            f"| {r['name']} | {r['val_loss']:.2f} | {'-' if r['recon'] is None else format(r['recon'], '.2f')} "
+            f"| {r['epochs']} | "
             f"{'-' if r['train_wall_s'] is None else format(r['train_wall_s'], '.0f')} | {r['seed_val_loss']} |"
             for r in rows
         ),

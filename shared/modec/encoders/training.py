@@ -173,7 +173,8 @@ def train_encoder(
                 "%s: %s epoch %d (%.1f s): validation %s", name, phase, epoch, entry["epoch_s"], _brief(entry["val"])
             )
             summary = _summary(name, config, frames, model, history, seed, stopped_early, time.monotonic() - started)
-            save_checkpoint(checkpoint, model, {k: summary[k] for k in ("epochs", "val_loss", "frames", "seed")})
+            info = {k: summary[k] for k in ("epochs", "val_loss", "frames", "seed")}
+            save_checkpoint(checkpoint, model, {**info, "step": step})  # step: where schedules (beta-VAE's C) stand
             write_json_atomic(summary_path, summary)
             if stopped_early or (stop is not None and stop(history)):
                 summary["stopped_early"] = True

@@ -103,12 +103,16 @@ def test_frames_of_another_size_stop_the_training_with_the_fix(frame_set: FrameS
 def test_the_report_tabulates_every_checkpoint_and_writes_pngs(frame_set: FrameSet, mined, tmp_path: Path) -> None:
     from modec.encoders.report import write_report
 
-    for name in ("vae", "simclr-resnet18"):
-        train_encoder(name, EncoderConfig(**{**TINY, "epochs": 1}), frame_set, tmp_path / "enc", seed=0)
+    trained = {
+        name: train_encoder(name, EncoderConfig(**{**TINY, "epochs": 1}), frame_set, tmp_path / "enc", seed=0)
+        for name in ("vae", "beta-vae", "simclr-resnet18")
+    }
     report = write_report(tmp_path / "enc", mined[0], tmp_path / "report")
     names = [r["name"] for r in report["rows"]]
-    assert names == ["vae", "simclr-resnet18"]
-    vae, simclr = report["rows"]
+    assert names == ["vae", "beta-vae", "simclr-resnet18"]
+    vae, beta, simclr = report["rows"]
+    # recomputed on the same frames, at the step the capacity schedule reached: training's own figure
+    assert beta["val_loss"] == pytest.approx(trained["beta-vae"]["val_loss"], rel=1e-5)
     assert simclr["latency_ms"]["orin"] > vae["latency_ms"]["orin"] > 0  # a ResNet-18 costs more than 4 convs
     assert vae["latency_ms"]["nano"] == pytest.approx(3 * vae["latency_ms"]["orin"])
     assert vae["obs_bytes"]["pixels"] == 3 * 16 * 16 + 4 and vae["obs_bytes"]["latent"] == 4 * 16 + 4 * 4
