@@ -110,11 +110,12 @@ class EncoderCompareSettings(CommandSettings):
 
 
 def run_frames(s: FramesSettings) -> int:
-    from modec.encoders.frames import MiningPlan, mine, task_names
+    from modec.encoders.frames import MiningPlan, mine
+    from modec.envs import resolve_tasks
 
     configure_logging(s.log_level)
     plan = MiningPlan(
-        tasks=task_names(s.tasks),
+        tasks=resolve_tasks(s.tasks),
         frames=s.frames,
         image_size=s.image_size,
         episode_steps=s.episode_steps,

@@ -34,6 +34,12 @@ def curve_of(summary: Mapping[str, Any], every: int) -> dict[int, dict[str, Any]
     return points
 
 
+def _mean_and_std(curves: list[dict[int, dict[str, Any]]], steps: list[int], key: str, name: str) -> dict:
+    """``<name>_mean`` and ``<name>_std`` at each of ``steps``, over the curves that have it."""
+    values = [[c[k][key] for c in curves if k in c] for k in steps]
+    return {f"{name}_mean": [float(np.mean(v)) for v in values], f"{name}_std": [float(np.std(v)) for v in values]}
+
+
 def aggregate(runs: Mapping[str, Sequence[Path]], every: int) -> dict[str, Any]:
     """Per configuration: the mean and std over seeds at each nominal env step (``n``: the seeds
     that have it), and the summary figures over the steps every seed has."""
@@ -51,20 +57,15 @@ def aggregate(runs: Mapping[str, Sequence[Path]], every: int) -> dict[str, Any]:
             }
             continue
 
-        def at(key: str, k: int, curves: list[dict[int, dict[str, Any]]] = curves) -> list[float]:
-            return [c[k][key] for c in curves if k in c]
-
         returns = np.array([[c[k]["mean_return"] for k in common] for c in curves])
         success = np.array([[c[k]["success_rate"] for k in common] for c in curves])
         actors = [s["actors"][0] for s in summaries]
         table[config] = {
             "seeds": len(curves),
             "env_steps": steps,
-            "n": [len(at("mean_return", k)) for k in steps],
-            "return_mean": [float(np.mean(at("mean_return", k))) for k in steps],
-            "return_std": [float(np.std(at("mean_return", k))) for k in steps],
-            "success_mean": [float(np.mean(at("success_rate", k))) for k in steps],
-            "success_std": [float(np.std(at("success_rate", k))) for k in steps],
+            "n": [sum(k in c for c in curves) for k in steps],
+            **_mean_and_std(curves, steps, "mean_return", "return"),
+            **_mean_and_std(curves, steps, "success_rate", "success"),
             "final_env_steps": common[-1],
             "final_return": (float(returns[:, -1].mean()), float(returns[:, -1].std())),
             "curve_return": (float(returns.mean(1).mean()), float(returns.mean(1).std())),

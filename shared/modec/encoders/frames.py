@@ -24,8 +24,7 @@ from __future__ import annotations
 import hashlib
 import io
 import math
-import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -262,13 +261,3 @@ def minibatches(
     stop = len(order) - (len(order) % batch if drop_last and len(order) >= batch else 0)
     for start in range(0, stop, batch):
         yield frames[np.sort(order[start : start + batch])]
-
-
-def default_workers() -> int:
-    return max(1, min(os.cpu_count() or 1, 8))
-
-
-def task_names(spec: str | Sequence[str]) -> tuple[str, ...]:
-    from modec.envs import resolve_tasks
-
-    return resolve_tasks(spec) if isinstance(spec, str) else tuple(spec)

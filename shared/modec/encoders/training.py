@@ -53,6 +53,7 @@ def validate(model: Any, frames: np.ndarray, batch: int, step: int) -> dict[str,
     was_training = model.training
     model.eval()
     totals: dict[str, float] = defaultdict(float)
+    used = 0
     with torch.random.fork_rng():  # the same noise (samples, priors, permutations) at every validation
         torch.manual_seed(0)
         for start in range(0, len(frames), batch):
@@ -61,7 +62,7 @@ def validate(model: Any, frames: np.ndarray, batch: int, step: int) -> dict[str,
                 continue
             for key, value in model.evaluate(as_float(chunk), step).items():
                 totals[key] += value * len(chunk)
-    used = sum(len(frames[s : s + batch]) for s in range(0, len(frames), batch) if len(frames[s : s + batch]) >= 2)
+            used += len(chunk)
     model.train(was_training)
     return {k: v / used for k, v in totals.items()}
 
@@ -172,13 +173,12 @@ def train_encoder(
             log.info(
                 "%s: %s epoch %d (%.1f s): validation %s", name, phase, epoch, entry["epoch_s"], _brief(entry["val"])
             )
+            stopped_early = stopped_early or (stop is not None and stop(history))
             summary = _summary(name, config, frames, model, history, seed, stopped_early, time.monotonic() - started)
             info = {k: summary[k] for k in ("epochs", "val_loss", "frames", "seed")}
             save_checkpoint(checkpoint, model, {**info, "step": step})  # step: where schedules (beta-VAE's C) stand
             write_json_atomic(summary_path, summary)
-            if stopped_early or (stop is not None and stop(history)):
-                summary["stopped_early"] = True
-                write_json_atomic(summary_path, summary)
+            if stopped_early:
                 return summary
     return summary
 
