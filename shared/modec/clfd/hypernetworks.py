@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from modec.clfd.config import ClfdConfig, NodeConfig
-from modec.clfd.node import NodeField, ParamSpec, StableNodeField, VectorField
+from modec.clfd.node import NodeField, ParamSpec, StableNodeField, VectorField, linear
 
 INITIALISERS: tuple[str, ...] = ("kaiming", "xavier", "pwi")
 OPTIMISERS: dict[str, type[torch.optim.Optimizer]] = {
@@ -70,13 +70,20 @@ class HypernetBase(nn.Module):
 
     def trunk(self, x: Tensor) -> Tensor:
         for layer in self.hidden:
-            x = F.relu(layer(x))
+            x = F.relu(linear(x, layer.weight, layer.bias))
         return x
 
+    @property
+    def stacked(self) -> bool:
+        """True while the parameters are an ensemble's stacked (S, ...) tensors (:func:`torch.func.functional_call`)."""
+        return self.output.weight.dim() == 3
+
     def _check_embedding(self, emb: Tensor) -> None:
-        if emb.shape != (self.task_emb_dim,):
+        lead = 1 if self.stacked else 0
+        if emb.dim() not in (lead + 1, lead + 2) or emb.shape[-1] != self.task_emb_dim:
+            shape = "(S, [M,] E)" if lead else "(E,)"
             raise ValueError(
-                f"{type(self).__name__} expects a task embedding of shape ({self.task_emb_dim},), "
+                f"{type(self).__name__} expects task embeddings of shape {shape} with E = {self.task_emb_dim}, "
                 f"got {tuple(emb.shape)}"
             )
 
@@ -109,9 +116,16 @@ class HyperNetwork(HypernetBase):
         self.output = nn.Linear(self.last_dim, self.num_outputs)
 
     def forward(self, emb: Tensor) -> Tensor:
-        """theta = H(e; Phi), a flat vector of the target's parameter count."""
+        """theta = H(e; Phi), a flat vector of the target's parameter count, for each embedding in ``emb``.
+
+        ``emb`` (E,) or (M, E); with an ensemble's stacked parameters (S, E) or (S, M, E), member s using row s.
+        """
         self._check_embedding(emb)
-        return self.output(self.trunk(emb))
+        if not self.stacked:
+            return self.output(self.trunk(emb))
+        x = emb.reshape(emb.shape[0], -1, emb.shape[-1])
+        out = linear(self.trunk(x), self.output.weight, self.output.bias)
+        return out.reshape(*emb.shape[:-1], self.num_outputs)
 
     def pwi_row_variance(self, emb_var: float) -> Tensor:
         """Hyperfan-out, weights only: Var = 1 / (d_j d_k Var(e)) for rows of target weights, 0 for target biases."""
@@ -149,8 +163,20 @@ class ChunkedHyperNetwork(HypernetBase):
     def forward(self, emb: Tensor) -> Tensor:
         """theta = H(e; Phi): one batch over the chunk embeddings, flattened and truncated to P."""
         self._check_embedding(emb)
-        x = torch.cat([emb.expand(self.num_chunks, -1), self.chunk_embeddings], dim=-1)
-        return self.output(self.trunk(x)).reshape(-1)[: self.num_outputs]
+        if not self.stacked:
+            if emb.dim() == 2:
+                return torch.stack([self(e) for e in emb])
+            x = torch.cat([emb.expand(self.num_chunks, -1), self.chunk_embeddings], dim=-1)
+            return self.output(self.trunk(x)).reshape(-1)[: self.num_outputs]
+        members, width = emb.shape[0], emb.shape[-1]
+        e = emb.reshape(members, -1, 1, width)  # (S, M, 1, E)
+        tasks = e.shape[1]
+        chunks = self.chunk_embeddings.unsqueeze(1).expand(-1, tasks, -1, -1)  # (S, M, C, ce)
+        x = torch.cat([e.expand(-1, -1, self.num_chunks, -1), chunks], dim=-1)
+        x = x.reshape(members, tasks * self.num_chunks, -1)
+        out = linear(self.trunk(x), self.output.weight, self.output.bias)  # (S, M C, chunk)
+        flat = out.reshape(members, tasks, -1)[..., : self.num_outputs]
+        return flat.reshape(*emb.shape[:-1], self.num_outputs)
 
     def pwi_row_variance(self, emb_var: float) -> Tensor:
         """One variance for every row: the mean over generated target weights of 1 / (d_j d_k Var(input)).

@@ -26,7 +26,7 @@ Choices where the seed is silent:
   distances, so it grows with the number of points and is not comparable across strides.
 * A rollout that leaves the finite numbers (a diverging NODE) gets the error +inf: never accurate.
 * Training time excludes the evaluation; the model size after task m is |Phi| + (m + 1) |e| (Auddy et al. 2023a).
-* Accuracy threshold: see :data:`DTW_THRESHOLD_PER_POINT`.
+* Accuracy threshold: per task, see :data:`SPREAD_FACTOR`.
 
 Checkpoints (:func:`save` / :func:`load`) are safetensors files holding the hypernetwork's state (Phi and all task
 embeddings) with JSON metadata: the config, every task's name, dataset, stride, demonstration indices and fitted
@@ -52,14 +52,14 @@ from torch import Tensor
 
 from modec.clfd.config import ClfdConfig, HypernetConfig, NodeConfig, SNodeConfig, TrainConfig
 from modec.clfd.data import Preprocessing, Task, fit_preprocessing, from_states, load_tasks, normalised_time, to_states
-from modec.clfd.hypernetworks import HypernetBase, build_networks, make_optimiser, regulariser
+from modec.clfd.hypernetworks import HypernetBase, build_networks, make_optimiser
 from modec.clfd.metrics import accuracy_matrix, cl_summary, dtw_error, quaternion_error
-from modec.clfd.node import ODE_METHODS, VectorField, trajectory_loss
+from modec.clfd.node import ODE_METHODS, VectorField
 from modec.files import atomic_write
 
 __all__ = [
     "CHECKPOINT_FORMAT",
-    "DTW_THRESHOLD_PER_POINT",
+    "SPREAD_FACTOR",
     "Checkpoint",
     "CheckpointError",
     "ClfdResult",
@@ -67,6 +67,7 @@ __all__ = [
     "PreparedTask",
     "TaskLog",
     "config_from_dict",
+    "demonstration_spread",
     "config_to_dict",
     "evaluate_task",
     "load",
@@ -75,21 +76,31 @@ __all__ = [
     "rollout",
     "save",
     "train_continual",
+    "train_continual_seeds",
 ]
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, int, str], None]
 
-DTW_THRESHOLD_PER_POINT = 2.191
-"""Default accuracy threshold of the DTW error, per evaluated point, in the data's original units.
+SPREAD_FACTOR = 1.5
+"""A prediction of task l is accurate when its DTW error is at most SPREAD_FACTOR x the task's demonstration spread.
 
-The seed gives no threshold (its ACC values are multiples of 1/2025, so threshold-based, seed Appendix B). Auddy et
-al. 2023a's public code (``generate_plots.ipynb``) counts a LASA prediction accurate when its DTW error is at most
-2191 for 1000-point trajectories, i.e. 2.191 units per point; no RoboTasks9 value is published. Since the DTW error
-sums point distances along the warping path, the default threshold is 2.191 x the number of evaluated points
-(:attr:`ClfdResult.eval_points`: 101 at stride 10), and the same per-point tolerance is used for RoboTasks9, whose
-positions span a workspace of the same magnitude (goal-relative extents 39-83 units against LASA's ~45).
+The seed gives no threshold (its ACC values are multiples of 1/2025, so threshold-based, seed Appendix B). The
+spread of task l (:func:`demonstration_spread`) is the median over its demonstrations of the DTW error of the
+mean demonstration against each: what one deterministic flow that ignores where a demonstration starts already
+achieves, computed on the same evaluation grid. A fixed per-point threshold (Auddy et al. 2023a count a LASA
+prediction accurate at a DTW error of 2191 for 1000 points, 2.191 units per point) does not carry over: on RoboTasks9
+the spread alone is 1.9 to 3.6 units per point at stride 100 and 0.9 to 2.7 at stride 10, so such a threshold
+marks some tasks unreachable and others easy. An explicit absolute threshold can still be passed to
+:meth:`ClfdResult.accuracy`.
 """
+
+
+def demonstration_spread(task: Task) -> float:
+    """Median over demonstrations k of DTW(mean demonstration, demonstration k), positions, original units."""
+    mean = task.positions.mean(axis=0)
+    return float(np.median([dtw_error(mean, p) for p in task.positions]))
+
 
 CHECKPOINT_FORMAT = "modec.clfd.hypernet/1"
 
@@ -192,54 +203,110 @@ def _log_every(iterations: int, log_points: int) -> int:
     return max(1, math.ceil(iterations / log_points))
 
 
+def _stacked(hnets: Sequence[HypernetBase]) -> dict[str, Tensor]:
+    """Every parameter of the ensemble's hypernetworks stacked along a new first axis (detached copies)."""
+    per_member = [dict(h.named_parameters()) for h in hnets]
+    return {name: torch.stack([p[name].detach() for p in per_member]) for name in per_member[0]}
+
+
+def _unstack(hnets: Sequence[HypernetBase], stacked: dict[str, Tensor]) -> None:
+    """Write row s of every stacked tensor back into member s's parameters."""
+    with torch.no_grad():
+        for s, h in enumerate(hnets):
+            for name, p in h.named_parameters():
+                p.copy_(stacked[name][s])
+
+
+def generate(template: HypernetBase, params: dict[str, Tensor], emb: Tensor) -> Tensor:
+    """H(e; Phi) of an ensemble: ``params`` stacked (:func:`_stacked`), ``emb`` (S, E) or (S, M, E) -> (S, [M,] P)."""
+    return torch.func.functional_call(template, params, (emb,))
+
+
 def train_task(
-    hnet: HypernetBase,
+    hnets: Sequence[HypernetBase],
     target: VectorField,
     prepared: PreparedTask,
     train: TrainConfig,
     *,
     emb_std: float = 1.0,
-    generator: torch.Generator | None = None,
+    generators: Sequence[torch.Generator | None] | None = None,
     method: str = "rk4",
     log_points: int = 10,
     on_step: Callable[[int, float | None], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
-) -> TaskLog:
-    """Learn one new task (steps 1-4 of the module docstring) and return its :class:`TaskLog`.
+) -> list[TaskLog]:
+    """Learn one new task (steps 1-4 of the module docstring) with every member of an ensemble; a TaskLog each.
+
+    The members (one hypernetwork per seed, same config) train together: their parameters are stacked along a
+    first axis and one forward/backward pass serves all, which costs little more than one member because these
+    small networks are bound by per-operation overhead, not arithmetic. The summed loss gives member s exactly the
+    gradient of its own loss, and Adam, RMSProp and SGD act element by element, so each member follows the same
+    path it would alone (up to floating-point summation order). Each member's logged seconds are the shared
+    wall-clock time divided by the number of members.
 
     The loss is logged at iteration 0, every ``ceil(iterations / log_points)`` iterations and at the last one run.
-    ``on_step(done, loss)`` is called after every iteration (``loss`` only at logged ones, to spare device syncs);
-    ``should_stop()`` is asked before every iteration and ends the task early.
+    ``on_step(done, loss)`` is called after every iteration (``loss``, the members' mean, only at logged ones, to
+    spare syncs); ``should_stop()`` is asked before every iteration and ends the task early.
     """
-    task_id = hnet.add_task(std=emb_std, generator=generator)
-    earlier = [hnet.task_embeddings[j] for j in range(task_id)]
-    targets = hnet.snapshot_targets(earlier)
-    optimiser = make_optimiser(train.optimiser, [*hnet.phi(), hnet.task_embeddings[task_id]], train.lr)
+    if not hnets:
+        raise ValueError("train_task needs at least one hypernetwork")
+    gens = list(generators) if generators is not None else [None] * len(hnets)
+    if len(gens) != len(hnets):
+        raise ValueError(f"{len(hnets)} hypernetworks but {len(gens)} generators")
+    task_ids = {h.add_task(std=emb_std, generator=g) for h, g in zip(hnets, gens, strict=True)}
+    if len(task_ids) != 1:
+        raise ValueError(f"the ensemble's members hold different numbers of tasks: {sorted(task_ids)}")
+    (task_id,) = task_ids
+    template = hnets[0]
+    params = _stacked(hnets)
+    emb_names = [f"task_embeddings.{j}" for j in range(task_id + 1)]
+    phi_names = [n for n in params if not n.startswith("task_embeddings.")]
+    for name in [*phi_names, emb_names[-1]]:
+        params[name].requires_grad_(True)
+    earlier = torch.stack([params[n] for n in emb_names[:-1]], dim=1) if task_id else None  # (S, m, E), fixed
+    with torch.no_grad():
+        targets = generate(template, params, earlier) if earlier is not None else None  # H(e_l; Phi*), (S, m, P)
+    optimiser = make_optimiser(train.optimiser, [params[n] for n in [*phi_names, emb_names[-1]]], train.lr)
+    members = len(hnets)
     y, t = prepared.states, prepared.time
+    y0 = y[:, 0].expand(members, *y[:, 0].shape)
     every = _log_every(train.iterations, log_points)
-    curve: list[LossPoint] = []
+    curves: list[list[LossPoint]] = [[] for _ in hnets]
     done = 0
     start = time.perf_counter()
+    traj = reg = loss = torch.zeros(members)
+
+    def log(iteration: int) -> None:
+        values = (loss.detach().tolist(), traj.detach().tolist(), reg.detach().tolist())
+        for s, (lv, tv, rv) in enumerate(zip(*values, strict=True)):
+            curves[s].append(LossPoint(iteration, lv, tv, rv))
+
     for it in range(train.iterations):
         if should_stop is not None and should_stop():
             break
-        theta = hnet.generate(task_id)
-        y_hat = target.trajectory(theta, y[:, 0], t, method=method)
-        traj = trajectory_loss(y_hat, y)
-        reg = regulariser(hnet, earlier, targets, train.beta)
+        theta = generate(template, params, params[emb_names[-1]])  # (S, P)
+        y_hat = target.trajectory(theta, y0, t, method=method)  # (S, demos, T, d)
+        traj = 0.5 * (y_hat - y).pow(2).sum(dim=(-2, -1)).mean(-1)  # eq. 3.10 per member
+        if earlier is not None and train.beta:
+            drift = (generate(template, params, earlier) - targets).pow(2).sum(-1)  # (S, m)
+            reg = train.beta * drift.sum(-1) / task_id  # eq. 3.2 per member
+        else:
+            reg = traj.new_zeros(members)
         loss = traj + reg
         optimiser.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.sum().backward()
         optimiser.step()
         done = it + 1
         logged = it % every == 0 or done == train.iterations
         if logged:
-            curve.append(LossPoint(it, loss.item(), traj.item(), reg.item()))
+            log(it)
         if on_step is not None:
-            on_step(done, curve[-1].loss if logged else None)
-    if done and (not curve or curve[-1].iteration != done - 1):  # stopped early: log the last step run
-        curve.append(LossPoint(done - 1, loss.item(), traj.item(), reg.item()))
-    return TaskLog(prepared.name, done, time.perf_counter() - start, curve)
+            on_step(done, float(loss.detach().mean()) if logged else None)
+    if done and (not curves[0] or curves[0][-1].iteration != done - 1):  # stopped early: log the last step run
+        log(done - 1)
+    seconds = (time.perf_counter() - start) / members
+    _unstack(hnets, params)
+    return [TaskLog(prepared.name, done, seconds, curve) for curve in curves]
 
 
 def _check_tasks(tasks: Sequence[Task], config: ClfdConfig, method: str, log_points: int) -> None:
@@ -305,13 +372,51 @@ def train_continual(
             further task starts). ``max_seconds`` does the same after that many wall-clock seconds.
         device: where the networks and data live.
     """
+    (result,) = train_continual_seeds(
+        tasks,
+        config,
+        seeds=[seed],
+        method=method,
+        log_points=log_points,
+        progress=progress,
+        stop=stop,
+        max_seconds=max_seconds,
+        device=device,
+    )
+    return result
+
+
+def train_continual_seeds(
+    tasks: Sequence[Task],
+    config: ClfdConfig,
+    *,
+    seeds: Sequence[int],
+    method: str = "rk4",
+    log_points: int = 10,
+    progress: Progress | None = None,
+    stop: Callable[[], bool] | None = None,
+    max_seconds: float | None = None,
+    device: str | torch.device = "cpu",
+) -> list[ClfdResult]:
+    """:func:`train_continual` for several seeds at once, trained as one ensemble (:func:`train_task`).
+
+    Member s is initialised and given task embeddings exactly as ``train_continual(seed=seeds[s])`` would, and
+    follows the same training path; the result of each seed is its own :class:`ClfdResult`.
+    """
     _check_tasks(tasks, config, method, log_points)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        hnet, target = build_networks(config)
-    hnet.to(device)
-    generator = torch.Generator().manual_seed(seed)
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
+    members: list[tuple[HypernetBase, VectorField]] = []
+    for seed in seeds:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            members.append(build_networks(config))
+    hnets = [h.to(device) for h, _ in members]
+    target = members[0][1]
+    generators = [torch.Generator().manual_seed(seed) for seed in seeds]
     prepared = [prepare_task(t, device=device) for t in tasks]
+    spreads = [demonstration_spread(t) for t in tasks]
     iterations = config.train.iterations
     total = len(tasks) * iterations
     started = time.perf_counter()
@@ -321,9 +426,9 @@ def train_continual(
             return True
         return max_seconds is not None and time.perf_counter() - started >= max_seconds
 
-    logs: list[TaskLog] = []
-    dtw_rows: list[list[Array]] = []
-    quat_rows: list[list[Array]] = []
+    logs: list[list[TaskLog]] = []  # per task, per member
+    dtw_rows: list[list[list[Array]]] = [[] for _ in seeds]
+    quat_rows: list[list[list[Array]]] = [[] for _ in seeds]
     for m, task in enumerate(prepared):
         if should_stop():
             break
@@ -334,46 +439,57 @@ def train_continual(
                 note = f"task {m + 1}/{len(tasks)} {name}: iteration {done}/{iterations}"
                 progress(offset + done, total, note if loss is None else f"{note}, loss {loss:.4g}")
 
-        log = train_task(
-            hnet,
+        task_logs = train_task(
+            hnets,
             target,
             task,
             config.train,
             emb_std=config.hypernet.task_emb_std,
-            generator=generator,
+            generators=generators,
             method=method,
             log_points=log_points,
             on_step=on_step,
             should_stop=should_stop,
         )
-        logs.append(log)
-        evaluations = [evaluate_task(hnet, target, j, prepared[j], method) for j in range(m + 1)]
-        dtw_rows.append([e[0] for e in evaluations])
-        quat_rows.append([e[1] for e in evaluations if e[1] is not None])
+        logs.append(task_logs)
+        for s, hnet in enumerate(hnets):
+            evaluations = [evaluate_task(hnet, target, j, prepared[j], method) for j in range(m + 1)]
+            dtw_rows[s].append([e[0] for e in evaluations])
+            quat_rows[s].append([e[1] for e in evaluations if e[1] is not None])
         if progress is not None:
-            progress(offset + log.iterations, total, f"task {m + 1}/{len(tasks)} {task.name}: evaluated 1-{m + 1}")
-        if log.iterations < iterations:
+            progress(
+                offset + task_logs[0].iterations, total, f"task {m + 1}/{len(tasks)} {task.name}: evaluated 1-{m + 1}"
+            )
+        if task_logs[0].iterations < iterations:
             break
     demos = tasks[0].num_demos
     has_orientation = tasks[0].quaternions is not None
     emb = config.hypernet.task_emb_dim
-    return ClfdResult(
-        config=config,
-        task_names=[log.name for log in logs],
-        dataset=tasks[0].dataset,
-        dtw_errors=_error_tensor(dtw_rows, demos),
-        quaternion_errors=_error_tensor(quat_rows, demos) if has_orientation else None,
-        logs=logs,
-        num_params={"phi": hnet.num_phi(), "task_embedding": emb, "target": target.num_params},
-        model_sizes=[hnet.num_phi() + (m + 1) * emb for m in range(len(logs))],
-        eval_points=tasks[0].num_steps,
-        stopped=len(logs) < len(tasks) or (bool(logs) and logs[-1].iterations < iterations),
-        seed=seed,
-        method=method,
-        hnet=hnet,
-        target=target,
-        tasks=prepared[: len(logs)],
-    )
+    stopped = len(logs) < len(tasks) or (bool(logs) and logs[-1][0].iterations < iterations)
+    results = []
+    for s, (seed, hnet) in enumerate(zip(seeds, hnets, strict=True)):
+        member_logs = [task_logs[s] for task_logs in logs]
+        results.append(
+            ClfdResult(
+                config=config,
+                task_names=[log.name for log in member_logs],
+                dataset=tasks[0].dataset,
+                dtw_errors=_error_tensor(dtw_rows[s], demos),
+                quaternion_errors=_error_tensor(quat_rows[s], demos) if has_orientation else None,
+                logs=member_logs,
+                num_params={"phi": hnet.num_phi(), "task_embedding": emb, "target": target.num_params},
+                model_sizes=[hnet.num_phi() + (m + 1) * emb for m in range(len(member_logs))],
+                eval_points=tasks[0].num_steps,
+                spreads=spreads[: len(member_logs)],
+                stopped=stopped,
+                seed=seed,
+                method=method,
+                hnet=hnet,
+                target=target,
+                tasks=prepared[: len(member_logs)],
+            )
+        )
+    return results
 
 
 # --------------------------------------------------------------------------- results
@@ -408,7 +524,8 @@ class ClfdResult:
         num_params: ``phi`` (hypernetwork weights, chunk embeddings included), ``task_embedding`` (size of one e_m)
             and ``target`` (generated parameters per task).
         model_sizes: |Phi| + (m + 1) |e| after each task, for MS (Auddy et al. 2023a).
-        eval_points: time steps of every evaluated trajectory (for the default threshold).
+        eval_points: time steps of every evaluated trajectory.
+        spreads: per task trained, :func:`demonstration_spread` (for the default thresholds).
         hnet, target, tasks: the trained networks and the prepared tasks (for :meth:`save`; not in :meth:`to_json`).
     """
 
@@ -421,6 +538,7 @@ class ClfdResult:
     num_params: dict[str, int]
     model_sizes: list[int]
     eval_points: int
+    spreads: list[float]
     stopped: bool
     seed: int
     method: str
@@ -432,19 +550,32 @@ class ClfdResult:
     def train_seconds(self) -> list[float]:
         return [log.seconds for log in self.logs]
 
-    def default_threshold(self) -> float:
-        """:data:`DTW_THRESHOLD_PER_POINT` x :attr:`eval_points`."""
-        return DTW_THRESHOLD_PER_POINT * self.eval_points
+    def default_threshold(self) -> Array:
+        """Per task: :data:`SPREAD_FACTOR` x its demonstration spread."""
+        return SPREAD_FACTOR * np.asarray(self.spreads, dtype=np.float64)
 
-    def accuracy(self, threshold: float | None = None) -> Array:
+    def _thresholds(self, threshold: float | Sequence[float] | None) -> Array:
+        n = len(self.task_names)
+        thr = self.default_threshold() if threshold is None else np.asarray(threshold, dtype=np.float64)
+        thr = np.broadcast_to(thr, (n,)).astype(np.float64)
+        if not np.all(np.isfinite(thr)) or np.any(thr < 0):
+            raise ValueError(f"thresholds must be finite and non-negative, got {thr}")
+        return thr
+
+    def accuracy(self, threshold: float | Sequence[float] | None = None) -> Array:
         """Accuracy matrix (n, n) of the DTW errors (:func:`~modec.clfd.metrics.accuracy_matrix`), NaN above the
-        diagonal; ``threshold`` defaults to :meth:`default_threshold`. Diverged (+inf) rollouts count as inaccurate.
+        diagonal. ``threshold``: one value for every task, one per task, or None for :meth:`default_threshold`.
+        Diverged (+inf) rollouts count as inaccurate.
         """
-        thr = self.default_threshold() if threshold is None else threshold
+        thr = self._thresholds(threshold)
         errors = np.where(np.isposinf(self.dtw_errors), np.finfo(np.float64).max, self.dtw_errors)
-        return accuracy_matrix(errors, thr)
+        n = len(self.task_names)
+        lower = np.tril(np.ones((n, n), dtype=bool))[:, :, None]
+        # accuracy_matrix takes one threshold: mark each entry 0 (within its task's threshold) or 1 and count at 0.5
+        within = np.where(lower, (errors > thr[None, :, None]).astype(np.float64), np.nan)
+        return accuracy_matrix(within, 0.5)
 
-    def summary(self, threshold: float | None = None, fs: float = 0.0) -> dict[str, float]:
+    def summary(self, threshold: float | Sequence[float] | None = None, fs: float = 0.0) -> dict[str, float]:
         """The seed's Appendix B row (ACC, REM, MS, TE, FS, SSS, CL_sco, CL_stab); needs at least 2 tasks.
 
         ``fs``: this run's :func:`~modec.clfd.metrics.final_model_size` among the compared methods (0.0, the value
@@ -454,9 +585,9 @@ class ClfdResult:
             raise ValueError(f"the CL summary needs at least 2 trained tasks, got {len(self.task_names)}")
         return cl_summary(self.accuracy(threshold), self.model_sizes, self.train_seconds, fs=fs)
 
-    def to_dict(self, threshold: float | None = None) -> dict[str, Any]:
+    def to_dict(self, threshold: float | Sequence[float] | None = None) -> dict[str, Any]:
         """JSON-safe summary: config, task names, error tensors (NaN -> null), logs, sizes, accuracy, CL summary."""
-        thr = self.default_threshold() if threshold is None else threshold
+        thr = self._thresholds(threshold) if self.task_names else np.zeros(0)
         out: dict[str, Any] = {
             "config": config_to_dict(self.config),
             "dataset": self.dataset,
@@ -464,6 +595,7 @@ class ClfdResult:
             "seed": self.seed,
             "method": self.method,
             "eval_points": self.eval_points,
+            "spreads": self.spreads,
             "stopped": self.stopped,
             "dtw_errors": self.dtw_errors,
             "quaternion_errors": self.quaternion_errors,
@@ -478,7 +610,7 @@ class ClfdResult:
         }
         return _json_safe(out)
 
-    def to_json(self, threshold: float | None = None, indent: int | None = 2) -> str:
+    def to_json(self, threshold: float | Sequence[float] | None = None, indent: int | None = 2) -> str:
         return json.dumps(self.to_dict(threshold), indent=indent, allow_nan=False)
 
     def save(self, path: str | Path) -> Path:

@@ -310,7 +310,7 @@ def test_bad_settings_raise_value_error_naming_the_problem() -> None:
         target(torch.zeros(7), torch.zeros(1, 2))
     with pytest.raises(ValueError, match="states of size 2"):
         target(torch.zeros(target.num_params), torch.zeros(1, 3))
-    with pytest.raises(ValueError, match="task embedding of shape \\(3,\\)"):
+    with pytest.raises(ValueError, match="task embeddings of shape \\(E,\\) with E = 3"):
         hnet(torch.zeros(4))
     with pytest.raises(ValueError, match="task id 5 out of range"):
         hnet.generate(5)
@@ -331,3 +331,22 @@ def test_bad_settings_raise_value_error_naming_the_problem() -> None:
         preset("mlp", "node")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="target_layers=5 is not in Tables A.2/A.3"):
         architecture_preset("hn", "node", target_layers=5)
+
+
+def test_lyapunov_closed_form_gradient_matches_autograd() -> None:
+    """grad V written out equals autograd's, and the loss backpropagates through it into the parameters alike."""
+    torch.manual_seed(3)
+    target = StableNodeField(3, (16, 16), (12, 12, 12), alpha=ALPHA)
+    theta = (torch.randn(target.num_params, dtype=torch.float64) * 0.5).requires_grad_(True)
+    params = target.unflatten(theta)
+    x = torch.randn(200, 3, dtype=torch.float64) * torch.logspace(-2, 1, 200, dtype=torch.float64)[:, None]
+    x.requires_grad_(True)
+    v, grad_v = target.lyapunov.value_and_grad(params, x)
+    v_ref = target.lyapunov.value(params, x)
+    (grad_ref,) = torch.autograd.grad(v_ref.sum(), x, create_graph=True)
+    torch.testing.assert_close(v, v_ref)
+    torch.testing.assert_close(grad_v, grad_ref)
+    weights = torch.randn(200, 3, dtype=torch.float64)
+    (d_theta,) = torch.autograd.grad((grad_v * weights).sum(), theta)
+    (d_theta_ref,) = torch.autograd.grad((grad_ref * weights).sum(), theta)
+    torch.testing.assert_close(d_theta, d_theta_ref)

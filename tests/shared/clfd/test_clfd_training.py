@@ -42,12 +42,14 @@ from modec.clfd.data import (
 from modec.clfd.metrics import dtw_error
 from modec.clfd.training import (
     CHECKPOINT_FORMAT,
-    DTW_THRESHOLD_PER_POINT,
+    SPREAD_FACTOR,
     CheckpointError,
     ClfdResult,
+    demonstration_spread,
     load,
     rollout,
     train_continual,
+    train_continual_seeds,
 )
 
 REPO = Path(__file__).resolve().parents[3]
@@ -282,9 +284,29 @@ def test_error_tensors_have_tasks_by_tasks_by_demos_with_nan_above_diagonal(trai
     assert trained.task_names == list(TASKS) and not trained.stopped
     acc = trained.accuracy()
     assert acc.shape == (2, 2) and np.isnan(acc[0, 1]) and np.all(acc[np.tril_indices(2)] >= 0)
-    assert trained.default_threshold() == pytest.approx(DTW_THRESHOLD_PER_POINT * 21)
+    spreads = [demonstration_spread(t) for t in tiny_tasks()]
+    assert trained.default_threshold() == pytest.approx(SPREAD_FACTOR * np.array(spreads))
+    assert all(s > 0 for s in spreads)
     assert np.all(trained.accuracy(threshold=1e9)[np.tril_indices(2)] == 1.0)
     assert np.all(trained.accuracy(threshold=0.0)[np.tril_indices(2)] == 0.0)
+    per_task = trained.accuracy(threshold=[1e9, 0.0])  # one threshold per evaluated task (column)
+    assert per_task[0, 0] == 1.0 and per_task[1, 0] == 1.0 and per_task[1, 1] == 0.0
+    with pytest.raises(ValueError, match="thresholds must be finite and non-negative"):
+        trained.accuracy(threshold=[1.0, -1.0])
+
+
+def test_seeds_trained_together_follow_their_single_seed_paths() -> None:
+    """An ensemble member ends where the same seed trained alone ends (float32 summation order aside)."""
+    tasks, config = tiny_tasks(), tiny_config("chn", "snode", iterations=10)
+    together = train_continual_seeds(tasks, config, seeds=[5, 3], method="euler")
+    alone = train_continual(tasks, config, seed=3, method="euler")
+    assert [r.seed for r in together] == [5, 3]
+    np.testing.assert_allclose(together[1].dtw_errors, alone.dtw_errors, rtol=1e-3)
+    for mine, single in zip(together[1].hnet.parameters(), alone.hnet.parameters(), strict=True):
+        torch.testing.assert_close(mine, single, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(together[0].dtw_errors[0, 0], together[1].dtw_errors[0, 0])  # seeds differ
+    with pytest.raises(ValueError, match="seeds must be distinct"):
+        train_continual_seeds(tasks, config, seeds=[1, 1])
 
 
 def test_errors_are_in_original_units(trained: ClfdResult) -> None:
