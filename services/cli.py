@@ -22,6 +22,7 @@ from services.actor.evaluate import EvalActorSettings, EvaluatorSettings
 from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
+from services.clfd import ClfdEvalSettings, ClfdSweepSettings, ClfdTrainSettings
 from services.encoders import EncoderCompareSettings, EncoderReportSettings, EncoderTrainSettings, FramesSettings
 from services.eval import EvalSettings
 from services.fuzz import FuzzSettings
@@ -91,6 +92,24 @@ def _encoders_compare(loaded: Loaded) -> int:
     return run_compare(loaded.settings)
 
 
+def _clfd_train(loaded: Loaded) -> int:
+    from services.clfd import run_train
+
+    return run_train(loaded.settings)
+
+
+def _clfd_eval(loaded: Loaded) -> int:
+    from services.clfd import run_eval
+
+    return run_eval(loaded.settings)
+
+
+def _clfd_sweep(loaded: Loaded) -> int:
+    from services.clfd import run_sweep
+
+    return run_sweep(loaded.settings)
+
+
 def _eval(loaded: Loaded) -> int:
     from services.eval import run_eval
 
@@ -156,6 +175,13 @@ COMMANDS: dict[str, Command] = {
     ),
     "encoders compare": Command(
         EncoderCompareSettings, _encoders_compare, "SAC on raw pixels against SAC on each encoder's latents"
+    ),
+    "clfd train": Command(
+        ClfdTrainSettings, _clfd_train, "continual learning from demonstration with a hypernetwork (seed 001)"
+    ),
+    "clfd eval": Command(ClfdEvalSettings, _clfd_eval, "regenerate and score every task of a clfd train folder"),
+    "clfd sweep": Command(
+        ClfdSweepSettings, _clfd_sweep, "the seed's optimiser, initialiser and architecture sweeps, 5 seeds"
     ),
 }
 GROUPS = {name.split()[0] for name in COMMANDS if " " in name}

@@ -13,7 +13,7 @@ Every default cites the table of the seed's Appendix A it comes from. Values the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 HypernetKind = Literal["hn", "chn"]
@@ -147,3 +147,101 @@ def architecture_preset(
             fhat_hidden=(TABLE_A3_FHAT[hypernet][target_layers],) * target_layers, v_hidden=TABLE_A3_V[hypernet]
         )
     return ClfdConfig(hypernet=hcfg, target=tcfg, train=TrainConfig(**train))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- run presets (sizes x schedule)
+
+
+@dataclass(frozen=True)
+class RunPreset:
+    """How big and how long: a width scale over the seed's tables, and the training schedule and data grid.
+
+    ``width_scale`` multiplies every hidden width (hypernetwork, NODE, f_hat, V) and both embedding sizes, and
+    ``width_scale ** 2`` the chunk size, so the CHN still covers its (about width_scale^2 smaller) target in as many
+    chunks as at the seed's sizes. ``stride`` subsamples the 1000-step demonstrations (:func:`modec.clfd.data.
+    subsample_indices`), ``method`` is the ODE solver, ``lr`` the one learning rate of all three optimisers.
+    """
+
+    name: str
+    iterations: int
+    lr: float
+    stride: int
+    method: str
+    width_scale: float
+    description: str
+
+
+RUN_PRESETS: dict[str, RunPreset] = {
+    "seed": RunPreset(
+        "seed",
+        iterations=40_000,  # Table A.1
+        lr=5e-5,  # Table A.1
+        stride=1,  # seed 4.1: all 1000 steps
+        method="rk4",
+        width_scale=1.0,  # Tables A.1-A.3 as written
+        description="the seed's sizes and schedule (Tables A.1-A.3); not meant to finish on a CPU",
+    ),
+    "small": RunPreset(
+        "small",
+        iterations=200,
+        lr=3e-3,  # 200 steps at the seed's 5e-5 leave every optimiser near its initialisation
+        stride=100,  # 11 of 1000 steps: 0, 100, ..., 900, 999
+        method="euler",  # one field evaluation per interval (RK4 costs 4)
+        width_scale=0.2,  # HN [60] x 3, NODE [30] x 3 (HN) / [200] x 3 (CHN), embeddings 51, chunks of 328
+        description="sized so the three sweeps (440 runs, 5 seeds each) finish within an hour on 2 CPU cores",
+    ),
+}
+
+
+def _scaled(widths: tuple[int, ...], scale: float) -> tuple[int, ...]:
+    return tuple(max(4, round(w * scale)) for w in widths)
+
+
+def scale_config(config: ClfdConfig, scale: float) -> ClfdConfig:
+    """``config`` with every hidden width and embedding size x ``scale`` and the chunk size x ``scale ** 2``."""
+    if not 0 < scale <= 1:
+        raise ValueError(f"width scale must be in (0, 1], got {scale}")
+    if scale == 1:
+        return config
+    h = config.hypernet
+    hypernet = replace(
+        h,
+        task_emb_dim=max(4, round(h.task_emb_dim * scale)),
+        hidden=_scaled(h.hidden, scale),
+        chunk_emb_dim=max(4, round(h.chunk_emb_dim * scale)),
+        chunk_size=max(16, round(h.chunk_size * scale * scale)),
+    )
+    t = config.target
+    target: NodeConfig | SNodeConfig
+    if isinstance(t, NodeConfig):
+        target = replace(t, hidden=_scaled(t.hidden, scale))
+    else:
+        target = replace(t, fhat_hidden=_scaled(t.fhat_hidden, scale), v_hidden=_scaled(t.v_hidden, scale))
+    return replace(config, hypernet=hypernet, target=target)
+
+
+def run_config(
+    run_preset: str,
+    hypernet: HypernetKind,
+    target: TargetKind,
+    *,
+    optimiser: str = "adam",
+    initialiser: str = "kaiming",
+    hypernet_layers: int | None = None,
+    target_layers: int | None = None,
+    state_dim: int = 6,
+    **train: object,
+) -> ClfdConfig:
+    """The configuration of one run: Table A.1 (or Tables A.2/A.3 when layers are given) at a :data:`RUN_PRESETS`
+    entry's sizes and schedule; ``train`` overrides further :class:`TrainConfig` fields (e.g. ``iterations``)."""
+    if run_preset not in RUN_PRESETS:
+        raise ValueError(f"unknown preset {run_preset!r}; expected one of {sorted(RUN_PRESETS)}")
+    p = RUN_PRESETS[run_preset]
+    schedule: dict[str, object] = {"iterations": p.iterations, "lr": p.lr, "optimiser": optimiser}
+    schedule.update(initialiser=initialiser, **train)
+    if hypernet_layers is None and target_layers is None:
+        base = preset(hypernet, target, **schedule)
+    else:
+        base = architecture_preset(hypernet, target, hypernet_layers or 3, target_layers or 3, **schedule)
+    scaled = scale_config(base, p.width_scale)
+    return replace(scaled, target=replace(scaled.target, state_dim=state_dim))

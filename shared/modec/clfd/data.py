@@ -378,9 +378,14 @@ def quaternion_log(q: Array) -> Array:
 
 
 def quaternion_exp(r: Array) -> Array:
-    """Exp map, (..., 3) -> unit quaternions (..., 4): exp(r) = (cos ||r||, sin ||r|| r / ||r||)."""
+    """Exp map, (..., 3) -> unit quaternions (..., 4): exp(r) = (cos ||r||, sin ||r|| r / ||r||).
+
+    Renormalised: for a large ||r|| (a diverging NODE's rollout) cos and sinc lose the digits that make the result
+    unit (||q|| - 1 reached 7e-3 at ||r|| ~ 1e8); the rotation is unchanged by the division.
+    """
     norm = np.linalg.norm(r, axis=-1, keepdims=True)
-    return np.concatenate([np.cos(norm), np.sinc(norm / np.pi) * r], axis=-1)
+    q = np.concatenate([np.cos(norm), np.sinc(norm / np.pi) * r], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def sign_continuous(q: Array) -> Array:
