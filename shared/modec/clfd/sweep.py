@@ -323,6 +323,8 @@ def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Pat
     """Fig. 5.1a / 5.2a / 5.4a / 5.5a: DTW (top) and quaternion (bottom) error against the task, HN and CHN."""
     variants = OPTIMISERS if experiment == "optimiser" else INITIALISERS
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True, squeeze=False)
     drawn = False
     for col, h in enumerate(("hn", "chn")):
@@ -345,6 +347,7 @@ def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Pat
         axes[1][col].set_xlabel("task trained (errors of every task seen so far)")
         axes[0][col].set_yscale("log")
         axes[1][col].set_yscale("log")
+        axes[1][col].xaxis.set_major_locator(MaxNLocator(integer=True))
         axes[0][col].legend()
     if not drawn:
         plt.close(fig)
@@ -359,6 +362,7 @@ def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Pat
 def heatmaps(runs: dict[str, SpecRuns], target: str, path: Path) -> Path | None:
     """Fig. 5.7 / 5.8: median final DTW error per (hypernetwork layers, target layers); inner square ~ IQR."""
     plt = _plt()
+    from matplotlib.colors import LogNorm
     from matplotlib.patches import Rectangle
 
     layers = ARCHITECTURE_LAYERS
@@ -381,7 +385,7 @@ def heatmaps(runs: dict[str, SpecRuns], target: str, path: Path) -> Path | None:
             ax.set_visible(False)
             continue
         drawn = True
-        im = ax.imshow(med, cmap="viridis_r", origin="lower")
+        im = ax.imshow(med, cmap="viridis_r", origin="lower", norm=LogNorm())
         fig.colorbar(im, ax=ax, label="median DTW error")
         top = np.nanmax(iqr)
         for i in range(len(layers)):
@@ -390,7 +394,9 @@ def heatmaps(runs: dict[str, SpecRuns], target: str, path: Path) -> Path | None:
                     continue
                 side = 0.8 * iqr[i, j] / top if top > 0 else 0.0
                 ax.add_patch(Rectangle((j - side / 2, i - side / 2), side, side, fill=False, ec="white", lw=1))
-                ax.text(j, i + 0.42, f"{med[i, j]:.0f}", ha="center", va="top", color="black", fontsize=8)
+                label = f"{med[i, j]:.0f}" if med[i, j] >= 10 else f"{med[i, j]:.1f}"
+                box = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8}
+                ax.text(j, i - 0.45, label, ha="center", va="bottom", color="black", fontsize=8, bbox=box)
         bi, bj = np.unravel_index(np.nanargmin(med), med.shape)
         ax.add_patch(Rectangle((bj - 0.5, bi - 0.5), 1, 1, fill=False, ec="red", lw=2.5))
         ax.set_xticks(range(len(layers)), [str(x) for x in layers])

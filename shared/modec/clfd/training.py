@@ -615,7 +615,7 @@ class ClfdResult:
 
     def save(self, path: str | Path) -> Path:
         """:func:`save` of this run's hypernetwork, config and tasks."""
-        return save(path, self.hnet, self.config, self.tasks)
+        return save(path, self.hnet, self.config, self.tasks, method=self.method)
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -667,12 +667,18 @@ def _task_meta(prepared: PreparedTask) -> dict[str, Any]:
     }
 
 
-def save(path: str | Path, hnet: HypernetBase, config: ClfdConfig, tasks: Sequence[PreparedTask]) -> Path:
+def save(
+    path: str | Path, hnet: HypernetBase, config: ClfdConfig, tasks: Sequence[PreparedTask], method: str = "rk4"
+) -> Path:
     """Write the hypernetwork (Phi and every task embedding) as safetensors with JSON metadata.
 
     Metadata keys: ``format`` (:data:`CHECKPOINT_FORMAT`), ``config`` (:func:`config_to_dict`), ``task_names``, and
-    ``tasks`` (per task: name, dataset, stride, demonstration indices, fitted :class:`~modec.clfd.data.Preprocessing`).
+    ``tasks`` (per task: name, dataset, stride, demonstration indices, fitted :class:`~modec.clfd.data.Preprocessing`)
+    and ``method``, the ODE solver the tasks were learned with (a field learned through Euler steps is regenerated
+    with Euler steps).
     """
+    if method not in ODE_METHODS:
+        raise ValueError(f"unknown ODE method {method!r}; expected one of {ODE_METHODS}")
     if len(tasks) != len(hnet.task_embeddings):
         raise ValueError(f"{len(hnet.task_embeddings)} task embeddings but {len(tasks)} tasks to describe")
     path = Path(path)
@@ -682,6 +688,7 @@ def save(path: str | Path, hnet: HypernetBase, config: ClfdConfig, tasks: Sequen
         "config": json.dumps(config_to_dict(config)),
         "task_names": json.dumps([t.name for t in tasks]),
         "tasks": json.dumps([_task_meta(t) for t in tasks]),
+        "method": method,
     }
     data = safetensors_bytes(tensors, metadata=metadata)
     atomic_write(path, lambda f: f.write(data), fsync=False)  # an interrupted save never leaves half a file
@@ -696,6 +703,7 @@ class Checkpoint:
     hnet: HypernetBase
     target: VectorField
     tasks: list[dict[str, Any]]
+    method: str = "rk4"
 
     @property
     def task_names(self) -> list[str]:
@@ -710,9 +718,10 @@ class Checkpoint:
         (task,) = load_tasks(meta["dataset"], [meta["name"]], stride=meta["stride"], demos=meta["demos"])
         return prepare_task(task, self.preprocessing(task_id), device=device)
 
-    def predict(self, task_id: int, method: str = "rk4") -> tuple[Array, Array | None]:
-        """Regenerate task ``task_id``'s trajectories from its demonstrations' starts, in original units."""
-        return predict(self.hnet, self.target, task_id, self.load_task(task_id), method)
+    def predict(self, task_id: int, method: str | None = None) -> tuple[Array, Array | None]:
+        """Regenerate task ``task_id``'s trajectories from its demonstrations' starts, in original units, with the
+        solver it was learned with unless ``method`` says otherwise."""
+        return predict(self.hnet, self.target, task_id, self.load_task(task_id), method or self.method)
 
 
 def load(path: str | Path) -> Checkpoint:
@@ -734,6 +743,9 @@ def load(path: str | Path) -> Checkpoint:
     try:
         config = config_from_dict(json.loads(metadata["config"]))
         tasks = json.loads(metadata["tasks"])
+        method = metadata.get("method", "rk4")  # checkpoints written before the solver was recorded: rk4
+        if method not in ODE_METHODS:
+            raise ValueError(f"unknown ODE method {method!r}")
         for meta in tasks:
             Preprocessing.from_dict(meta["preprocessing"])
     except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
@@ -746,4 +758,4 @@ def load(path: str | Path) -> Checkpoint:
         hnet.load_state_dict(tensors, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint file {path}: tensors do not match its stored config: {e}") from e
-    return Checkpoint(config, hnet, target, tasks)
+    return Checkpoint(config, hnet, target, tasks, method)
