@@ -90,6 +90,9 @@ class ClfdTrainSettings(_Schedule):
     seed: int = Field(default=0, ge=0, description="first seed")
     seeds: int = Field(default=1, ge=1, description="seeds seed, seed + 1, ..., trained together")
     out: Path = Field(default=Path("runs/clfd"), description="folder for run.json, checkpoints and errors.png")
+    max_minutes: float | None = Field(
+        default=None, gt=0, description="stop after this long: the task in training is cut short and evaluated"
+    )
 
 
 class ClfdEvalSettings(CommandSettings):
@@ -163,7 +166,6 @@ def run_train(s: ClfdTrainSettings) -> int:
 
     from modec.clfd.config import RUN_PRESETS, run_config
     from modec.clfd.data import load_tasks
-    from modec.clfd.metrics import final_model_size  # noqa: F401  (documented in run.json: FS needs peers)
     from modec.clfd.training import train_continual_seeds
     from modec.files import write_json_atomic
 
@@ -215,7 +217,8 @@ def run_train(s: ClfdTrainSettings) -> int:
     _errors_plot(results, s.out / "errors.png")
     final = np.stack([r.dtw_errors[-1] for r in results])
     thr = results[0].default_threshold()
-    print(f"trained {len(results[0].task_names)} tasks x {len(seeds)} seeds in {wall:.1f} s -> {s.out}")
+    cut = " (stopped by --max-minutes: the last task is cut short)" if results[0].stopped else ""
+    print(f"trained {len(results[0].task_names)} tasks x {len(seeds)} seeds in {wall:.1f} s -> {s.out}{cut}")
     print("task                      DTW after last task: median [IQR]   threshold   accurate")
     for j, name in enumerate(results[0].task_names):
         v = final[:, j, :].reshape(-1)
