@@ -23,6 +23,12 @@ from services.actor.settings import ActorSettings
 from services.bench import BenchSettings
 from services.budget.settings import BudgetSettings
 from services.clfd import ClfdEvalSettings, ClfdSweepSettings, ClfdTrainSettings
+from services.clfd_stream import (
+    ClfdDemonstratorSettings,
+    ClfdDriverSettings,
+    ClfdLearnerSettings,
+    ClfdStreamSettings,
+)
 from services.encoders import EncoderCompareSettings, EncoderReportSettings, EncoderTrainSettings, FramesSettings
 from services.eval import EvalSettings
 from services.fuzz import FuzzSettings
@@ -130,6 +136,30 @@ def _evaluator(loaded: Loaded) -> int:
     return run_process(loaded, "evaluator", "main", EvaluatorService)
 
 
+def _clfd_stream(loaded: Loaded) -> int:
+    from services.clfd_stream import run_stream
+
+    return run_stream(loaded.settings, dict(loaded.sources))
+
+
+def _clfd_learner(loaded: Loaded) -> int:
+    from services.clfd_stream import run_learner
+
+    return run_learner(loaded)
+
+
+def _clfd_demonstrator(loaded: Loaded) -> int:
+    from services.clfd_stream import run_demonstrator
+
+    return run_demonstrator(loaded)
+
+
+def _clfd_driver(loaded: Loaded) -> int:
+    from services.clfd_stream import run_driver
+
+    return run_driver(loaded)
+
+
 def _router(loaded: Loaded) -> int:
     from services.router import run_router
 
@@ -183,6 +213,16 @@ COMMANDS: dict[str, Command] = {
     "clfd sweep": Command(
         ClfdSweepSettings, _clfd_sweep, "the seed's optimiser, initialiser and architecture sweeps, 5 seeds"
     ),
+    "clfd stream": Command(
+        ClfdStreamSettings,
+        _clfd_stream,
+        "expert demonstrations streamed to a continual learner; its generator acts",
+    ),
+    "clfd learner": Command(ClfdLearnerSettings, _clfd_learner, "the CLfD learner (modec clfd stream starts it)"),
+    "clfd demonstrator": Command(
+        ClfdDemonstratorSettings, _clfd_demonstrator, "a demonstrator actor (modec clfd stream starts these)"
+    ),
+    "clfd driver": Command(ClfdDriverSettings, _clfd_driver, "the generator-driven actor (clfd stream starts it)"),
 }
 GROUPS = {name.split()[0] for name in COMMANDS if " " in name}
 """Commands of two words (``modec encoders train NAME``)."""

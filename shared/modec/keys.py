@@ -69,6 +69,16 @@ class Keys:
     def eval_report(self) -> str:
         return f"{self.prefix}/evaluator/report"
 
+    # continual learning from demonstration: demonstrator actors -> CLfD learner -> driver actors
+    def demonstrations(self, actor_id: str) -> str:
+        return f"{self.prefix}/actor/{check_chunk(actor_id, 'actor_id')}/demonstrations"
+
+    def demonstrations_all(self) -> str:
+        return f"{self.prefix}/actor/*/demonstrations"
+
+    def generator_weights(self) -> str:
+        return f"{self.prefix}/learner/generator"
+
     # presence
     def alive(self, service: str, instance: str) -> str:
         return f"{self.prefix}/alive/{check_chunk(service, 'service')}/{check_chunk(instance, 'instance')}"

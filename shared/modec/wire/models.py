@@ -252,3 +252,101 @@ class EvalReport(Message):
     success_rate: float = Field(ge=0, le=1)
     mean_return: float = Field(allow_inf_nan=False)
     miss_rate: float = Field(ge=0, le=1)
+
+
+# ---------------------------------------------------------------------- continual learning from demonstration
+MAX_DEMO_POINTS = 1000  # points of one demonstration's time grid (modec.clfd.demos resamples to 50)
+MAX_GENERATOR_TASKS = 64
+META_WORLD_STEPS = 500  # Meta-World's episode limit: no demonstration spans more env steps
+
+
+def _float32(name: str, value: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``value`` if it is a finite float32 array of ``shape`` (None: any length), else ValueError naming ``name``."""
+    if value.dtype.name != "float32" or value.ndim != len(shape):
+        raise ValueError(f"{name} must be a {len(shape)}-d float32 array, got {value.ndim}-d {value.dtype.name}")
+    if any(want is not None and got != want for got, want in zip(value.shape, shape, strict=True)):
+        raise ValueError(f"{name} must have shape {shape} (None: any), got {value.shape}")
+    if not np.isfinite(value).all():
+        raise ValueError(f"{name} contains NaN or infinity")
+    return value
+
+
+class Demonstration(Message):
+    """One successful scripted-expert demonstration of one task (:mod:`modec.clfd.demos`), actor -> CLfD learner.
+
+    ``positions`` are the hand's, goal-relative (hand minus goal, metres), on the normalised ``time`` grid from 0
+    to 1; ``goal`` is the episode's goal in the world frame; ``steps`` the env steps the grid's [0, 1] spans.
+    """
+
+    KIND: ClassVar[str] = "demonstration"
+    MAX_BYTES: ClassVar[int] = 256 * KiB
+
+    kind: Literal["demonstration"] = "demonstration"
+    actor_id: str = Field(min_length=1, max_length=64)
+    incarnation: str = Field(min_length=1, max_length=64, description="this run of the demonstrator process")
+    task: str = Field(min_length=1, max_length=64, description="the Meta-World task name")
+    seq: int = Field(ge=0, le=MAX_COUNT, description="demonstration number per actor incarnation, from 0")
+    positions: Array = Field(description="(T, 3) float32, hand minus goal (m)")
+    time: Array = Field(description="(T,) float32, normalised time, 0 first, 1 last, increasing")
+    goal: Array = Field(description="(3,) float32, the goal in the world frame (m)")
+    steps: int = Field(ge=1, le=META_WORLD_STEPS, description="env steps the demonstration spans")
+    success_step: int = Field(ge=1, le=META_WORLD_STEPS, description="first env step Meta-World reported success")
+    gripper: float = Field(ge=-1, le=1, allow_inf_nan=False, description="the expert's mean gripper effort")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Demonstration:
+        positions = _float32("positions", self.positions, (None, 3))
+        time = _float32("time", self.time, (positions.shape[0],))
+        _float32("goal", self.goal, (3,))
+        if not 2 <= positions.shape[0] <= MAX_DEMO_POINTS:
+            raise ValueError(f"a demonstration has 2 to {MAX_DEMO_POINTS} points, got {positions.shape[0]}")
+        if time[0] != 0 or time[-1] != 1 or not (np.diff(time) > 0).all():
+            raise ValueError("time must increase strictly from 0 to 1")
+        return self
+
+
+class GeneratorTask(BaseModel):
+    """One task of a learned trajectory generator: what a driver needs to map the hand to the field's states."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    name: str = Field(min_length=1, max_length=64, description="the Meta-World task name")
+    goal_position: Array = Field(
+        description="(demos, 3) float64: the fitted preprocessing's origins (each demonstration's final point)"
+    )
+    position_scale: float = Field(gt=0, allow_inf_nan=False, description="the preprocessing's position divisor (m)")
+    duration_steps: float = Field(gt=0, le=META_WORLD_STEPS, description="env steps the time grid's [0, 1] spans")
+    gripper: float = Field(ge=-1, le=1, allow_inf_nan=False, description="gripper effort to apply throughout")
+
+    @field_validator("goal_position")
+    @classmethod
+    def _origins(cls, value: np.ndarray) -> np.ndarray:
+        if value.dtype.name != "float64" or value.ndim != 2 or value.shape[1] != 3 or value.shape[0] < 1:
+            raise ValueError(f"goal_position must be a (demos >= 1, 3) float64 array, got {value.shape} {value.dtype}")
+        if not np.isfinite(value).all():
+            raise ValueError("goal_position contains NaN or infinity")
+        return value
+
+
+class GeneratorWeights(Message):
+    """The CLfD learner's trajectory generator: a hypernetwork and every task learned so far; versions increase."""
+
+    KIND: ClassVar[str] = "generator_weights"
+    MAX_BYTES: ClassVar[int] = 64 * MiB
+
+    kind: Literal["generator_weights"] = "generator_weights"
+    learner_started_at: float = Field(allow_inf_nan=False, description="unix time the publishing learner started")
+    version: int = Field(ge=1, le=MAX_COUNT, description="one more per task learned")
+    published_at: float = Field(allow_inf_nan=False)
+    method: Literal["euler", "rk4"] = Field(description="the ODE step the field was trained with")
+    config: str = Field(min_length=2, max_length=64 * KiB, description="JSON of modec.clfd.training.config_to_dict")
+    tasks: list[GeneratorTask] = Field(min_length=1, max_length=MAX_GENERATOR_TASKS, description="task id order")
+    tensors: bytes = Field(min_length=8, description="safetensors serialisation of the hypernetwork's state dict")
+
+    @field_validator("tasks")
+    @classmethod
+    def _distinct(cls, value: list[GeneratorTask]) -> list[GeneratorTask]:
+        names = [t.name for t in value]
+        if len(set(names)) != len(names):
+            raise ValueError(f"task names must be distinct, got {names}")
+        return value
