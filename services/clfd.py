@@ -79,7 +79,7 @@ class _Schedule(CommandSettings):
 class ClfdTrainSettings(_Schedule):
     """Continual training of one configuration over a dataset's tasks, with one or more seeds."""
 
-    model_config = SettingsConfigDict(env_prefix="MODEC_CLFD_")
+    model_config = SettingsConfigDict(env_prefix="MODEC_CLFD_TRAIN_")
 
     hypernet: Literal["hn", "chn"] = Field(default="chn", description="hypernetwork: hn or chn (chunked)")
     target: Literal["node", "snode"] = Field(default="snode", description="target network: node or snode (stable)")

@@ -81,7 +81,7 @@ from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import GeneratorWeights
 from services.actor.metrics import ActorMetrics
 from services.budget.settings import BudgetSettings
-from services.up import Child, _die_with_parent, child_environment, free_ports
+from services.up import Child, die_with_parent, child_environment, free_ports
 
 log = logging.getLogger("modec.clfd")
 
@@ -659,7 +659,7 @@ def _spawn(name: str, command: str, settings: Any, folder: Path) -> Child:
         stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
         start_new_session=True,
-        preexec_fn=_die_with_parent,  # no orphans (a demonstrator waits to be stopped) if this process dies
+        preexec_fn=die_with_parent,  # no orphans (a demonstrator waits to be stopped) if this process dies
     )
     return Child(name, command, process, log_path, log_file)
 

@@ -227,7 +227,7 @@ def free_ports(host: str, n: int) -> list[int]:
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it
 
 
-def _die_with_parent() -> None:  # runs in the child before exec: no orphans if `modec up` dies
+def die_with_parent() -> None:  # runs in the child before exec: no orphans if `modec up` dies
     _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
@@ -313,7 +313,7 @@ class Fleet:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=die_with_parent,
         )
         child = Child(name, role, process, log_path, log_file, restart)
         self.children.append(child)
