@@ -81,7 +81,7 @@ from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import GeneratorWeights
 from services.actor.metrics import ActorMetrics
 from services.budget.settings import BudgetSettings
-from services.up import Child, die_with_parent, child_environment, free_ports
+from services.up import Child, child_environment, die_with_parent, free_ports
 
 log = logging.getLogger("modec.clfd")
 
