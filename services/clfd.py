@@ -81,7 +81,11 @@ class ClfdTrainSettings(_Schedule):
 
     model_config = SettingsConfigDict(env_prefix="MODEC_CLFD_TRAIN_")
 
-    hypernet: Literal["hn", "chn"] = Field(default="chn", description="hypernetwork: hn or chn (chunked)")
+    hypernet: Literal["hn", "chn"] = Field(
+        default="hn",
+        description="hypernetwork: hn or chn (chunked); at the small preset HN + sNODE remembers best (ACC 0.61 "
+        "against the CHN's 0.27, docs/clfd-sweep)",
+    )
     target: Literal["node", "snode"] = Field(default="snode", description="target network: node or snode (stable)")
     optimiser: Literal["adam", "rmsprop", "sgd"] = Field(default="adam", description="optimiser (seed 3.3)")
     initialiser: Literal["kaiming", "xavier", "pwi"] = Field(default="kaiming", description="initialiser (seed 3.2)")
