@@ -255,8 +255,8 @@ def _trajectory_plot(panels: list[tuple[str, np.ndarray, np.ndarray]], path: Pat
         ax.scatter(demo[:, -1, 0], demo[:, -1, 1], marker="*", color="black", s=30, zorder=3)
         ax.set_title(name, fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
-    fig.suptitle("demonstrations (grey) and generated trajectories (red) from the same starts, x-y plane")
-    fig.tight_layout()
+    fig.suptitle("demonstrations (grey) and generated trajectories (red) from the same starts, x-y plane; * goal")
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
