@@ -168,29 +168,17 @@ def _errors_plot(results: list, path: Path) -> Path:
 def run_train(s: ClfdTrainSettings) -> int:
     import torch
 
-    from modec.clfd.config import RUN_PRESETS, run_config
-    from modec.clfd.data import load_tasks
+    from modec.clfd.sweep import RunSpec, prepare_run
     from modec.clfd.training import train_continual_seeds
     from modec.files import write_json_atomic
 
     configure_logging(s.log_level)
-    s.check_data()
     torch.set_num_threads(s.threads)
-    p = RUN_PRESETS[s.preset]
-    stride, method = s.stride or p.stride, s.method or p.method
-    tasks = load_tasks(s.dataset, s.tasks or None, stride=stride, demos=s.demos or None)
-    train = {k: v for k, v in {"iterations": s.iterations, "lr": s.lr}.items() if v is not None}
-    config = run_config(
-        s.preset,
-        s.hypernet,
-        s.target,
-        optimiser=s.optimiser,
-        initialiser=s.initialiser,
-        hypernet_layers=s.hypernet_layers,
-        target_layers=s.target_layers,
-        state_dim=tasks[0].state_dim,
-        **train,
-    )
+    spec = RunSpec(s.hypernet, s.target, s.optimiser, s.initialiser, s.hypernet_layers, s.target_layers)
+    try:
+        tasks, config, stride, method = prepare_run(spec, s.preset, s.dataset, s.overrides())
+    except ValueError as e:
+        raise ConfigError(f"--tasks / --demos / --stride: {e}") from None
     seeds = list(range(s.seed, s.seed + s.seeds))
     log.info(
         "%s %s+%s, %s, %s; %d tasks x %d iterations, seeds %s, %d points per trajectory",
@@ -264,15 +252,13 @@ def _trajectory_plot(panels: list[tuple[str, np.ndarray, np.ndarray]], path: Pat
 
 def run_eval(s: ClfdEvalSettings) -> int:
     from modec.clfd.metrics import dtw_error, quaternion_error
-    from modec.clfd.training import CheckpointError, demonstration_spread, load
+    from modec.clfd.training import SPREAD_FACTOR, CheckpointError, demonstration_spread, load, predict
     from modec.files import write_json_atomic
 
     configure_logging(s.log_level)
     paths = sorted(s.run.glob("seed*.safetensors"))
     if not paths:
         raise ConfigError(f"no checkpoint seed<N>.safetensors in {s.run} (write one with modec clfd train --out)")
-    from modec.clfd.training import SPREAD_FACTOR
-
     report: dict[str, object] = {"run": str(s.run), "seeds": {}}
     panels = []
     print("seed  task                      DTW (median over demos)  threshold  accurate  quat. error")
@@ -283,8 +269,9 @@ def run_eval(s: ClfdEvalSettings) -> int:
             raise ConfigError(str(e)) from None
         rows = []
         for j, name in enumerate(ckpt.task_names):
-            task = ckpt.load_task(j).task
-            positions, quaternions = ckpt.predict(j)
+            prepared = ckpt.load_task(j)  # read once: regenerated from and scored against the same demonstrations
+            task = prepared.task
+            positions, quaternions = predict(ckpt.hnet, ckpt.target, j, prepared, ckpt.method)
             dtw = [dtw_error(positions[k], task.positions[k]) for k in range(task.num_demos)]
             quat = (
                 [quaternion_error(quaternions[k], task.quaternions[k]) for k in range(task.num_demos)]

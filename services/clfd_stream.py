@@ -81,7 +81,7 @@ from modec.wire.codec import decode_or_none, encode
 from modec.wire.models import GeneratorWeights
 from services.actor.metrics import ActorMetrics
 from services.budget.settings import BudgetSettings
-from services.up import Child, child_environment, die_with_parent, free_ports
+from services.up import Child, child_environment, die_with_parent, free_ports, stop_children
 
 log = logging.getLogger("modec.clfd")
 
@@ -664,20 +664,6 @@ def _spawn(name: str, command: str, settings: Any, folder: Path) -> Child:
     return Child(name, command, process, log_path, log_file)
 
 
-def _stop(children: Sequence[Child], timeout_s: float = 60.0) -> None:
-    running = [c for c in children if c.process.poll() is None]
-    for child in running:
-        child.process.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + timeout_s
-    for child in running:
-        try:
-            child.process.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop within %.0f s; killing it", child.name, timeout_s)
-            child.process.kill()
-            child.process.wait()
-
-
 def _watch(children: Sequence[Child], driver: Child, s: ClfdStreamSettings, stop: threading.Event) -> str | None:
     """Wait for the driver to finish; None when it did, else why the run failed."""
     deadline = time.monotonic() + s.timeout_s
@@ -719,8 +705,8 @@ def run_stream(s: ClfdStreamSettings, sources: dict[str, str] | None = None) -> 
             children.append(_spawn(name, command, settings, folder))
         failure = _watch(children, children[-1], s, stop)
     finally:
-        _stop([c for c in children if c is not children[-1]])  # the demonstrators linger until told
-        _stop(children[-1:])
+        stop_children([c for c in children if c is not children[-1]])  # the demonstrators linger until told
+        stop_children(children[-1:])
         for child in children:
             child.log_file.close()
     wall_s = round(time.monotonic() - started, 1)

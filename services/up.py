@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -247,6 +247,21 @@ class Child:
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
 
 
+def stop_children(children: Sequence[Child], timeout: float = 60.0) -> None:
+    """SIGTERM every child still running, wait up to ``timeout`` for all together, then kill the ones left."""
+    targets = [c for c in children if c.process.poll() is None]
+    for child in targets:
+        child.process.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for child in targets:
+        try:
+            child.process.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s; killing it", child.name, timeout)
+            child.process.kill()
+            child.process.wait()
+
+
 def child_environment() -> dict[str, str]:
     """This process's environment, with the roots of the code it runs first on PYTHONPATH.
 
@@ -435,17 +450,7 @@ class Fleet:
         )
 
     def terminate(self, roles: set[str], timeout: float = 60.0) -> None:
-        targets = [c for c in self.children if c.role in roles and c.process.poll() is None]
-        for child in targets:
-            child.process.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for child in targets:
-            try:
-                child.process.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.0f s; killing it", child.name, timeout)
-                child.process.kill()
-                child.process.wait()
+        stop_children([c for c in self.children if c.role in roles], timeout)
 
     def close(self) -> None:
         self.pending.clear()

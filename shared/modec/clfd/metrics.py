@@ -225,8 +225,8 @@ def threshold_accuracy(errors: ArrayLike, threshold: float) -> float:
     return float(accuracy_matrix(e.reshape(1, 1, -1), threshold)[0, 0])
 
 
-def accuracy_matrix(errors: ArrayLike, threshold: float) -> NDArray[np.float64]:
-    """Accuracy matrix ``R[i, j] = |{k : E[i, j, k] <= threshold}| / K`` from an error matrix (Auddy et al. 2023a).
+def accuracy_matrix(errors: ArrayLike, threshold: ArrayLike) -> NDArray[np.float64]:
+    """Accuracy matrix ``R[i, j] = |{k : E[i, j, k] <= threshold_j}| / K`` from an error matrix (Auddy et al. 2023a).
 
     This is how Auddy et al. (2023a) turn trajectory errors (lower is better) into the accuracies
     (higher is better, in [0, 1]) the Díaz-Rodríguez et al. (2018) criteria expect. Entries above the
@@ -236,7 +236,8 @@ def accuracy_matrix(errors: ArrayLike, threshold: float) -> NDArray[np.float64]:
         errors: shape (N, N, K) with ``E[i, j, k]`` the error on demonstration k of task j after training
             on tasks 0..i, or shape (N, N) (one error per entry, K = 1). Only ``i >= j`` is read and must
             be finite and non-negative.
-        threshold: finite, non-negative; the largest error still counted as accurate.
+        threshold: finite, non-negative; the largest error still counted as accurate, one for every task or
+            shape (N,), one per evaluated task j.
     """
     e = np.asarray(errors, dtype=np.float64)
     if e.ndim == 2:
@@ -248,8 +249,12 @@ def accuracy_matrix(errors: ArrayLike, threshold: float) -> NDArray[np.float64]:
         raise ValueError(f"errors must be square in its first two axes with N >= 1, got shape {e.shape}")
     if e.shape[2] == 0:
         raise ValueError("errors has no demonstrations (K = 0)")
-    if not np.isfinite(threshold) or threshold < 0:
+    thr = np.asarray(threshold, dtype=np.float64)
+    if thr.ndim > 1 or (thr.ndim == 1 and thr.shape[0] != n):
+        raise ValueError(f"threshold must be one value or one per task, shape ({n},), got shape {thr.shape}")
+    if not np.all(np.isfinite(thr)) or np.any(thr < 0):
         raise ValueError(f"threshold must be finite and non-negative, got {threshold}")
+    thr = np.broadcast_to(thr, (n,))
     rows, cols = np.tril_indices(n)
     lower = e[rows, cols, :]
     if not np.all(np.isfinite(lower)):
@@ -257,7 +262,7 @@ def accuracy_matrix(errors: ArrayLike, threshold: float) -> NDArray[np.float64]:
     if np.any(lower < 0):
         raise ValueError("errors holds negative values on or below the diagonal")
     out = np.full((n, n), np.nan)
-    out[rows, cols] = np.mean(lower <= threshold, axis=1)
+    out[rows, cols] = np.mean(lower <= thr[cols, None], axis=1)
     return out
 
 

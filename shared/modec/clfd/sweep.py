@@ -35,16 +35,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from modec.clfd.config import ARCHITECTURE_LAYERS, RUN_PRESETS, run_config
+from modec.clfd.config import ARCHITECTURE_LAYERS, RUN_PRESETS, ClfdConfig, run_config
+from modec.clfd.data import Task
 from modec.clfd.metrics import (
-    accuracy_matrix,
-    cl_accuracy,
     cl_score,
     cl_stability,
     final_model_size,
-    model_size_efficiency,
-    remembering,
-    time_efficiency,
 )
 
 Array = NDArray[np.float64]
@@ -112,29 +108,16 @@ def unique_specs(experiments: Iterable[str]) -> list[RunSpec]:
 # --------------------------------------------------------------------------- running
 
 
-def train_spec(
-    spec: RunSpec,
-    *,
-    preset: str,
-    seeds: Sequence[int],
-    out: Path,
-    dataset: str = "robottasks9",
-    threads: int = 1,
-    overrides: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Train ``spec`` with every seed (one ensemble) on the dataset in its order and write ``out/<id>.json``.
+def prepare_run(
+    spec: RunSpec, preset: str, dataset: str = "robottasks9", overrides: dict[str, Any] | None = None
+) -> tuple[list[Task], ClfdConfig, int, str]:
+    """The tasks, config, stride and ODE method of ``spec`` at ``preset`` on ``dataset``.
 
-    ``overrides``: ``iterations``, ``lr``, ``stride``, ``method``, ``demos``, ``tasks`` replacing the preset's.
-    Returns the record written: spec, preset, settings used, wall seconds, and one :meth:`ClfdResult.to_dict` per
-    seed.
+    ``overrides``: ``iterations``, ``lr``, ``stride``, ``method``, ``demos``, ``tasks`` replacing the preset's (None
+    or empty: the preset's). Unknown tasks or demonstrations raise ValueError naming them.
     """
-    import torch
-
     from modec.clfd.data import load_tasks
-    from modec.clfd.training import train_continual_seeds
-    from modec.files import write_json_atomic
 
-    torch.set_num_threads(threads)
     p = RUN_PRESETS[preset]
     o = dict(overrides or {})
     stride = int(o.pop("stride", None) or p.stride)
@@ -154,6 +137,32 @@ def train_spec(
         state_dim=tasks[0].state_dim,
         **train,
     )
+    return tasks, config, stride, method
+
+
+def train_spec(
+    spec: RunSpec,
+    *,
+    preset: str,
+    seeds: Sequence[int],
+    out: Path,
+    dataset: str = "robottasks9",
+    threads: int = 1,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train ``spec`` with every seed (one ensemble) on the dataset in its order and write ``out/<id>.json``.
+
+    ``overrides``: ``iterations``, ``lr``, ``stride``, ``method``, ``demos``, ``tasks`` replacing the preset's.
+    Returns the record written: spec, preset, settings used, wall seconds, and one :meth:`ClfdResult.to_dict` per
+    seed.
+    """
+    import torch
+
+    from modec.clfd.training import train_continual_seeds
+    from modec.files import write_json_atomic
+
+    torch.set_num_threads(threads)
+    tasks, config, stride, method = prepare_run(spec, preset, dataset, overrides)
     started = time.perf_counter()
     results = train_continual_seeds(tasks, config, seeds=list(seeds), method=method)
     record = {
@@ -216,24 +225,11 @@ class SpecRuns:
         return all(not r["stopped"] for r in self.results)
 
     def criteria(self) -> dict[str, float]:
-        """ACC, REM, MS, TE averaged over the seeds (FS, SSS and the aggregates are added per table)."""
-        rows = []
-        for r in self.results:
-            errors = _tensor(r["dtw_errors"])
-            thr = np.asarray(r["threshold"], dtype=np.float64)
-            n = errors.shape[0]
-            lower = np.tril(np.ones((n, n), dtype=bool))[:, :, None]
-            errors = np.where(np.isposinf(errors), np.finfo(np.float64).max, errors)
-            acc = accuracy_matrix(np.where(lower, (errors > thr[None, :, None]).astype(float), np.nan), 0.5)
-            rows.append(
-                {
-                    "ACC": cl_accuracy(acc),
-                    "REM": remembering(acc),
-                    "MS": model_size_efficiency(r["model_sizes"]),
-                    "TE": time_efficiency(r["train_seconds"]),
-                }
-            )
-        return {k: float(np.mean([row[k] for row in rows])) for k in rows[0]}
+        """ACC, REM, MS, TE averaged over the seeds, from each seed's stored :meth:`ClfdResult.summary` (FS, SSS
+        and the aggregates are added per table)."""
+        if any(r["summary"] is None for r in self.results):
+            raise ValueError(f"{self.spec.id}: the CL criteria need at least 2 trained tasks")
+        return {k: float(np.mean([r["summary"][k] for r in self.results])) for k in ("ACC", "REM", "MS", "TE")}
 
     def final_size(self) -> int:
         return int(self.results[0]["model_sizes"][-1])

@@ -555,9 +555,8 @@ class ClfdResult:
         return SPREAD_FACTOR * np.asarray(self.spreads, dtype=np.float64)
 
     def _thresholds(self, threshold: float | Sequence[float] | None) -> Array:
-        n = len(self.task_names)
         thr = self.default_threshold() if threshold is None else np.asarray(threshold, dtype=np.float64)
-        thr = np.broadcast_to(thr, (n,)).astype(np.float64)
+        thr = np.broadcast_to(thr, (len(self.task_names),)).astype(np.float64)
         if not np.all(np.isfinite(thr)) or np.any(thr < 0):
             raise ValueError(f"thresholds must be finite and non-negative, got {thr}")
         return thr
@@ -567,13 +566,8 @@ class ClfdResult:
         diagonal. ``threshold``: one value for every task, one per task, or None for :meth:`default_threshold`.
         Diverged (+inf) rollouts count as inaccurate.
         """
-        thr = self._thresholds(threshold)
         errors = np.where(np.isposinf(self.dtw_errors), np.finfo(np.float64).max, self.dtw_errors)
-        n = len(self.task_names)
-        lower = np.tril(np.ones((n, n), dtype=bool))[:, :, None]
-        # accuracy_matrix takes one threshold: mark each entry 0 (within its task's threshold) or 1 and count at 0.5
-        within = np.where(lower, (errors > thr[None, :, None]).astype(np.float64), np.nan)
-        return accuracy_matrix(within, 0.5)
+        return accuracy_matrix(errors, self._thresholds(threshold))
 
     def summary(self, threshold: float | Sequence[float] | None = None, fs: float = 0.0) -> dict[str, float]:
         """The seed's Appendix B row (ACC, REM, MS, TE, FS, SSS, CL_sco, CL_stab); needs at least 2 tasks.

@@ -209,6 +209,11 @@ def test_accuracy_matrix_from_per_demonstration_errors() -> None:
     assert r[1, 0] == pytest.approx(0.25)
     assert r[1, 1] == pytest.approx(1.0)
     assert np.isnan(r[0, 1])
+    per_task = accuracy_matrix(errors, threshold=[0.25, 0.5])  # task 0's errors against 0.25, task 1's against 0.5
+    assert per_task[0, 0] == pytest.approx(0.5) and per_task[1, 0] == pytest.approx(0.25)
+    assert per_task[1, 1] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match=r"one per task, shape \(2,\)"):
+        accuracy_matrix(errors, threshold=[1.0, 1.0, 1.0])
 
 
 def test_accuracy_matrix_rejects_bad_errors() -> None:
