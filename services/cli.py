@@ -18,28 +18,30 @@ from pydantic_settings import BaseSettings
 
 from modec.errors import ConfigError, ModecError
 from modec.sources import BadSettings, Loaded, load
-from services.actor.evaluate import EvalActorSettings, EvaluatorSettings
+from services.actor.evaluator import EvalActorSettings, EvaluatorSettings
 from services.actor.settings import ActorSettings
-from services.bench import BenchSettings
+from services.bench.command import BenchSettings
 from services.budget.settings import BudgetSettings
-from services.clfd import ClfdEvalSettings, ClfdSweepSettings, ClfdTrainSettings
-from services.clfd_stream import (
-    ClfdDemonstratorSettings,
-    ClfdDriverSettings,
-    ClfdLearnerSettings,
-    ClfdStreamSettings,
+from services.clfd.settings import ClfdDemonstratorSettings, ClfdDriverSettings, ClfdLearnerSettings
+from services.commands.clfd import ClfdEvalSettings, ClfdSweepSettings, ClfdTrainSettings
+from services.commands.clfd_stream import ClfdStreamSettings
+from services.commands.encoders import (
+    EncoderCompareSettings,
+    EncoderReportSettings,
+    EncoderTrainSettings,
+    FramesSettings,
 )
-from services.encoders import EncoderCompareSettings, EncoderReportSettings, EncoderTrainSettings, FramesSettings
-from services.eval import EvalSettings
-from services.fuzz import FuzzSettings
+from services.commands.eval import EvalSettings
+from services.commands.fuzz import FuzzSettings
+from services.commands.router import RouterSettings
+from services.commands.summarize import SummarizeSettings
+from services.commands.up import UpSettings
+from services.commands.view import ViewSettings
 from services.learner.settings import LearnerSettings
-from services.router import RouterSettings
-from services.up import SummarizeSettings, UpSettings
-from services.view import ViewSettings
 
 
 def _up(loaded: Loaded) -> int:
-    from services.up import run_up
+    from services.commands.up import run_up
 
     return run_up(loaded.settings, loaded.sources)
 
@@ -63,117 +65,117 @@ def _budget(loaded: Loaded) -> int:
 
 
 def _bench(loaded: Loaded) -> int:
-    from services.bench import run_bench
+    from services.bench.command import run_bench
 
     return run_bench(loaded.settings)
 
 
 def _fuzz(loaded: Loaded) -> int:
-    from services.fuzz import run_fuzz
+    from services.commands.fuzz import run_fuzz
 
     return run_fuzz(loaded.settings)
 
 
 def _frames(loaded: Loaded) -> int:
-    from services.encoders import run_frames
+    from services.commands.encoders import run_frames
 
     return run_frames(loaded.settings)
 
 
 def _encoders_train(loaded: Loaded) -> int:
-    from services.encoders import run_train
+    from services.commands.encoders import run_train
 
     return run_train(loaded.settings)
 
 
 def _encoders_report(loaded: Loaded) -> int:
-    from services.encoders import run_report
+    from services.commands.encoders import run_report
 
     return run_report(loaded.settings)
 
 
 def _encoders_compare(loaded: Loaded) -> int:
-    from services.encoders import run_compare
+    from services.commands.encoders import run_compare
 
     return run_compare(loaded.settings)
 
 
 def _clfd_train(loaded: Loaded) -> int:
-    from services.clfd import run_train
+    from services.commands.clfd import run_train
 
     return run_train(loaded.settings)
 
 
 def _clfd_eval(loaded: Loaded) -> int:
-    from services.clfd import run_eval
+    from services.commands.clfd import run_eval
 
     return run_eval(loaded.settings)
 
 
 def _clfd_sweep(loaded: Loaded) -> int:
-    from services.clfd import run_sweep
+    from services.commands.clfd import run_sweep
 
     return run_sweep(loaded.settings)
 
 
 def _eval(loaded: Loaded) -> int:
-    from services.eval import run_eval
+    from services.commands.eval import run_eval
 
     return run_eval(loaded.settings)
 
 
 def _eval_actor(loaded: Loaded) -> int:
     from modec.runtime import run_process
-    from services.actor.evaluate import EvalActorService
+    from services.actor.evaluator import EvalActorService
 
     return run_process(loaded, "actor", loaded.settings.actor_id, EvalActorService)
 
 
 def _evaluator(loaded: Loaded) -> int:
     from modec.runtime import run_process
-    from services.actor.evaluate import EvaluatorService
+    from services.actor.evaluator import EvaluatorService
 
     return run_process(loaded, "evaluator", "main", EvaluatorService)
 
 
 def _clfd_stream(loaded: Loaded) -> int:
-    from services.clfd_stream import run_stream
+    from services.commands.clfd_stream import run_stream
 
     return run_stream(loaded.settings, dict(loaded.sources))
 
 
 def _clfd_learner(loaded: Loaded) -> int:
-    from services.clfd_stream import run_learner
+    from services.clfd.learner import run_learner
 
     return run_learner(loaded)
 
 
 def _clfd_demonstrator(loaded: Loaded) -> int:
-    from services.clfd_stream import run_demonstrator
+    from services.clfd.demonstrator import run_demonstrator
 
     return run_demonstrator(loaded)
 
 
 def _clfd_driver(loaded: Loaded) -> int:
-    from services.clfd_stream import run_driver
+    from services.clfd.driver import run_driver
 
     return run_driver(loaded)
 
 
 def _router(loaded: Loaded) -> int:
-    from services.router import run_router
+    from services.commands.router import run_router
 
     return run_router(loaded.settings)
 
 
 def _view(loaded: Loaded) -> int:
-    from services.view import run_view
+    from services.commands.view import run_view
 
     return run_view(loaded.settings)
 
 
 def _summarize(loaded: Loaded) -> int:
-    from services.up import run_summarize
+    from services.commands.summarize import run_summarize
 
     return run_summarize(loaded.settings)
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from modec.transport import ZenohTransport, zenoh_config
-from services.up import free_ports as up_free_ports
+from modec.wire.transport import ZenohTransport, zenoh_config
+from services.process import free_ports as up_free_ports
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import secrets
 import threading
 import time
@@ -11,38 +10,26 @@ import time
 import numpy as np
 import torch
 
-from modec.batching import TransitionBatcher
-from modec.budget_client import BudgetClient
-from modec.devices import COMPONENTS, DeviceProfile, get_profile
+from modec.acting.batching import TransitionBatcher
+from modec.acting.budget_client import BudgetClient
+from modec.acting.metrics import ActorMetrics
+from modec.acting.outbox import Outbox, outbox_capacity
+from modec.acting.rollout import Rollout, full_latency_ms
+from modec.emulation.devices import COMPONENTS, get_profile
 from modec.encoders.frozen import encoding_ms, observation_env
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
 from modec.errors import TransportError
-from modec.keys import Keys
-from modec.outbox import Outbox
-from modec.policies import ActingPolicy, EnvSpec, get_builder
-from modec.rollout import Rollout
+from modec.policies import EnvSpec, get_builder
+from modec.reporting.telemetry import Telemetry
 from modec.runtime import PartFile
-from modec.telemetry import Telemetry
-from modec.transport import Transport
-from modec.weights import WeightsApplier
 from modec.wire.codec import decode_or_none, encode
+from modec.wire.keys import Keys
 from modec.wire.models import ActorStats, Credits, Weights
-from services.actor.metrics import ActorMetrics
+from modec.wire.transport import Transport
+from modec.wire.weights import WeightsApplier
 from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
-
-UNLIMITED_MS = math.inf  # no deadline: every policy runs its full network
-OUTBOX_MARGIN_ROWS = 2048  # unacknowledged rows held beyond --offline-steps (a grant in flight, a slow ack)
-
-
-def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
-    """The device's latency for the full network: nominal for a model, median of 30 runs on host."""
-    if not device.measured:
-        trace = policy.act(obs, UNLIMITED_MS).trace
-        return device.nominal_ms(trace.units, trace.catalog)
-    runs = [device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
-    return float(np.median(runs))
 
 
 class ActorService:
@@ -93,7 +80,7 @@ class ActorService:
             incarnation=self.incarnation,
         )
         self.metrics = ActorMetrics(telemetry, settings.actor_id)
-        self.outbox = Outbox(settings.offline_steps + OUTBOX_MARGIN_ROWS, settings.resend_after_s)
+        self.outbox = Outbox(outbox_capacity(settings.offline_steps), settings.resend_after_s)
         self.learner_started_at: float | None = None  # of the learner whose credits came last
         self.learner_heard_at = time.monotonic()
         self.learner_restarts_seen = 0

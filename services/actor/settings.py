@@ -5,7 +5,6 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from modec.keys import check_chunk
 from modec.settings import (
     DEVICE_CHOICES,
     DeviceName,
@@ -14,6 +13,7 @@ from modec.settings import (
     RunLengthSettings,
     ServiceSettings,
 )
+from modec.wire.keys import check_chunk
 
 
 class ActorTuning(BaseModel):

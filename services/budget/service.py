@@ -6,14 +6,14 @@ import logging
 import threading
 from collections import Counter
 
-from modec.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, parse_spec
-from modec.dashboard import Style, actor_color, budget_samples_path
+from modec.emulation.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, Resample, parse_spec
 from modec.errors import WireError
-from modec.keys import Keys
-from modec.telemetry import Telemetry
-from modec.transport import Transport
+from modec.reporting.dashboard import Style, actor_color, budget_samples_path
+from modec.reporting.telemetry import Telemetry
 from modec.wire.codec import decode, encode
+from modec.wire.keys import Keys
 from modec.wire.models import BudgetChunk, BudgetRequest
+from modec.wire.transport import Transport
 from services.budget.settings import BudgetSettings
 
 log = logging.getLogger(__name__)

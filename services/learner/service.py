@@ -12,24 +12,25 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from modec.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
 from modec.errors import ConfigError
 from modec.files import read_json, write_json_atomic
-from modec.flow_control import CreditController, TrainingPlan, progress_of
-from modec.ingest import Ingest, replay_rows, stream_of
-from modec.keys import Keys, actor_id_of
-from modec.policies import EnvSpec, Schedule, get_builder
-from modec.replay_log import ReplayLog, audit
+from modec.learning.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
+from modec.learning.eval_requests import EVAL_FIGURES, TrainingEvaluation
+from modec.learning.flow_control import CreditController, TrainingPlan, progress_of
+from modec.learning.ingest import Ingest, replay_rows, stream_of
+from modec.learning.replay import ReplayBuffer
+from modec.learning.replay_log import ReplayLog, audit
+from modec.learning.schedule import Schedule
+from modec.policies import EnvSpec, get_builder
+from modec.reporting.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
+from modec.reporting.telemetry import Telemetry
 from modec.reservoir import Recent
 from modec.runtime import PartFile, run_figures
-from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
-from modec.sac.replay import ReplayBuffer
-from modec.telemetry import Telemetry
-from modec.training_eval import EVAL_FIGURES, TrainingEvaluation
-from modec.transport import Sample, Subscription, Transport
-from modec.weights import policy_state_bytes
 from modec.wire.codec import decode, decode_or_none, encode
+from modec.wire.keys import Keys, actor_id_of
 from modec.wire.models import ActorStats, Credits, EvalReport, LearnerStats, TransitionBatch, Weights
+from modec.wire.transport import Sample, Subscription, Transport
+from modec.wire.weights import policy_state_bytes
 from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)

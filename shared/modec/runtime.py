@@ -10,13 +10,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
-from modec.dashboard import Tab, layout
 from modec.files import write_json_atomic
 from modec.policies import get_builder
+from modec.reporting.dashboard import Tab, layout
+from modec.reporting.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
 from modec.settings import RunSettings, ServiceSettings
 from modec.sources import Loaded, record
-from modec.telemetry import RecordingTelemetry, RerunTelemetry, Telemetry
-from modec.transport import Transport, ZenohTransport, zenoh_config
+from modec.wire.transport import Transport, ZenohTransport, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ def open_transport(settings: ServiceSettings) -> ZenohTransport:
 
 def run_figures(policy: str) -> dict:
     """What the learner of ``policy`` reports, per schedule, and the evaluation during training."""
-    from modec.training_eval import EVAL_FIGURES
+    from modec.learning.eval_requests import EVAL_FIGURES
 
     return {**get_builder(policy).figures, "eval": EVAL_FIGURES}
 

@@ -23,17 +23,17 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from modec.errors import ConfigError
-from modec.keys import check_chunk
 from modec.policies import available
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
-from modec.policies.networks import ModularNetConfig
 from modec.policies.rlaa.config import RLAAConfig
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
-from modec.security import SecureProfile, read_acl, read_secret
-from modec.transport import Mode
+from modec.topology import ModularNetConfig
+from modec.wire.keys import check_chunk
+from modec.wire.security import SecureProfile, read_acl, read_secret
+from modec.wire.transport import Mode
 
 
 def check_tasks(value: str) -> str:
@@ -57,14 +57,14 @@ def check_sac_preset(value: str) -> str:
 
 
 def check_device(value: str) -> str:
-    from modec.devices import get_profile
+    from modec.emulation.devices import get_profile
 
     get_profile(value)
     return value
 
 
 def check_budget_spec(value: str) -> str:
-    from modec.budget import parse_spec
+    from modec.emulation.budget import parse_spec
 
     parse_spec(value)
     return value
@@ -110,7 +110,7 @@ class ZenohSettings(BaseModel):
     )
     users_file: Path | None = Field(default=None, description="router: the user:password dictionary file")
     acl_file: Path | None = Field(
-        default=None, description="router: JSON access-control block (python -m modec.security acl ...)"
+        default=None, description="router: JSON access-control block (python -m modec.wire.security acl ...)"
     )
 
     @model_validator(mode="after")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from modec.devices import COMPONENTS
+from modec.emulation.devices import COMPONENTS
 
 LATENCY_COLUMNS = tuple(f"{component}_ms" for component in COMPONENTS)
 """Charged latency per component (encoder, selection, adapter, base), in ms."""
@@ -57,7 +57,7 @@ def core_columns(obs_dim: int, action_dim: int, obs_dtype: str = "float32") -> t
     )
 
 
-LEARNER_COLUMNS = (Column("device_id", "int8", doc="index of the actor's device in modec.devices.PROFILES"),)
+LEARNER_COLUMNS = (Column("device_id", "int8", doc="index of the actor's device in modec.emulation.devices.PROFILES"),)
 """Replay-only columns the learner fills from the batch header."""
 
 

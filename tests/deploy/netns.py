@@ -308,7 +308,7 @@ def relay(listen: str, target: str, delay_ms: float = 0.0) -> None:
 def client_config(endpoint: str) -> Any:
     """The project's client config, shared memory off: emulated hosts share this machine's /dev/shm,
     and Zenoh would pass messages of 3 KB and more through it instead of over the link."""
-    from modec.transport import zenoh_config
+    from modec.wire.transport import zenoh_config
 
     config = zenoh_config("client", connect=[endpoint])
     config.insert_json5("transport/shared_memory/enabled", "false")
@@ -316,7 +316,7 @@ def client_config(endpoint: str) -> Any:
 
 
 def pub(endpoint: str, key: str, rate_hz: float, size: int) -> None:
-    from modec.transport import ZenohTransport
+    from modec.wire.transport import ZenohTransport
 
     padding = bytes(max(0, size - HEADER.size))
     with ZenohTransport(client_config(endpoint)) as transport:
@@ -330,7 +330,7 @@ def pub(endpoint: str, key: str, rate_hz: float, size: int) -> None:
 
 
 def sub(endpoint: str, key: str) -> None:
-    from modec.transport import ZenohTransport
+    from modec.wire.transport import ZenohTransport
 
     with ZenohTransport(client_config(endpoint)) as transport:
         subscription = transport.subscribe(key)

@@ -12,11 +12,11 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_import_paths_name_their_files() -> None:
-    import modec.devices
+    import modec.emulation.devices
     import services.actor.service
     import services.cli
 
-    assert Path(modec.devices.__file__) == ROOT / "shared" / "modec" / "devices.py"
+    assert Path(modec.emulation.devices.__file__) == ROOT / "shared" / "modec" / "emulation" / "devices.py"
     assert Path(services.actor.service.__file__) == ROOT / "services" / "actor" / "service.py"
     assert Path(services.cli.__file__) == ROOT / "services" / "cli.py"
 

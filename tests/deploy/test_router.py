@@ -4,7 +4,7 @@ First on loopback (the router killed with SIGKILL and started again on the same 
 ``restart: unless-stopped`` does), then across emulated hosts: network namespaces joined by veth
 pairs (netns.py), the router in one, a publisher and a subscriber client in two others, with a
 delaying and cutting TCP relay on each client's link and tc's tbf rate limiter on one veth.
-Neither client is ever restarted: Zenoh's own reconnection (modec.transport.zenoh_config) does it.
+Neither client is ever restarted: Zenoh's own reconnection (modec.wire.transport.zenoh_config) does it.
 """
 
 from __future__ import annotations

@@ -24,11 +24,11 @@ import zenoh
 from conftest import free_ports, wait_until
 
 from modec.errors import ConfigError, TransportError
-from modec.keys import Keys
-from modec.security import SecureProfile, access_control, identity, main
 from modec.settings import ZenohSettings
 from modec.sources import load, record
-from modec.transport import Subscription, ZenohTransport, zenoh_config
+from modec.wire.keys import Keys
+from modec.wire.security import SecureProfile, access_control, identity, main
+from modec.wire.transport import Subscription, ZenohTransport, zenoh_config
 from services.cli import SETTINGS
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from test_end_to_end import make_fleet, run_fleet
 
-from modec.devices import device_index
-from modec.telemetry import RecordingTelemetry
+from modec.emulation.devices import device_index
+from modec.reporting.telemetry import RecordingTelemetry
 from services.budget.service import BudgetService
 
 STEPS = 300

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from conftest import Running, wait_until
 
-from modec.budget import ConstraintStream, get_preset
-from modec.policies.networks import ModularNetConfig
-from modec.telemetry import RecordingTelemetry
+from modec.emulation.budget import ConstraintStream, get_preset
+from modec.reporting.telemetry import RecordingTelemetry
+from modec.topology import ModularNetConfig
 from services.actor.service import ActorService
 from services.actor.settings import ActorSettings
 from services.budget.service import BudgetService

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from test_end_to_end import make_fleet, run_fleet
 
-from modec.devices import device_index
+from modec.emulation.devices import device_index
 
 STEPS, SAMPLES = 300, 80
 

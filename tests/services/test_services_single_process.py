@@ -9,8 +9,8 @@ import pytest
 from conftest import Running, wait_until
 from test_end_to_end import NET
 
-from modec.telemetry import RecordingTelemetry
-from modec.transport import MemoryBus, MemoryTransport
+from modec.reporting.telemetry import RecordingTelemetry
+from modec.wire.transport import MemoryBus, MemoryTransport
 from services.actor.service import ActorService
 from services.actor.settings import ActorSettings
 from services.budget.service import BudgetService
@@ -23,8 +23,8 @@ TASKS = "reach-v3,button-press-v3"
 
 def orin_full_ms() -> float:
     """What Orin charges for NET's full network (the charge follows the network that runs)."""
-    from modec.devices import get_profile
-    from modec.policies.twins import full_network_units, modular_base_units
+    from modec.emulation.devices import get_profile
+    from modec.emulation.twins import full_network_units, modular_base_units
 
     return get_profile("orin").nominal_ms(full_network_units(NET), modular_base_units(NET, 2, 4))
 
@@ -164,7 +164,7 @@ def test_single_step_actor_still_reports(tmp_path: Path) -> None:
 
 def test_actor_with_another_network_than_the_learner_stops_with_a_message(tmp_path: Path) -> None:
     from modec.errors import ConfigError
-    from modec.policies.networks import ModularNetConfig
+    from modec.topology import ModularNetConfig
 
     bus = MemoryBus()
     running = Running(learner(tmp_path, bus))
@@ -199,9 +199,9 @@ def test_learner_refuses_a_checkpoint_made_with_other_settings(tmp_path: Path) -
 
 
 def test_actor_applies_only_newer_weights_and_a_restarted_learner_outranks(tmp_path: Path) -> None:
-    from modec.weights import policy_state_bytes
     from modec.wire.codec import encode
     from modec.wire.models import Weights
+    from modec.wire.weights import policy_state_bytes
 
     bus = MemoryBus()
     service, _ = actor(tmp_path, bus, steps=1)

@@ -14,8 +14,8 @@ from modec.settings import CommandSettings
 from modec.sources import BadSettings, Loaded, load, record, to_argv
 from services.actor.settings import ActorSettings
 from services.budget.settings import BudgetSettings
+from services.commands.up import SERVICE_GROUPS, WIRED, Fleet, UpSettings
 from services.learner.settings import LearnerSettings
-from services.up import SERVICE_GROUPS, WIRED, Fleet, UpSettings
 
 
 def write(tmp_path: Path, text: str) -> Path:

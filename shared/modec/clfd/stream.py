@@ -8,7 +8,7 @@
 * :func:`field_units` and :class:`GeneratorPolicy` -- the learned field as an acting policy whose decisions the
   device charges by layer shapes.
 
-The services that run them are :mod:`services.clfd_stream`.
+The services that run them are :mod:`services.clfd.stream`.
 """
 
 from __future__ import annotations
@@ -50,13 +50,13 @@ from modec.clfd.training import (
     save,
     train_task,
 )
-from modec.costs import Op, Unit, UnitCatalog, catalog, linear
-from modec.devices import ExecutionTrace
+from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, linear
+from modec.emulation.devices import ExecutionTrace
 from modec.envs import STATE_DIM, resolve_tasks
 from modec.files import atomic_write
-from modec.keys import actor_id_of
 from modec.policies.base import PolicyOutput
 from modec.wire.codec import decode_or_none
+from modec.wire.keys import actor_id_of
 from modec.wire.models import Demonstration, GeneratorTask, GeneratorWeights
 
 log = logging.getLogger("modec.clfd")

@@ -1,9 +1,9 @@
 """What a frozen encoder costs on a device, charged by the cost model from its shape.
 
 :func:`encoder_unit` runs the encoder once on a blank frame with hooks on its layers and turns
-every convolution, linear layer and pooling it executed into an :class:`modec.costs.Op` with its
+every convolution, linear layer and pooling it executed into an :class:`modec.emulation.costs.Op` with its
 multiply-accumulates (from the shapes it really computed), as one unit of the ``encoder``
-latency component: a device's :class:`modec.costs.CostModel` prices it like any policy's units
+latency component: a device's :class:`modec.emulation.costs.CostModel` prices it like any policy's units
 (launch time per op, time per MAC, the invocation overhead). Activations and batch norms are
 taken as fused into the layer before them, as an inference engine does; a residual addition is
 not charged.
@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from modec.costs import Op, Unit
+from modec.emulation.costs import Op, Unit
 
 ENCODER_UNIT = "encoder"
 

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from modec.costs import catalog
-from modec.devices import DeviceProfile, ExecutionTrace
+from modec.emulation.costs import catalog
+from modec.emulation.devices import DeviceProfile, ExecutionTrace
 from modec.encoders.checkpoint import load_checkpoint, read_metadata
 from modec.encoders.costs import ENCODER_UNIT, encoder_unit
 from modec.envs import MultiTaskEnv, StepResult

@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from modec.costs import catalog
-from modec.devices import PROFILES
+from modec.emulation.costs import catalog
+from modec.emulation.devices import PROFILES
 from modec.encoders.checkpoint import load_checkpoint
 from modec.encoders.config import ENCODER_NAMES
 from modec.encoders.costs import ENCODER_UNIT, encoder_unit

@@ -29,7 +29,7 @@ from modec.encoders.config import EncoderConfig
 from modec.encoders.frames import FrameSet, minibatches
 from modec.errors import ConfigError
 from modec.files import write_json_atomic
-from modec.telemetry import RecordingTelemetry, Telemetry
+from modec.reporting.telemetry import RecordingTelemetry, Telemetry
 
 log = logging.getLogger(__name__)
 GRID_FRAMES = 8

@@ -18,12 +18,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from modec.devices import PROFILES
+from modec.emulation.devices import PROFILES
 from modec.transitions import LATENCY_COLUMNS
 
 
 class ChoiceLatency(nn.Module):
-    """Per device (``modec.devices.PROFILES`` order) and option: the latency bound in ms (a buffer,
+    """Per device (``modec.emulation.devices.PROFILES`` order) and option: the latency bound in ms (a buffer,
     so it travels with the weights), inf while the device's row is not fitted."""
 
     def __init__(self, n_options: int) -> None:

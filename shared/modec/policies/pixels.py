@@ -2,7 +2,7 @@
 
 A pixel observation is one uint8 vector: the RGB frame (3 x S x S, channel first, rows top to
 bottom) followed by the task one-hot (0 or 1), so it travels and replays like a state one.
-:class:`PixelModularActor` has exactly the units :mod:`modec.policies.twins` charges (state
+:class:`PixelModularActor` has exactly the units :mod:`modec.emulation.twins` charges (state
 encoder [6x6, 2, 64]; routing maxpool 2, [6x6, 2, 16], [6x6, 2, 128], 128-d fc times the task
 embedding, 128-d fc, 52-d fc; modular layer l = maxpool 2 then [3x3, 1, C_l] per module; head
 256-d fc x 2), with the same masks as the state network: unselected modules are not computed on
@@ -16,7 +16,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN, ModularNetConfig
+from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN
+from modec.topology import ModularNetConfig
 
 
 def split(obs: Tensor, image_size: int) -> tuple[Tensor, Tensor]:

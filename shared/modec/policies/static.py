@@ -11,14 +11,15 @@ from types import MappingProxyType
 
 import numpy as np
 
-from modec.devices import ExecutionTrace
+from modec.emulation.devices import ExecutionTrace
+from modec.emulation.twins import full_network_units, modular_base_units
 from modec.policies import register
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.inference import SoftModularForward, draw_action
-from modec.policies.networks import ModularNetConfig, SoftModularActor, make_base
-from modec.policies.twins import full_network_units, modular_base_units
+from modec.policies.networks import SoftModularActor, make_base
+from modec.policies.sac import SAC_FIGURES, SACLearner
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_FIGURES, SACLearner
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

@@ -10,7 +10,7 @@ so it moves only the actor, and the critic's loss only the critic.
 On this CPU a small update is bound by how many ops it dispatches more than by arithmetic: so the
 two Q-networks are one batched network, one fused Adam step covers every parameter (a parameter
 group each for actor, critic and temperature, with their own learning rates), and the small ops
-are kept few. ``python -m modec.sac.bench --sb3-python ...`` times it beside Stable-Baselines3.
+are kept few. ``python -m services.bench.sac --sb3-python ...`` times it beside Stable-Baselines3.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ from modec.encoders.checkpoint import load_checkpoint, read_metadata
 from modec.encoders.frames import FrameSet
 from modec.encoders.training import as_float, train_encoder
 from modec.errors import ConfigError
-from modec.telemetry import RecordingTelemetry
+from modec.reporting.telemetry import RecordingTelemetry
 
 BUDGET_S = 30.0
 # the tiny preset these tests train: 16 px frames, small batches; epochs enough that the

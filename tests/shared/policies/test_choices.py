@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from modec.devices import PROFILES
+from modec.emulation.devices import PROFILES
+from modec.learning.replay import ReplayBuffer
 from modec.policies.choices import ChoiceFitter, ChoiceLatency
-from modec.sac.replay import ReplayBuffer
 from modec.transitions import Column, TransitionSpec
 
 

@@ -10,21 +10,22 @@ import numpy as np
 import pytest
 import torch
 
-from modec.devices import PROFILES, device_index, get_profile
+from modec.acting.rollout import Rollout
+from modec.emulation.devices import PROFILES, device_index, get_profile
+from modec.emulation.twins import full_network_units
 from modec.envs import MultiTaskEnv
 from modec.errors import ConfigError
+from modec.learning.checkpoint import flatten_state, unflatten_state
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
 from modec.policies.d2nn import D2NNBuilder, D2NNConfig
 from modec.policies.d2nn.latency import LayerLatency, nonnegative_lstsq
 from modec.policies.d2nn.learning import D2NNLearner
 from modec.policies.d2nn.networks import subset_index, subset_table
-from modec.policies.networks import STATE_DIM, ModularNetConfig
+from modec.policies.networks import STATE_DIM
 from modec.policies.pixels import PixelExtractor, PixelModularActor
-from modec.policies.twins import full_network_units
-from modec.rollout import Rollout
-from modec.sac.checkpoint import flatten_state, unflatten_state
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 NET = ModularNetConfig()
 SMALL = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))

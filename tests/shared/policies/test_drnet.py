@@ -9,19 +9,20 @@ import numpy as np
 import pytest
 import torch
 
-from modec.devices import device_index, get_profile
+from modec.acting.rollout import Rollout
+from modec.emulation.devices import device_index, get_profile
 from modec.envs import MultiTaskEnv
 from modec.errors import ConfigError
+from modec.learning.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
 from modec.policies.drnet import DRNetBuilder, DRNetConfig, units_for
 from modec.policies.drnet.latency import BranchLatency
 from modec.policies.drnet.networks import DRNetNetwork, guard
 from modec.policies.drnet.twins import cell_sizes, connections
-from modec.policies.networks import STATE_DIM, ModularNetConfig
-from modec.rollout import Rollout
-from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
+from modec.policies.networks import STATE_DIM
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 ENV = EnvSpec(STATE_DIM + 10)
 NET = ModularNetConfig()

@@ -11,20 +11,21 @@ import torch
 from pydantic import ValidationError
 from torch.utils.flop_counter import FlopCounterMode
 
-from modec.devices import PROFILES, device_index, get_profile
+from modec.acting.rollout import Rollout
+from modec.emulation.devices import PROFILES, device_index, get_profile
 from modec.envs import MultiTaskEnv
 from modec.errors import ConfigError
+from modec.learning.checkpoint import flatten_state, unflatten_state
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
 from modec.policies.dsnet import DSNetBuilder, DSNetConfig, DSNetLearner
 from modec.policies.dsnet.networks import FULL, RATIOS, SlimLinear, SlimmableActor, slim
 from modec.policies.dsnet.pixels import SlimConv2d, SlimmablePixelActor
 from modec.policies.dsnet.twins import decision_units, dsnet_units, width_unit
-from modec.policies.networks import STATE_DIM, ModularNetConfig
-from modec.rollout import Rollout
-from modec.sac.checkpoint import flatten_state, unflatten_state
+from modec.policies.networks import STATE_DIM
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
-from modec.weights import load_policy_state, policy_state_bytes
+from modec.topology import ModularNetConfig
+from modec.wire.weights import load_policy_state, policy_state_bytes
 
 ENV = EnvSpec(STATE_DIM + 10)
 NET = ModularNetConfig()

@@ -8,8 +8,9 @@ import torch
 
 from modec.policies import EnvSpec, get_builder
 from modec.policies.inference import SoftModularForward, tanh_gaussian_action
-from modec.policies.networks import ModularNetConfig, SoftModularActor
-from modec.weights import load_policy_state, policy_state_bytes
+from modec.policies.networks import SoftModularActor
+from modec.topology import ModularNetConfig
+from modec.wire.weights import load_policy_state, policy_state_bytes
 
 OBS_DIM = 39 + 10
 

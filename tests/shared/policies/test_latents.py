@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, available, get_builder
-from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 LATENT, N_TASKS = 16, 3
 ENV = EnvSpec.of_tasks("reach,button-press,door-lock", "pixels", 64, latent_size=LATENT)

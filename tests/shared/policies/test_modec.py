@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from modec.devices import device_index, get_profile
+from modec.emulation.devices import device_index, get_profile
+from modec.learning.checkpoint import flatten_state, unflatten_state
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.learning import ModecLearner
 from modec.policies.modec.networks import IterativeSelector, ModuleSelector, budgets, layer_counts, project
-from modec.policies.networks import STATE_DIM, ModularNetConfig, SoftModularActor
-from modec.sac.checkpoint import flatten_state, unflatten_state
+from modec.policies.networks import STATE_DIM, SoftModularActor
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 NET = ModularNetConfig()
 ENV = EnvSpec(STATE_DIM + 10)
@@ -168,7 +169,7 @@ def test_the_hosts_measured_latency_falls_with_fewer_modules() -> None:
                 base(x, mask)
                 if i >= 60:  # after warm-up
                     wall[name].append((time.perf_counter() - start) * 1e3)
-    from modec.devices import ExecutionTrace
+    from modec.emulation.devices import ExecutionTrace
 
     charged = {
         name: np.median(

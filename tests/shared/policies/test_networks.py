@@ -6,13 +6,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from modec.policies.networks import (
-    LOG_STD_MAX,
-    LOG_STD_MIN,
-    STATE_DIM,
-    ModularNetConfig,
-    SoftModularActor,
-)
+from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN, STATE_DIM, SoftModularActor
+from modec.topology import ModularNetConfig
 
 N_TASKS, ACTION_DIM, BATCH = 10, 4, 8
 OBS_DIM = STATE_DIM + N_TASKS

@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from modec.devices import get_profile
+from modec.acting.rollout import Rollout
+from modec.emulation.devices import get_profile
+from modec.emulation.twins import full_network_units
 from modec.envs import MultiTaskEnv
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
-from modec.policies.networks import ModularNetConfig, make_base
+from modec.policies.networks import make_base
 from modec.policies.pixels import PixelModularActor, split
-from modec.policies.twins import full_network_units
-from modec.rollout import Rollout
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 TASKS = ("reach-v3", "button-press-v3")
 NET = ModularNetConfig()

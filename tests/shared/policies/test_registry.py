@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from modec.errors import ConfigError
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, available, get_builder
-from modec.policies.networks import STATE_DIM, ModularNetConfig, SoftModularActor
+from modec.policies.networks import STATE_DIM, SoftModularActor
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 from modec.transitions import core_columns
 
 N_TASKS, ACTION_DIM = 10, 4

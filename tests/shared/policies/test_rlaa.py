@@ -8,19 +8,20 @@ import numpy as np
 import pytest
 import torch
 
-from modec.devices import PROFILES, device_index, get_profile
+from modec.acting.rollout import Rollout
+from modec.emulation.devices import PROFILES, device_index, get_profile
 from modec.envs import MultiTaskEnv
 from modec.errors import ConfigError
+from modec.learning.checkpoint import flatten_state, unflatten_state
+from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
-from modec.policies.networks import STATE_DIM, ModularNetConfig
+from modec.policies.networks import STATE_DIM
 from modec.policies.rlaa import RLAAConfig
 from modec.policies.rlaa.acting import depth_units, head_unit, trunk_unit
 from modec.policies.rlaa.learning import RLAALearner
 from modec.policies.rlaa.networks import RATIO_CAP, LowLevelNetwork, allowed_depths, depth_features
-from modec.rollout import Rollout
-from modec.sac.checkpoint import flatten_state, unflatten_state
 from modec.sac.config import SACConfig
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 ENV = EnvSpec(STATE_DIM + 10)
 NET = ModularNetConfig()

@@ -7,10 +7,10 @@ from pydantic import ValidationError
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
 from modec.errors import ConfigError
-from modec.sac.bench import measure_updates_per_s, random_minibatch
-from modec.sac.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
+from modec.learning.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
 from modec.sac.config import PRESETS, SACConfig
 from modec.sac.learning import SAC, TwinCritic, sample_action
+from services.bench.sac import measure_updates_per_s, random_minibatch
 
 OBS_DIM, ACTION_DIM = 5, 2
 

@@ -1,4 +1,4 @@
-"""Every receiver against hostile payloads (modec.fuzz), in-process: each one is dropped, never
+"""Every receiver against hostile payloads (modec.wire.fuzz), in-process: each one is dropped, never
 stored, counted and logged as a warning, and a valid message right after is still taken.
 
 Receivers, as (service, key, message):
@@ -12,7 +12,7 @@ Receivers, as (service, key, message):
   actor      learner/weights (reply)   Weights           ActorService._initial_weights
   actor      budget/<id> (reply)       BudgetChunk       BudgetClient (actors and evaluators)
   evaluator  learner/eval_request      EvalRequest       EvaluatorService.run
-  up         actor/*/stats, learner/stats  ActorStats, LearnerStats  services.up.Progress
+  up         actor/*/stats, learner/stats  ActorStats, LearnerStats  modec.reporting.progress.FleetProgress
 
 The bugs modec fuzz found are the regression tests at the end.
 """
@@ -34,14 +34,13 @@ from conftest import Running, wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from modec.fuzz import FAMILIES, Hostile, arrival_orders, hostile, sample_batch
-from modec.keys import Keys
-from modec.policies.networks import ModularNetConfig
-from modec.telemetry import RecordingTelemetry
-from modec.transport import MemoryBus, MemoryTransport, Sample, Subscription
-from modec.weights import WeightsApplier, policy_state_bytes
+from modec.reporting.progress import FleetProgress
+from modec.reporting.telemetry import RecordingTelemetry
+from modec.topology import ModularNetConfig
 from modec.wire.codec import decode, encode
 from modec.wire.examples import actor_stats, budget_chunk, budget_request, eval_report, learner_stats
+from modec.wire.fuzz import FAMILIES, Hostile, arrival_orders, hostile, sample_batch
+from modec.wire.keys import Keys
 from modec.wire.models import (
     BudgetChunk,
     BudgetRequest,
@@ -50,14 +49,15 @@ from modec.wire.models import (
     EvalRequest,
     Weights,
 )
-from services.actor.evaluate import EvaluatorService, EvaluatorSettings
+from modec.wire.transport import MemoryBus, MemoryTransport, Sample, Subscription
+from modec.wire.weights import WeightsApplier, policy_state_bytes
+from services.actor.evaluator import EvaluatorService, EvaluatorSettings
 from services.actor.service import ActorService
 from services.actor.settings import ActorSettings
 from services.budget.service import BudgetService
 from services.budget.settings import BudgetSettings
 from services.learner.service import LearnerService
 from services.learner.settings import LearnerSettings
-from services.up import Progress
 
 RUN, TASKS, ACTOR = "fuzz", "reach-v3", "orin-0"
 NET = ModularNetConfig(hidden=32, routing_hidden=32, head_hidden=(64,))
@@ -328,7 +328,7 @@ def test_actor_drops_hostile_initial_weights_replies(actor: ActorService, actor_
 
 
 def test_budget_client_drops_hostile_replies(caplog) -> None:
-    from modec.budget_client import BudgetClient
+    from modec.acting.budget_client import BudgetClient
 
     bus = MemoryBus()
     transport = MemoryTransport(bus)
@@ -400,7 +400,7 @@ def test_evaluator_drops_hostile_eval_requests(folder: Path, budget: BudgetServi
 @FUZZ
 @given(data=st.data())
 def test_progress_drops_hostile_stats(caplog, data) -> None:
-    progress = Progress([ACTOR])
+    progress = FleetProgress([ACTOR])
     actor_key, learner_key = KEYS.actor_stats(ACTOR), KEYS.learner_stats()
     left_out = families()
     case = data.draw(
@@ -480,7 +480,7 @@ def test_learner_refuses_nan_success_rate(learner: LearnerService) -> None:
 
 
 def test_budget_client_counts_chunks_for_another_actor() -> None:
-    from modec.budget_client import BudgetClient
+    from modec.acting.budget_client import BudgetClient
 
     client = BudgetClient(MemoryTransport(MemoryBus()), KEYS, ACTOR, "orin", 10.0, default_ms=10.0)
     client._on_reply(encode(budget_chunk("nano-1", 0)))
@@ -516,7 +516,7 @@ def test_budget_service_counts_requests_it_cannot_answer(tmp_path: Path, spec: s
 
 
 def test_progress_counts_what_it_drops() -> None:
-    progress = Progress([ACTOR])
+    progress = FleetProgress([ACTOR])
     progress.take(
         [Sample(KEYS.actor_stats(ACTOR), b"\xc1"), Sample(KEYS.actor_stats(ACTOR), encode(actor_stats("x")))], []
     )
@@ -527,7 +527,7 @@ def test_progress_counts_what_it_drops() -> None:
 @pytest.mark.parametrize("field", ["kind", "schema_version"])
 def test_a_field_nested_a_thousand_deep_is_dropped_not_raised(learner: LearnerService, field: str, caplog) -> None:
     """Found by modec fuzz: the codec's error message was a repr of the value (RecursionError)."""
-    from modec.fuzz import _nesting, _pack_with, wire_form
+    from modec.wire.fuzz import _nesting, _pack_with, wire_form
 
     payload = _pack_with(wire_form(eval_report(learner.started_at, 1)), (field,), _nesting("map", 1010))
     rejected = learner.evaluation.rejected

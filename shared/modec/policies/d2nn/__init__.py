@@ -25,8 +25,8 @@ from modec.policies.d2nn.acting import D2NNPolicy, d2nn_units
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.learning import FIGURES, D2NNLearner
 from modec.policies.d2nn.networks import check_net
-from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

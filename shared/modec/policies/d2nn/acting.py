@@ -27,15 +27,15 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
-from modec.costs import Op, Unit, UnitCatalog, catalog, linear
-from modec.devices import ExecutionTrace
+from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, linear
+from modec.emulation.devices import ExecutionTrace
+from modec.emulation.twins import modular_base_units, module_unit, selector_unit
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.latency import SLACK_RANGE
 from modec.policies.d2nn.networks import FEATURES, D2NNNetwork, check_net
-from modec.policies.networks import ModularNetConfig
-from modec.policies.twins import modular_base_units, module_unit, selector_unit
 from modec.sac.learning import sample_action
+from modec.topology import ModularNetConfig
 
 CONTROL_UNIT = "control_nodes"
 FIXED_UNITS = ("overhead", "state_encoder", "task_encoder", "routing", "actor_head")

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from modec.devices import PROFILES
+from modec.emulation.devices import PROFILES
 from modec.policies.choices import DeviceFitter
 from modec.transitions import LATENCY_COLUMNS
 
@@ -64,7 +64,7 @@ class LayerBudget:
 
 
 class LayerLatency(nn.Module):
-    """Per device (``modec.devices.PROFILES`` order): fixed ms, ms per module of each layer, margin."""
+    """Per device (``modec.emulation.devices.PROFILES`` order): fixed ms, ms per module of each layer, margin."""
 
     def __init__(self, layers: int, modules: int) -> None:
         super().__init__()

@@ -44,16 +44,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from modec.devices import PROFILES
-from modec.policies.base import EnvSpec, Schedule
+from modec.emulation.devices import PROFILES
+from modec.learning.replay import ReplayBuffer
+from modec.learning.schedule import Schedule
+from modec.policies.base import EnvSpec
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.latency import LatencyFitter
 from modec.policies.d2nn.networks import ControlNodes, D2NNNetwork, check_net, subset_index
-from modec.policies.networks import ModularNetConfig
+from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.learning import SAC
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 
 CONTROL_COLUMNS = (
     "obs",

@@ -33,7 +33,8 @@ from torch import Tensor, nn
 from modec.errors import ConfigError
 from modec.policies.d2nn.latency import LayerLatency
 from modec.policies.modec.networks import extractor_for
-from modec.policies.networks import ModularNetConfig, make_base
+from modec.policies.networks import make_base
+from modec.topology import ModularNetConfig
 
 MAX_MODULES = 8  # 255 subsets a node: the Q head stays small
 FEATURES = 128  # what extractor_for gives

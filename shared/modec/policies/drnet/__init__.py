@@ -51,8 +51,8 @@ from modec.policies.base import EnvSpec
 from modec.policies.drnet.acting import DRNetPolicy, units_for
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.learning import FIGURES, DRNetLearner
-from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

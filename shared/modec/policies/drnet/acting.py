@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from modec.costs import UnitCatalog
-from modec.devices import ExecutionTrace, device_index
+from modec.emulation.costs import UnitCatalog
+from modec.emulation.devices import ExecutionTrace, device_index
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.networks import DRNetNetwork

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from modec.devices import PROFILES, device_index
+from modec.emulation.devices import PROFILES, device_index
 from modec.policies.choices import DeviceFitter
 from modec.transitions import LATENCY_COLUMNS
 
@@ -31,7 +31,7 @@ RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the
 
 
 class BranchLatency(nn.Module):
-    """Per device (``modec.devices.PROFILES`` order): fixed ms, ms per conv branch of each cell,
+    """Per device (``modec.emulation.devices.PROFILES`` order): fixed ms, ms per conv branch of each cell,
     margin, and whether it is fitted (buffers, so they are published with the weights)."""
 
     def __init__(self, cells: int) -> None:

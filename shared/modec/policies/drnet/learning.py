@@ -44,14 +44,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from modec.policies.base import EnvSpec, Schedule
+from modec.learning.replay import ReplayBuffer
+from modec.learning.schedule import Schedule
+from modec.policies.base import EnvSpec
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.latency import LATENCY_FIGURES, BranchLatencyFitter
 from modec.policies.drnet.networks import DRNetCritic, DRNetNetwork
+from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES
 from modec.sac.learning import sample_action
-from modec.sac.replay import ReplayBuffer
 
 PENALTY_MIN = 1e-3
 ROUTER_FIGURES: dict[str, tuple[str, str]] = {

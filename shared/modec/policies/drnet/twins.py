@@ -1,6 +1,6 @@
 """DRNet's pixel network as a unit catalogue: what each unit computes, for the cost model.
 
-Table A.5's cells, read as follows (the convolutions are padded "same", :mod:`modec.costs`):
+Table A.5's cells, read as follows (the convolutions are padded "same", :mod:`modec.emulation.costs`):
 
 * ``stem`` (not in the seed, which starts at cell 1's 128 channels): [6x6, 2, 64] on the RGB frame
   (MoDeC's state encoder), then maxpool 4x4: 64 px become an 8 x 8 map, so that a [3x3, 1, 128]
@@ -26,7 +26,7 @@ Table A.5's cells, read as follows (the convolutions are padded "same", :mod:`mo
 
 from __future__ import annotations
 
-from modec.costs import Op, Unit, UnitCatalog, catalog, conv, linear, mix, pool
+from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, conv, linear, mix, pool
 from modec.errors import ConfigError
 from modec.policies.drnet.config import DRNetConfig
 

@@ -25,8 +25,8 @@ from modec.policies.base import EnvSpec
 from modec.policies.dsnet.acting import DSNetPolicy
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.learning import COLUMN, FIGURES, DSNetLearner
-from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

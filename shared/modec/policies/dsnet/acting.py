@@ -18,7 +18,7 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
-from modec.devices import ExecutionTrace
+from modec.emulation.devices import ExecutionTrace
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import FULL, RATIOS, make_actor

@@ -23,13 +23,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from modec.devices import PROFILES
-from modec.policies.base import EnvSpec, Schedule
+from modec.emulation.devices import PROFILES
+from modec.learning.schedule import Schedule
+from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import FULL, RATIOS, make_actor
+from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.learning import SAC
 
 COLUMN = "width_option"

@@ -4,7 +4,7 @@ State encoder [6x6, 2, 256] on the RGB frame; layer 1 [3x3, 1, 256] x 2, normali
 2x2; layer 2 [3x3, 1, 512] x 2, normalisation, maxpool 2x2; average pool to 1 x 1 ("avgpool 5x5"
 in the seed, whose maps are larger: at 64 px the map is 8 x 8 there); the task one-hot joins the
 pooled features at the 512-d fc; 256-d fc x 2; the action's mean and log-std. Convolutions are
-padded as the cost model's twins are (:mod:`modec.costs`): the 6x6 stride-2 one halves the map,
+padded as the cost model's twins are (:mod:`modec.emulation.costs`): the 6x6 stride-2 one halves the map,
 the 3x3 ones keep it. Widths, paths and normalisation as the state actor's
 (:mod:`modec.policies.dsnet.networks`).
 """

@@ -14,7 +14,7 @@ the issue's "about 1.9". On Orin the widths cost 2.9 / 10.3 / 39 / 88 / 155 ms.
 
 from __future__ import annotations
 
-from modec.costs import Op, Unit, UnitCatalog, catalog, conv, linear, pool
+from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, conv, linear, pool
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import RATIOS, slim
 

@@ -14,8 +14,8 @@ from modec.policies.base import EnvSpec
 from modec.policies.modec.acting import ModecPolicy, modec_units
 from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
 from modec.policies.modec.learning import FIGURES, ModecLearner
-from modec.policies.networks import ModularNetConfig
 from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

@@ -16,14 +16,15 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
-from modec.costs import Unit, UnitCatalog, catalog, linear
-from modec.devices import ExecutionTrace
+from modec.emulation.costs import Unit, UnitCatalog, catalog, linear
+from modec.emulation.devices import ExecutionTrace
+from modec.emulation.twins import adapter_unit, modular_base_units, module_unit, selector_unit
 from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.inference import SoftModularForward, draw_action
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import ModecNetwork, layer_counts
-from modec.policies.networks import ModularNetConfig, SoftModularActor
-from modec.policies.twins import adapter_unit, modular_base_units, module_unit, selector_unit
+from modec.policies.networks import SoftModularActor
+from modec.topology import ModularNetConfig
 
 
 def cpu_selector_unit(obs_dim: int, config: ModularNetConfig, hidden: int) -> Unit:

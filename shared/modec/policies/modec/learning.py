@@ -41,15 +41,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from modec.devices import PROFILES
-from modec.policies.base import EnvSpec, Schedule
+from modec.emulation.devices import PROFILES
+from modec.learning.replay import ReplayBuffer
+from modec.learning.schedule import Schedule
+from modec.policies.base import EnvSpec
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
-from modec.policies.networks import ModularNetConfig
+from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.learning import SAC
-from modec.sac.replay import ReplayBuffer
+from modec.topology import ModularNetConfig
 from modec.transitions import LATENCY_COLUMNS
 
 SELECTOR_FIGURES: dict[str, tuple[str, str]] = {

@@ -21,8 +21,9 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from modec.devices import PROFILES
-from modec.policies.networks import ModularNetConfig, make_base
+from modec.emulation.devices import PROFILES
+from modec.policies.networks import make_base
+from modec.topology import ModularNetConfig
 
 
 def budgets(config: ModularNetConfig) -> range:

@@ -16,11 +16,11 @@ from typing import Any
 
 from modec.policies import register
 from modec.policies.base import EnvSpec
-from modec.policies.networks import ModularNetConfig
 from modec.policies.rlaa.acting import RLAAPolicy, rlaa_units
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.learning import FIGURES, RLAALearner
 from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 

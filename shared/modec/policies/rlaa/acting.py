@@ -28,14 +28,14 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
-from modec.costs import Op, Unit, UnitCatalog, catalog, conv, linear, pool
-from modec.devices import ExecutionTrace, device_index
+from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, conv, linear, pool
+from modec.emulation.devices import ExecutionTrace, device_index
 from modec.errors import ConfigError
 from modec.policies.base import EnvSpec, PolicyOutput
-from modec.policies.networks import ModularNetConfig
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import RLAANetwork, allowed_depths, depth_features
 from modec.sac.learning import sample_action
+from modec.topology import ModularNetConfig
 
 HIGH_LEVEL = "high_level"
 OVERHEAD = "overhead"

@@ -49,15 +49,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from modec.devices import PROFILES
-from modec.policies.base import EnvSpec, Schedule
+from modec.emulation.devices import PROFILES
+from modec.learning.schedule import Schedule
+from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
-from modec.policies.networks import ModularNetConfig
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import HighLevelCritic, RLAANetwork, allowed_depths, depth_features
+from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
-from modec.sac.learner import SAC_COLUMNS, SAC_FIGURES, make_critic
 from modec.sac.learning import SAC
+from modec.topology import ModularNetConfig
 from modec.transitions import LATENCY_COLUMNS
 
 HIGH_COLUMNS = (

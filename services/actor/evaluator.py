@@ -1,0 +1,297 @@
+"""An evaluation actor: one emulated device running deterministic episodes over grid cells.
+
+It fetches a run's weights over Zenoh as a training actor does (``modec eval`` serves them),
+then for every cell (a constraint spec and a seed) takes constraints from the budget service
+under the cell's own stream id, runs ``episodes`` episodes with the mean action and no learning,
+and reports what each cell recorded in its summary part.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from modec.acting.budget_client import BudgetClient
+from modec.acting.rollout import Rollout, full_latency_ms
+from modec.emulation.devices import COMPONENTS, get_profile
+from modec.encoders.frozen import encoding_ms, observation_env
+from modec.envs import MultiTaskEnv, resolve_tasks
+from modec.errors import ConfigError, TransportError
+from modec.policies import EnvSpec, get_builder
+from modec.reporting.telemetry import Telemetry
+from modec.settings import TrainingEvalGroup
+from modec.wire.codec import decode_or_none, encode
+from modec.wire.keys import Keys
+from modec.wire.models import EvalReport, EvalRequest, Weights
+from modec.wire.transport import Transport
+from modec.wire.weights import WeightsApplier
+from services.actor.settings import ActorSettings
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED_OFFSET = 10_000
+"""Evaluation environments are seeded apart from every training actor's (seed x 1000 + index)."""
+
+
+def visit_order(task_ids: list[int], seed: int, episodes: int) -> list[int]:
+    """The task ids one seed's episodes visit, round-robin from a start that moves with the seed:
+    seed s starts ``s x episodes`` tasks on, so seeds with fewer episodes than tasks cover
+    different tasks instead of the first few each time."""
+    start = (seed * episodes) % len(task_ids)
+    return [*task_ids[start:], *task_ids[:start]]
+
+
+def evaluation_env(settings: ActorSettings, task_ids: list[int], seed: int) -> MultiTaskEnv:
+    """An env of the run's tasks (their one-hot) visiting ``task_ids``, every simulator built now."""
+    env = MultiTaskEnv(
+        resolve_tasks(settings.tasks),
+        task_ids,
+        seed=seed,
+        max_episode_steps=settings.max_episode_steps,
+        obs=settings.obs,
+        image_size=settings.net.image_size,
+    )
+    env.build_all()
+    return observation_env(env, settings.encoder)
+
+
+class EvalCell(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    stream: str = Field(description="the cell's budget stream id")
+    constraint: str = Field(description="the cell's budget spec, as given")
+    seed: int = Field(ge=0)
+
+
+class EvalActorSettings(ActorSettings):
+    """An evaluation actor (``modec eval`` starts these): deterministic episodes over grid cells."""
+
+    cells: list[EvalCell] = Field(default=[], description="the grid cells this actor runs, in order")
+    visit: list[str] = Field(default=[], description="tasks (of --tasks) its episodes visit; empty means all")
+    episodes: int | None = Field(
+        default=None, ge=1, description="episodes per cell and seed; none: one per task visited"
+    )
+
+
+class EvalActorService:
+    def __init__(self, settings: EvalActorSettings, transport: Transport, telemetry: Telemetry) -> None:
+        self.s, self.transport = settings, transport
+        self.keys = Keys(settings.run_id)
+        torch.set_num_threads(settings.torch_threads)
+        self.device = get_profile(settings.device)
+        self.task_names = resolve_tasks(settings.tasks)  # the run's: they fix the one-hot
+        visit = [resolve_tasks(t)[0] for t in settings.visit] or list(self.task_names)
+        missing = [t for t in visit if t not in self.task_names]
+        if missing:
+            raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
+        self.task_ids = [self.task_names.index(t) for t in visit]
+        self.episodes = settings.episodes or len(self.task_ids)  # per cell and seed: as set, or one per task
+        self.env_spec = EnvSpec.of_settings(settings)
+        self.builder = get_builder(settings.policy).configure(settings)
+        self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
+        self.weights = WeightsApplier(self.policy.network)
+
+    def _fetch_weights(self, stop: threading.Event) -> None:
+        deadline = time.monotonic() + self.s.weights_timeout_s
+        while not stop.is_set() and self.weights.version < 0:
+            for payload in self.transport.request_sync(self.keys.weights(), b"", timeout=1.0):
+                weights = decode_or_none(payload, Weights, self.keys.weights())
+                if weights is None:
+                    self.rejected += 1
+                else:
+                    self.weights.load(weights, first=True)
+            if self.weights.version < 0 and time.monotonic() > deadline:
+                raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
+
+    def _cell(self, cell: EvalCell, stop: threading.Event) -> dict:
+        env = evaluation_env(self.s, visit_order(self.task_ids, cell.seed, self.episodes), EVAL_SEED_OFFSET + cell.seed)
+        rollout = Rollout(env, self.policy, self.device, seed=EVAL_SEED_OFFSET + cell.seed, deterministic=True)
+        full = full_latency_ms(self.policy, self.device, rollout.obs, np.random.default_rng(0))
+        full += encoding_ms(env, self.device)
+        smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units) + encoding_ms(
+            env, self.device
+        )
+        budget = BudgetClient(self.transport, self.keys, cell.stream, self.s.device, full, default_ms=full)
+        if not budget.prefetch(wait_s=10.0):
+            raise TransportError(f"no constraints for {cell.stream} from the budget service")
+        record = {
+            "device": self.s.device,
+            "constraint": cell.constraint,
+            "seed": cell.seed,
+            "successes": [],
+            "returns": [],
+            "tasks": [],
+            "steps": 0,
+            "misses": 0,
+            "feasible_steps": 0,
+            "feasible_misses": 0,
+            "executed_fraction_sum": 0.0,
+            "components_ms_sum": dict.fromkeys(COMPONENTS, 0.0),
+            "latency_ms": [],
+            "smallest_network_ms": round(smallest, 4),
+            "full_network_ms": round(full, 4),
+            "budget_default_steps": 0,
+        }
+        try:
+            while rollout.stats.episodes < self.episodes and not stop.is_set():
+                constraint = budget.next(rollout.episode_started)
+                r = rollout.step(constraint, self.weights.version)
+                feasible = constraint >= smallest
+                record["steps"] += 1
+                record["misses"] += int(r.deadline_miss)
+                record["feasible_steps"] += int(feasible)
+                record["feasible_misses"] += int(r.deadline_miss and feasible)
+                record["executed_fraction_sum"] += r.executed_fraction
+                for c, v in r.latency.as_dict().items():
+                    if c in record["components_ms_sum"]:
+                        record["components_ms_sum"][c] += v
+                record["latency_ms"].append(round(r.latency.total_ms, 4))
+                if r.terminated or r.truncated:
+                    record["successes"].append(bool(rollout.stats.last_success))
+                    record["returns"].append(round(rollout.stats.last_return, 3))
+                    record["tasks"].append(self.task_names[r.task_id])
+        finally:
+            env.close()
+        record["budget_default_steps"] = budget.default_steps
+        return record
+
+    def run(self, stop: threading.Event) -> dict:
+        token = self.transport.announce(self.keys.alive("actor", self.s.actor_id))
+        try:
+            self._fetch_weights(stop)
+            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.episodes)
+            cells = []
+            for cell in self.s.cells:
+                if stop.is_set():
+                    break
+                started = time.monotonic()
+                cells.append(self._cell(cell, stop))
+                log.info("cell %s (%s): %.1f s", cell.stream, cell.constraint, time.monotonic() - started)
+        finally:
+            token.close()
+        return {
+            "actor_id": self.s.actor_id,
+            "device": self.s.device,
+            "policy": self.s.policy,
+            "policy_version": self.weights.version,
+            "cells": cells,
+        }
+
+
+class EvaluatorSettings(ActorSettings, TrainingEvalGroup):
+    """The evaluator of a training run (``modec up`` starts it): the learner's weights on held-out goals."""
+
+
+class EvaluatorService:
+    """Evaluates each version the learner asks for (the newest, when several wait), on goals no
+    training actor sees (environments seeded apart), with the mean action; reports the result."""
+
+    def __init__(self, settings: EvaluatorSettings, transport: Transport, telemetry: Telemetry) -> None:
+        self.s, self.transport = settings, transport
+        self.keys = Keys(settings.run_id)
+        torch.set_num_threads(settings.torch_threads)
+        self.device = get_profile(settings.device)
+        self.task_names = resolve_tasks(settings.tasks)
+        self.env = self._fresh_env()
+        builder = get_builder(settings.policy).configure(settings)
+        env_spec = EnvSpec.of_settings(settings)
+        self.policy = builder.make_policy(env_spec, settings.net, settings.device, settings.seed)
+        # the full network's latency does not depend on what it sees: a blank observation leaves the env unused
+        blank = np.zeros(self.env.obs_dim, dtype=np.uint8 if self.env.pixels else np.float32)
+        full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))
+        full += encoding_ms(self.env, self.device)
+        self.budget = BudgetClient(transport, self.keys, settings.actor_id, settings.device, full, default_ms=full)
+        self._env_used = False
+        self.reports = 0
+        self.rejected = 0
+        self.superseded = 0  # requests left for a newer one that waited with them
+
+    def _fresh_env(self) -> MultiTaskEnv:
+        """Every task once per evaluation, on the same held-out goals each time (built anew: about
+        0.7 s a task)."""
+        return evaluation_env(self.s, list(range(len(self.task_names))), EVAL_SEED_OFFSET * 2)
+
+    def _renew_env(self) -> None:
+        self.env.close()
+        self.env = self._fresh_env()
+        self._env_used = False
+
+    def _evaluate(self, request: EvalRequest) -> EvalReport:
+        from modec.wire.weights import load_policy_state
+
+        load_policy_state(self.policy.network, request.tensors)
+        # the same episodes every time (tasks and goals), so that evaluations compare versions
+        if self._env_used:
+            self._renew_env()
+        self._env_used = True
+        rollout = Rollout(self.env, self.policy, self.device, seed=EVAL_SEED_OFFSET * 2, deterministic=True)
+        wanted = self.s.eval.episodes or len(self.task_names)
+        returns, steps, misses = [], 0, 0
+        while rollout.stats.episodes < wanted:
+            r = rollout.step(self.budget.next(rollout.episode_started), request.version)
+            steps, misses = steps + 1, misses + int(r.deadline_miss)
+            if r.terminated or r.truncated:
+                returns.append(rollout.stats.last_return)
+        episodes = rollout.stats.episodes
+        return EvalReport(
+            learner_started_at=request.learner_started_at,
+            version=request.version,
+            env_steps=request.env_steps,
+            episodes=episodes,
+            success_rate=rollout.stats.successes / episodes,
+            mean_return=float(np.mean(returns)),
+            miss_rate=misses / max(steps, 1),
+        )
+
+    def run(self, stop: threading.Event) -> dict:
+        requests = self.transport.subscribe(self.keys.eval_request())
+        token = self.transport.announce(self.keys.alive("evaluator", self.s.actor_id))
+        self.budget.prefetch(wait_s=2.0)
+        try:
+            while not stop.is_set():
+                samples = requests.drain() or ([first] if (first := requests.get(timeout=0.2)) is not None else [])
+                decoded = [decode_or_none(s.payload, EvalRequest, s.key) for s in samples]
+                self.rejected += decoded.count(None)
+                valid = [d for d in decoded if d is not None]
+                if not valid:
+                    continue
+                request = max(valid, key=lambda r: (r.learner_started_at, r.version))
+                for older in (r for r in valid if r is not request):  # only the newest is worth evaluating
+                    self.superseded += 1
+                    log.info(
+                        "dropped the eval request of version %d: %d waited with it", older.version, request.version
+                    )
+                started = time.monotonic()
+                try:
+                    report = self._evaluate(request)
+                except ValueError as exc:  # weights that do not load (another network, NaN): not evaluated
+                    self.rejected += 1
+                    log.warning("dropped the eval request of version %d: %s", request.version, exc)
+                    continue
+                self.transport.put(self.keys.eval_report(), encode(report))
+                self._renew_env()  # the next evaluation's env, built while none waits
+                self.reports += 1
+                log.info(
+                    "version %d at %d steps: success %.2f, return %.1f, misses %.3f (%.1f s)",
+                    report.version,
+                    report.env_steps,
+                    report.success_rate,
+                    report.mean_return,
+                    report.miss_rate,
+                    time.monotonic() - started,
+                )
+        finally:
+            token.close()
+            requests.close()
+            self.env.close()
+        return {
+            "actor_id": self.s.actor_id,
+            "reports": self.reports,
+            "rejected": self.rejected,
+            "superseded": self.superseded,
+        }

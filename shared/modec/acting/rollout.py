@@ -1,0 +1,128 @@
+"""One actor's decision and environment step, with the latency charge and the deadline rule.
+
+``Rollout.step`` is everything an actor does per step except talking to the network: decide with
+the policy under the step's constraint, charge the device's latency, apply the deadline rule, step
+the environment and return the transition. It is pure enough to test without processes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from modec.emulation.devices import DeviceProfile, LatencyBreakdown, apply_deadline
+from modec.envs import MultiTaskEnv  # or an EncodedEnv (modec.encoders.frozen), which charges its encoding
+from modec.policies import ActingPolicy
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One transition plus how the decision went."""
+
+    env_step: int
+    task_id: int
+    obs: np.ndarray
+    action: np.ndarray  # what the environment received (held previous action on a miss)
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+    success: bool
+    constraint_ms: float
+    latency: LatencyBreakdown
+    deadline_miss: bool
+    executed_fraction: float
+    policy_version: int
+    executed: Mapping[str, np.ndarray]  # the policy's own columns: what it executed (mask, width, depth)
+
+
+@dataclass
+class EpisodeStats:
+    episodes: int = 0
+    successes: int = 0
+    last_return: float = 0.0
+    last_success: bool = False
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else 0.0
+
+
+class Rollout:
+    """Steps ``env`` with ``policy`` on ``device``; the previous action starts at zero each episode."""
+
+    def __init__(
+        self, env: MultiTaskEnv, policy: ActingPolicy, device: DeviceProfile, seed: int, deterministic: bool = False
+    ) -> None:
+        self.env, self.policy, self.device = env, policy, device
+        self.deterministic = deterministic  # evaluation: the mean action, no exploration
+        self.rng = np.random.default_rng([seed, 0x1A7])  # latency jitter stream
+        self.env_step = 0
+        self.stats = EpisodeStats()
+        self.episode_return = 0.0
+        self.episode_success = False
+        self.obs = env.reset()
+        self.previous_action = np.zeros(env.action_dim, dtype=np.float32)
+        self.episode_started = True
+
+    def step(self, constraint_ms: float, policy_version: int) -> StepRecord:
+        self.episode_started = False
+        decision = self.policy.act(self.obs, constraint_ms, deterministic=self.deterministic)
+        latency = self.device.charge(decision.trace, self.rng)
+        encoding = getattr(self.env, "encoding_trace", None)  # a frozen encoder made this obs (--encoder)
+        if encoding is not None:
+            latency = self.device.charge(encoding, self.rng) + latency
+        action, missed = apply_deadline(decision.action, self.previous_action, latency.total_ms, constraint_ms)
+        task_id = self.env.task_id
+        result = self.env.step(action)
+        record = StepRecord(
+            env_step=self.env_step,
+            task_id=task_id,
+            obs=self.obs,
+            action=np.asarray(action, dtype=np.float32),
+            reward=result.reward,
+            next_obs=result.next_obs,
+            terminated=result.terminated,
+            truncated=result.truncated,
+            success=result.success,
+            constraint_ms=constraint_ms,
+            latency=latency,
+            deadline_miss=missed,
+            executed_fraction=decision.trace.executed_fraction,
+            policy_version=policy_version,
+            executed=decision.executed,
+        )
+        self.env_step += 1
+        self.episode_return += result.reward
+        self.episode_success = self.episode_success or result.success
+        self.previous_action = record.action
+        if result.terminated or result.truncated:
+            self._end_episode()
+        else:
+            self.obs = result.next_obs
+        return record
+
+    def _end_episode(self) -> None:
+        self.stats.episodes += 1
+        self.stats.successes += int(self.episode_success)
+        self.stats.last_return = self.episode_return
+        self.stats.last_success = self.episode_success
+        self.episode_return, self.episode_success = 0.0, False
+        self.obs = self.env.reset()
+        self.previous_action = np.zeros(self.env.action_dim, dtype=np.float32)
+        self.episode_started = True
+
+
+UNLIMITED_MS = math.inf  # no deadline: every policy runs its full network
+
+
+def full_latency_ms(policy: ActingPolicy, device: DeviceProfile, obs: np.ndarray, rng: np.random.Generator) -> float:
+    """The device's latency for the full network: nominal for a model, median of 30 runs on host."""
+    if not device.measured:
+        trace = policy.act(obs, UNLIMITED_MS).trace
+        return device.nominal_ms(trace.units, trace.catalog)
+    runs = [device.charge(policy.act(obs, UNLIMITED_MS).trace, rng).total_ms for _ in range(30)]
+    return float(np.median(runs))
