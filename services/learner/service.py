@@ -161,13 +161,9 @@ class LearnerService:
             "net": self.s.net.model_dump(mode="json"),
             "sac": self.config.model_dump(mode="json", include={"critic_hidden", "buffer_size"}),
         }
-        if self.s.policy == "modec":
-            identity["modec"] = self.s.modec.model_dump(
-                mode="json", include={"selector", "selector_hidden", "adapter_hidden"}
-            )
-        shapes = getattr(self.builder, "identity", None)  # a policy whose own settings shape its networks
-        if shapes is not None:
-            identity[self.s.policy] = shapes()
+        shapes = self.builder.identity()  # what of the policy's own settings shapes its networks
+        if shapes:
+            identity[self.s.policy] = shapes
         return identity
 
     def _resume(self) -> None:
@@ -314,18 +310,15 @@ class LearnerService:
             for name, value in info.items():
                 plot, _unit = plots.get(name, ("other", ""))
                 self.telemetry.scalar(learner_figure_path(schedule.name, plot, name), value, times)
-        if self.updates % self.learner.weights_every == 0:
+        if self.updates % self.config.weights_every == 0:
             self.version += 1
             self._publish_weights()
-        if self.learner.checkpoint_every and self.updates % self.learner.checkpoint_every == 0:
+        if self.config.checkpoint_every and self.updates % self.config.checkpoint_every == 0:
             self._checkpoint()
 
     def _maintain(self) -> None:
         """The learner's own upkeep between updates (MoDeC fits device adapters here)."""
-        maintain = getattr(self.learner, "maintain", None)
-        if maintain is None:
-            return
-        figures = maintain(self.replay, dict(self.ingest.received_by_device))
+        figures = self.learner.maintain(self.replay, dict(self.ingest.received_by_device))
         if figures:
             times = {"learner_step": self.updates, "policy_version": self.version}
             plots = self.figures.get("adapter", {})
@@ -358,8 +351,7 @@ class LearnerService:
                 log.info("best so far: version %d, success %.2f", report.version, report.success_rate)
 
     def phase(self) -> str:
-        phase = getattr(self.learner, "phase", None)
-        return phase(self.ingest.total) if phase is not None else "train"
+        return self.learner.phase(self.ingest.total)
 
     def _train(self) -> bool:
         """Do due updates, at most ``max_updates_per_loop`` per schedule; True if still behind.

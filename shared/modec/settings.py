@@ -17,18 +17,13 @@ from the command line, the environment and ``--config``, in that order of preced
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from modec.errors import ConfigError
-from modec.policies import available
-from modec.policies.d2nn.config import D2NNConfig
-from modec.policies.drnet.config import DRNetConfig
-from modec.policies.dsnet.config import DSNetConfig
-from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
-from modec.policies.rlaa.config import RLAAConfig
+from modec.policies import available, builders
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
 from modec.topology import ModularNetConfig
 from modec.wire.keys import check_chunk
@@ -77,6 +72,12 @@ SacPreset = Annotated[str, AfterValidator(check_sac_preset)]
 DeviceName = Annotated[str, AfterValidator(check_device)]
 BudgetSpec = Annotated[str, AfterValidator(check_budget_spec)]
 Resample = Literal["step", "episode"]
+
+
+def configurable_policies() -> list[Any]:
+    """The registered builders with settings of their own (a ``config_class``), in registration order."""
+    return [b for b in builders() if b.config_class is not None]
+
 
 DEVICE_CHOICES = "nano, xavier, orin, host"
 
@@ -213,16 +214,15 @@ class ServiceSettings(RunSettings):
     )
 
 
-class ExperimentSettings(BaseModel):
-    """What is trained on what: the same in the actors and the learner (the policy is the run's)."""
+class _ExperimentBase(BaseModel):
+    """What is trained on what: the same in the actors and the learner (the policy is the run's).
 
-    PRESET_GROUPS: ClassVar[dict[str, str]] = {
-        "modec": "modec_preset",
-        "dsnet": "dsnet_preset",
-        "d2nn": "d2nn_preset",
-        "drnet": "drnet_preset",
-        "rlaa": "rlaa_preset",
-    }
+    Every registered policy with settings of its own adds two fields (built from the registry
+    below): ``<name>_preset`` (``--<name>-preset``) and ``<name>`` (``--<name>.*``), the preset
+    laid under whatever of it is given.
+    """
+
+    PRESET_GROUPS: ClassVar[dict[str, str]] = {b.name: f"{b.name}_preset" for b in configurable_policies()}
 
     tasks: TaskSet = Field(default="seed10", description="task set: seed10, mt10, mt50 or a comma list of tasks")
     obs: Literal["state", "pixels"] = Field(
@@ -236,34 +236,13 @@ class ExperimentSettings(BaseModel):
             "(charged as the encoder latency) and the policy learns from its latent"
         ),
     )
-    modec_preset: str = Field(
-        default="small",
-        description=f"modec policy preset, the starting point of --modec.*: {', '.join(MODEC_PRESETS)}",
-    )
-    modec: ModecConfig = Field(
-        default_factory=ModecConfig, description="the modec policy's selector and adapter (defaults: the preset's)"
-    )
-
-    dsnet_preset: str = Field(default="small", description="dsnet policy preset, the starting point of --dsnet.*")
-    dsnet: DSNetConfig = Field(default_factory=DSNetConfig, description="the dsnet policy's own settings")
-    d2nn_preset: str = Field(default="small", description="d2nn policy preset, the starting point of --d2nn.*")
-    d2nn: D2NNConfig = Field(default_factory=D2NNConfig, description="the d2nn policy's own settings")
-    drnet_preset: str = Field(default="small", description="drnet policy preset, the starting point of --drnet.*")
-    drnet: DRNetConfig = Field(default_factory=DRNetConfig, description="the drnet policy's own settings")
-    rlaa_preset: str = Field(default="small", description="rlaa policy preset, the starting point of --rlaa.*")
-    rlaa: RLAAConfig = Field(default_factory=RLAAConfig, description="the rlaa policy's own settings")
 
     @model_validator(mode="before")
     @classmethod
     def _policy_presets_under_overrides(cls, data: Any) -> Any:
-        data = _lay_over_preset(data, "modec", "modec_preset", ModecConfig, "small")
-        for group, model in (
-            ("dsnet", DSNetConfig),
-            ("d2nn", D2NNConfig),
-            ("drnet", DRNetConfig),
-            ("rlaa", RLAAConfig),
-        ):
-            data = _lay_over_preset(data, group, f"{group}_preset", model, "small")
+        for builder in configurable_policies():
+            model = builder.config_class
+            data = _lay_over_preset(data, builder.name, f"{builder.name}_preset", model, model.DEFAULT_PRESET)
         return data
 
     @model_validator(mode="after")
@@ -276,8 +255,39 @@ class ExperimentSettings(BaseModel):
 
     def policy_settings(self) -> dict[str, Any]:
         """Every policy's preset and settings, as these settings hold them (to pass on whole)."""
-        names = ("modec", "dsnet", "d2nn", "drnet", "rlaa")
-        return {key: getattr(self, key) for name in names for key in (f"{name}_preset", name)}
+        return {key: getattr(self, key) for b in configurable_policies() for key in (f"{b.name}_preset", b.name)}
+
+
+def _policy_fields() -> dict[str, Any]:
+    """``<name>_preset`` and ``<name>`` for every registered policy that has settings of its own."""
+    fields: dict[str, Any] = {}
+    for builder in configurable_policies():
+        model, name = builder.config_class, builder.name
+        presets = ", ".join(model.PRESETS)
+        fields[f"{name}_preset"] = (
+            str,
+            Field(
+                default=model.DEFAULT_PRESET,
+                description=f"{name} policy preset, the starting point of --{name}.*: {presets}",
+            ),
+        )
+        fields[name] = (
+            model,
+            Field(
+                default_factory=lambda model=model: model.preset(model.DEFAULT_PRESET),
+                description=f"the {name} policy's own settings (defaults: the preset's)",
+            ),
+        )
+    return fields
+
+
+if TYPE_CHECKING:
+    ExperimentSettings = _ExperimentBase
+else:
+    ExperimentSettings = create_model(
+        "ExperimentSettings", __base__=_ExperimentBase, __module__=__name__, **_policy_fields()
+    )
+    ExperimentSettings.__doc__ = _ExperimentBase.__doc__
 
 
 class TrainingSettings(BaseModel):

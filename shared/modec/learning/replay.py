@@ -15,9 +15,10 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import torch
 
+from modec.emulation.devices import device_index
 from modec.errors import ConfigError
 from modec.files import atomic_write
-from modec.transitions import TransitionSpec
+from modec.transitions import LATENCY_COLUMNS, TransitionSpec
 
 FORMAT_VERSION = 2
 
@@ -131,3 +132,15 @@ class ReplayBuffer:
             self.storage[name][:size] = array
         self.pos, self.size, self.total_added = header["pos"], size, header["total_added"]
         self.rng.bit_generator.state = header["rng"]
+
+
+def device_rows(
+    replay: ReplayBuffer, device: str, n: int, columns: Iterable[str], latency_dtype: type = np.float64
+) -> dict[str, np.ndarray]:
+    """The latest ``n`` rows ``device`` sent that the replay still holds, oldest first: the
+    ``columns`` asked for, and ``latency_ms``, the decision latency charged to each (the sum of
+    the latency components, in ``latency_dtype``). What every per-device latency fit reads."""
+    rows = np.nonzero(replay["device_id"] == device_index(device))[0][-n:]
+    out = {name: replay[name][rows] for name in columns}
+    out["latency_ms"] = np.asarray(sum(np.asarray(replay[c][rows], dtype=latency_dtype) for c in LATENCY_COLUMNS))
+    return out

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
+
+from modec.sac.config import SACConfig
+from modec.sac.learning import SAC_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -53,3 +57,27 @@ class Schedule:
             "start_step": self.start_step,
             "stop_step": self.stop_step,
         }
+
+
+def sac_schedule(
+    name: str,
+    sac: SACConfig,
+    extra_columns: Sequence[str] = (),
+    networks: Sequence[str] = ("actor", "critic", "log_alpha"),
+) -> Schedule:
+    """The schedule of a SAC update at ``--sac.*``'s rate, minibatch and start, on SAC's columns
+    (obs, action, reward, next_obs, terminated) plus ``extra_columns`` (e.g. the executed mask
+    the actor is conditioned on)."""
+    return Schedule(
+        name,
+        sac.replay_ratio,
+        sac.batch_size,
+        sac.learning_starts,
+        (*SAC_COLUMNS, *extra_columns),
+        tuple(networks),
+    )
+
+
+def after_sac(sac: SACConfig, batch_size: int) -> int:
+    """When a schedule beside SAC's may start: once the replay holds its minibatch and SAC has started."""
+    return max(batch_size, sac.learning_starts)

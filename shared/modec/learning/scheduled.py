@@ -27,6 +27,8 @@ IDLE = Schedule("idle", 1e-9, 1, 0, (), ())
 class ScheduledLearner:
     """Schedules, their update functions and counts; the hooks of :class:`~modec.policies.base.PolicyLearner`."""
 
+    sampling_label = "latency sampling"  # how the progress line names the devices still sampling
+
     def __init__(self, network: nn.Module, schedules: Sequence[tuple[Schedule, UpdateFn]]) -> None:
         self.network = network  # the acting network: what the service publishes
         pairs = list(schedules) or [(IDLE, _never)]
@@ -68,7 +70,7 @@ class ScheduledLearner:
     def phase(self, received: int) -> str:
         """What is being learned now, for the progress line: devices sampling, then the schedules
         whose phase holds ``received`` env steps."""
-        parts = [f"latency sampling {', '.join(sampling)}"] if (sampling := self.sampling()) else []
+        parts = [f"{self.sampling_label} {', '.join(sampling)}"] if (sampling := self.sampling()) else []
         for s in self.schedules:
             if s is not IDLE and received >= s.start_step and (s.stop_step is None or received < s.stop_step):
                 parts.append(s.name)

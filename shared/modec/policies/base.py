@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol, Self
 
 import numpy as np
 from torch import Tensor, nn
@@ -24,7 +24,11 @@ from torch import Tensor, nn
 from modec.emulation.costs import UnitCatalog
 from modec.emulation.devices import ExecutionTrace
 from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
+from modec.errors import ConfigError
 from modec.learning.schedule import Schedule
+from modec.policies.config import PolicyConfig
+from modec.sac.config import SACConfig
+from modec.topology import ModularNetConfig
 from modec.transitions import TransitionSpec
 
 
@@ -117,22 +121,37 @@ class ActingPolicy(Protocol):
 
 
 class PolicyLearner(Protocol):
-    """A policy's learning side: the networks it owns, their optimisers and schedules."""
+    """A policy's learning side: the networks it owns, their optimisers and schedules.
+
+    Every learner subclasses :class:`modec.learning.scheduled.ScheduledLearner`, which gives the
+    counts, the dispatch and every hook below a default; the service decides when to publish the
+    acting network and when to checkpoint (``--sac.weights-every``, ``--sac.checkpoint-every``).
+    """
 
     network: nn.Module  # the acting network, published to the actors
     schedules: tuple[Schedule, ...]
-    weights_every: int  # publish the acting network every K updates (all schedules counted)
-    checkpoint_every: int  # checkpoint every K updates; 0 = only at the end
 
     @property
     def updates(self) -> int:
         """Updates done over all schedules, across resumes."""
+        ...
 
     def done(self, schedule: str) -> int:
         """Updates done by one schedule, across resumes."""
+        ...
 
     def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
         """One update of ``schedule``'s networks; returns its figures for telemetry."""
+        ...
+
+    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
+        """Upkeep between updates (fitting each device's latency table, ...); the figures of what
+        changed the acting network, so the service publishes it. Default: nothing to do."""
+        return {}
+
+    def phase(self, received: int) -> str:
+        """What is being learned now, for the progress line."""
+        return "train"
 
     def state_dict(self) -> dict[str, Any]: ...
 
@@ -140,22 +159,50 @@ class PolicyLearner(Protocol):
 
     def describe(self) -> dict[str, Any]:
         """The effective hyper-parameters (JSON-able): ``summary.json`` shows them."""
+        return {}
 
 
-class PolicyBuilder(Protocol):
-    """Everything one policy is, behind its name."""
+class PolicyBuilder:
+    """Everything one policy is, behind its name (an Acme agent's builder).
 
-    name: str
-    figures: Mapping[str, Mapping[str, tuple[str, str]]]  # schedule -> figure -> (plot, unit), for the dashboard
+    A policy is one folder: a subclass of this class that sets ``name``, ``config_class`` (its
+    own settings model, a :class:`~modec.policies.config.PolicyConfig` with named presets, or None
+    when it has none) and ``figures``, implements :meth:`spec`, :meth:`make_policy` and
+    :meth:`make_learner`, and registers an instance (:func:`modec.policies.register`). The
+    settings ``--<name>.*`` and ``--<name>-preset`` are built from the registry, and the services
+    call nothing but these methods. The hooks with defaults: :meth:`configure`, :meth:`identity`.
+    """
 
-    def configure(self, settings: Any) -> PolicyBuilder:
-        """This builder bound to the policy's own settings in a run's settings (``--modec.*``)."""
+    name: ClassVar[str] = ""
+    config_class: ClassVar[type[PolicyConfig] | None] = None
+    figures: ClassVar[Mapping[str, Mapping[str, tuple[str, str]]]] = {}  # schedule -> figure -> (plot, unit)
 
-    def spec(self, env: EnvSpec, net: Any) -> TransitionSpec:
+    def __init__(self, config: PolicyConfig | None = None) -> None:
+        if config is None and self.config_class is not None:
+            config = self.config_class.preset(self.config_class.DEFAULT_PRESET)
+        self.config = config  # this policy's own settings (None: it has none)
+
+    def configure(self, settings: Any) -> Self:
+        """This builder bound to the policy's own settings in a run's settings (``settings.<name>``)."""
+        own = getattr(settings, self.name, None)
+        if own is None or self.config_class is None:
+            return self
+        if not isinstance(own, self.config_class):
+            raise ConfigError(f"{self.name}: settings of type {type(own).__name__}, need {self.config_class.__name__}")
+        return type(self)(own)
+
+    def identity(self) -> dict[str, Any]:
+        """What of its own settings shapes its networks (a checkpoint must agree on it). Default: nothing."""
+        return {}
+
+    def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         """The transition columns (wire and replay) of this policy."""
+        raise NotImplementedError
 
-    def make_policy(self, env: EnvSpec, net: Any, device: str = "orin", seed: int = 0) -> ActingPolicy:
+    def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ActingPolicy:
         """The acting policy an actor runs on ``device`` (a name: the policy never reads its profile)."""
+        raise NotImplementedError
 
-    def make_learner(self, env: EnvSpec, net: Any, sac: Any, seed: int) -> PolicyLearner:
+    def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> PolicyLearner:
         """The learner; it builds its own copy of the acting network."""
+        raise NotImplementedError

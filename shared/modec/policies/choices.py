@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from modec.emulation.devices import PROFILES
-from modec.transitions import LATENCY_COLUMNS
+from modec.emulation.devices import PROFILES, device_index
+from modec.learning.replay import device_rows
 
 
 class ChoiceLatency(nn.Module):
@@ -35,13 +35,13 @@ class ChoiceLatency(nn.Module):
         self.register_buffer("fitted", torch.zeros(len(PROFILES), dtype=torch.bool))
 
     def is_fitted(self, device: str) -> bool:
-        return bool(self.fitted[_index(device)])
+        return bool(self.fitted[device_index(device)])
 
     def choose(self, device: str, constraint_ms: float, rng: np.random.Generator) -> int:
         """The option to run: uniform while ``device`` samples, else the largest that fits (inf: the largest)."""
         if math.isinf(constraint_ms):
             return self.n_options - 1
-        row = _index(device)
+        row = device_index(device)
         if not bool(self.fitted[row]):
             return int(rng.integers(0, self.n_options))
         fits = (self.bound_ms[row] <= constraint_ms).nonzero()
@@ -53,7 +53,7 @@ class ChoiceLatency(nn.Module):
         keeps the bound an earlier fit gave it (once fitted, the dear options are rarely run, so a
         refit's latest rows seldom hold them), else gets the bound of the next dearer option that
         has one (or inf: never chosen as fitting)."""
-        row = _index(device)
+        row = device_index(device)
         options, latency_ms = np.asarray(options, dtype=np.int64), np.asarray(latency_ms, dtype=np.float64)
         earlier = self.bound_ms[row].double().numpy() if bool(self.fitted[row]) else None
         bounds = np.full(self.n_options, math.inf)
@@ -74,18 +74,10 @@ class ChoiceLatency(nn.Module):
         return {f"option{i}_bound_ms": float(b) for i, b in enumerate(bounds)}
 
 
-def _index(device: str) -> int:
-    try:
-        return list(PROFILES).index(device)
-    except ValueError:
-        raise ValueError(f"unknown device {device!r}; devices: {', '.join(PROFILES)}") from None
-
-
 def device_samples(replay, device: str, column: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
     """The latest ``samples`` rows of ``device`` in ``replay``: (option column, decision latency ms)."""
-    rows = np.nonzero(replay["device_id"] == _index(device))[0][-samples:]
-    latency = sum(np.asarray(replay[c][rows], dtype=np.float64) for c in LATENCY_COLUMNS)
-    return np.asarray(replay[column][rows]).astype(np.int64).reshape(len(rows)), np.asarray(latency)
+    rows = device_rows(replay, device, samples, [column])
+    return np.asarray(rows[column]).astype(np.int64).reshape(len(rows["latency_ms"])), rows["latency_ms"]
 
 
 class DeviceFitter:

@@ -1,8 +1,13 @@
-"""What every adaptive policy's own settings share: how its choices learn each device's latency.
+"""What every policy's own settings share: one frozen model per policy, laid over named presets.
 
-Each policy's settings are one frozen model (``--<policy>.*``) laid over a named preset
-(``--<policy>-preset``): ``small`` (the default, sized for this machine) and ``paper`` (the seed's
-values where it gives them). The base network's SAC settings are ``--sac.*`` for every policy.
+Each policy's settings are one :class:`PolicyConfig` subclass (``--<policy>.*``) with its presets
+in ``PRESETS`` (``--<policy>-preset``; ``DEFAULT_PRESET`` when none is named): ``small`` (sized for
+this machine) and ``paper`` (the seed's values where it gives them). The builder names the class
+(:attr:`modec.policies.base.PolicyBuilder.config_class`) and the settings are built from the
+registry. The base network's SAC settings are ``--sac.*`` for every policy.
+
+:class:`LatencyTableConfig` adds how a policy that chooses among fixed execution options learns
+each device's latency of them (the baselines' tables).
 """
 
 from __future__ import annotations
@@ -15,11 +20,22 @@ from modec.errors import ConfigError
 
 
 class PolicyConfig(BaseModel):
-    """Base of a baseline's settings; subclasses add their own fields and fill ``PRESETS``."""
+    """Base of a policy's own settings; subclasses add their fields and fill ``PRESETS``."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     POLICY: ClassVar[str] = ""
     PRESETS: ClassVar[dict[str, PolicyConfig]] = {}
+    DEFAULT_PRESET: ClassVar[str] = "small"
+
+    @classmethod
+    def preset(cls, name: str) -> PolicyConfig:
+        if name not in cls.PRESETS:
+            raise ConfigError(f"unknown {cls.POLICY} preset {name!r}; choose one of {sorted(cls.PRESETS)}")
+        return cls.PRESETS[name]
+
+
+class LatencyTableConfig(PolicyConfig):
+    """A policy whose choices learn each device's latency from that device's own samples."""
 
     latency_samples: int = Field(
         default=1_000, ge=16, description="a device's latency samples before its options' bounds are fitted"
@@ -31,11 +47,5 @@ class PolicyConfig(BaseModel):
         default=5_000, ge=0, description="refit a device's bounds after this many of its new steps; 0 = never"
     )
 
-    @classmethod
-    def preset(cls, name: str) -> PolicyConfig:
-        if name not in cls.PRESETS:
-            raise ConfigError(f"unknown {cls.POLICY} preset {name!r}; choose one of {sorted(cls.PRESETS)}")
-        return cls.PRESETS[name]
 
-
-__all__ = ["PolicyConfig"]
+__all__ = ["LatencyTableConfig", "PolicyConfig"]

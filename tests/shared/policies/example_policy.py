@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import time
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
-import torch
 from pydantic import Field
 from torch import Tensor, nn
 
@@ -37,7 +36,7 @@ from modec.transitions import Column, TransitionSpec
 class ExampleConfig(PolicyConfig):
     """The example policy's own settings (``--example.*``)."""
 
-    POLICY = "example"
+    POLICY: ClassVar[str] = "example"
     hidden: int = Field(default=32, ge=4, description="width of the policy's one hidden layer")
 
 
@@ -79,7 +78,9 @@ class ExampleLearner(ScheduledLearner):
     def __init__(self, env: EnvSpec, config: ExampleConfig, sac: SACConfig, seed: int) -> None:
         network = ExampleActor(env.obs_dim, env.action_dim, config.hidden)
         self.sac = SAC(network, env.obs_dim, env.action_dim, sac, seed=seed, critic=make_critic(env, sac))
-        super().__init__(network, [(sac_schedule("sac", sac, networks=("mlp", "critic", "log_alpha")), self.sac.update)])
+        super().__init__(
+            network, [(sac_schedule("sac", sac, networks=("mlp", "critic", "log_alpha")), self.sac.update)]
+        )
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "sac": self.sac.state_dict()}

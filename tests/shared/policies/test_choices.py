@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from modec.emulation.devices import PROFILES
+from modec.errors import ConfigError
 from modec.learning.replay import ReplayBuffer
 from modec.policies.choices import ChoiceFitter, ChoiceLatency
 from modec.transitions import Column, TransitionSpec
@@ -25,7 +26,7 @@ def test_until_fitted_every_option_is_drawn_then_the_largest_that_fits_runs() ->
     assert table.choose("orin", 100.0, rng) == 3
     assert table.choose("orin", 1.0, rng) == 0  # nothing fits: the cheapest
     assert table.choose("orin", math.inf, rng) == 3
-    with pytest.raises(ValueError, match="unknown device"):
+    with pytest.raises(ConfigError, match="unknown device"):
         table.choose("tpu", 1.0, rng)
 
 

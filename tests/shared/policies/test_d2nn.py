@@ -91,7 +91,7 @@ def test_the_latency_table_learns_a_known_curve_and_keeps_coefficients_non_negat
     x = np.column_stack([np.ones(50), np.linspace(0, 1, 50)])
     coef = nonnegative_lstsq(x, 3.0 - 0.5 * x[:, 1])
     assert coef[1] == 0.0 and coef[0] == pytest.approx(2.75)
-    with pytest.raises(ValueError, match="unknown device"):
+    with pytest.raises(ConfigError, match="unknown device"):
         table.is_fitted("tpu")
 
 
@@ -157,7 +157,7 @@ def test_while_the_device_samples_masks_cover_every_utilisation_and_the_nodes_st
     assert {int(c) for c in counts.sum(1)} >= set(range(L + 2, L * M - 1))
     assert all(o.executed["control_sampled"] and o.trace.units["selection"] == {"control_nodes": 1} for o in outs)
     assert all(o.executed["control_fit"].tolist() == [M] * L for o in outs)
-    with pytest.raises(ValueError, match="unknown device"):
+    with pytest.raises(ConfigError, match="unknown device"):
         get_builder("d2nn").make_policy(ENV, NET, device="tpu")
 
 

@@ -171,7 +171,7 @@ def test_widths_are_uniform_while_sampling_then_the_largest_that_fits_runs() -> 
         assert out.trace.executed_fraction == pytest.approx(policy.units[width_unit(option)].macs / full)
         assert out.action.shape == (4,) and np.abs(out.action).max() < 1 and out.trace.wall_ms["base"] > 0
     assert policy.act(obs, 20.0, deterministic=True).action.tolist() == policy.act(obs, 20.0, True).action.tolist()
-    with pytest.raises(ValueError, match="unknown device"):
+    with pytest.raises(ConfigError, match="unknown device"):
         get_builder("dsnet").make_policy(ENV, NET, device="tpu")
 
 

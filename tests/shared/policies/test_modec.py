@@ -215,7 +215,8 @@ def test_every_schedule_updates_and_the_checkpoint_restores_every_part() -> None
         assert torch.equal(
             restored.network.adapters["orin"].bound_ms(counts), learner.network.adapters["orin"].bound_ms(counts)
         )
-    assert restored.adapter_log == learner.adapter_log and restored.counts == learner.counts
+    assert restored.fitter.log == learner.fitter.log and restored.counts == learner.counts
+    assert restored.adapter_samples["orin"]["latency_ms"].equal(learner.adapter_samples["orin"]["latency_ms"])
 
 
 def test_a_share_of_base_rows_trains_under_random_masks_of_every_budget() -> None:

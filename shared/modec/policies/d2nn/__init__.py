@@ -19,31 +19,25 @@ from __future__ import annotations
 
 from typing import Any
 
-from modec.policies import register
-from modec.policies.base import EnvSpec
+from modec.policies.base import EnvSpec, PolicyBuilder
 from modec.policies.d2nn.acting import D2NNPolicy, d2nn_units
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.learning import FIGURES, D2NNLearner
 from modec.policies.d2nn.networks import check_net
+from modec.policies.registry import register
 from modec.sac.config import SACConfig
 from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class D2NNBuilder:
+class D2NNBuilder(PolicyBuilder):
     name = "d2nn"
+    config_class = D2NNConfig
     figures = FIGURES
-
-    def __init__(self, d2nn: D2NNConfig | None = None) -> None:
-        self.d2nn = d2nn or D2NNConfig()
-
-    def configure(self, settings: object) -> D2NNBuilder:
-        d2nn = getattr(settings, "d2nn", None)
-        return self if d2nn is None else D2NNBuilder(d2nn)
 
     def identity(self) -> dict[str, Any]:
         """What of the settings shapes the networks (a checkpoint must agree on it)."""
-        return self.d2nn.model_dump(mode="json", include={"control_hidden"})
+        return self.config.model_dump(mode="json", include={"control_hidden"})
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         check_net(net)
@@ -61,10 +55,10 @@ class D2NNBuilder:
         )
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> D2NNPolicy:
-        return D2NNPolicy(env, net, self.d2nn, device, seed)
+        return D2NNPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> D2NNLearner:
-        return D2NNLearner(env, net, sac, self.d2nn, seed)
+        return D2NNLearner(env, net, sac, self.config, seed)
 
 
 BUILDER = register(D2NNBuilder())

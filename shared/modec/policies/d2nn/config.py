@@ -13,10 +13,10 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 
 from modec.errors import ConfigError
-from modec.policies.config import PolicyConfig
+from modec.policies.config import LatencyTableConfig
 
 
-class D2NNConfig(PolicyConfig):
+class D2NNConfig(LatencyTableConfig):
     """Settings of the ``d2nn`` policy beyond its base network's SAC (``--sac.*``)."""
 
     POLICY: ClassVar[str] = "d2nn"

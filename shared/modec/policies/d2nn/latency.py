@@ -21,18 +21,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from modec.emulation.devices import PROFILES
+from modec.emulation.devices import PROFILES, device_index
+from modec.learning.replay import device_rows
 from modec.policies.choices import DeviceFitter
-from modec.transitions import LATENCY_COLUMNS
 
 SLACK_RANGE = (-1.0, 1.5)  # a node's slack input, in shares of every optional module's latency
-
-
-def device_row(device: str) -> int:
-    try:
-        return list(PROFILES).index(device)
-    except ValueError:
-        raise ValueError(f"unknown device {device!r}; devices: {', '.join(PROFILES)}") from None
 
 
 @dataclass(frozen=True)
@@ -74,11 +67,11 @@ class LayerLatency(nn.Module):
         self.register_buffer("fitted", torch.zeros(len(PROFILES), dtype=torch.bool))
 
     def is_fitted(self, device: str) -> bool:
-        return bool(self.fitted[device_row(device)])
+        return bool(self.fitted[device_index(device)])
 
     def budget(self, device: str) -> LayerBudget | None:
         """The device's table, or None while it samples."""
-        row = device_row(device)
+        row = device_index(device)
         if not bool(self.fitted[row]):
             return None
         coef = self.coef_ms[row].tolist()
@@ -86,14 +79,14 @@ class LayerLatency(nn.Module):
 
     def bound_ms(self, device: str, counts: torch.Tensor) -> torch.Tensor:
         """The latency a mask with ``counts`` (..., L) modules per layer is expected to stay within."""
-        row = device_row(device)
+        row = device_index(device)
         coef = self.coef_ms[row]
         return (coef[0] + counts.float() @ coef[1:]) * (1 + self.margin[row])
 
     @torch.no_grad()
     def fit(self, device: str, counts: np.ndarray, latency_ms: np.ndarray, quantile: float) -> dict[str, float]:
         """Set ``device``'s row from (modules per layer (N, L), decision latency (N,)) samples."""
-        row = device_row(device)
+        row = device_index(device)
         x = np.concatenate([np.ones((len(counts), 1)), np.asarray(counts, dtype=np.float64)], 1)
         y = np.asarray(latency_ms, dtype=np.float64)
         coef = nonnegative_lstsq(x, y)
@@ -128,10 +121,9 @@ def nonnegative_lstsq(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def layer_samples(replay, device: str, samples: int, layers: int) -> tuple[np.ndarray, np.ndarray]:
     """The latest ``samples`` rows of ``device``: (modules run per layer (N, L), decision latency (N,))."""
-    rows = np.nonzero(replay["device_id"] == device_row(device))[0][-samples:]
-    masks = replay["module_mask"][rows]
-    latency = sum(np.asarray(replay[c][rows], dtype=np.float64) for c in LATENCY_COLUMNS)
-    return masks.reshape(len(rows), layers, -1).sum(-1), np.asarray(latency)
+    rows = device_rows(replay, device, samples, ["module_mask"])
+    masks = rows["module_mask"]
+    return masks.reshape(len(masks), layers, -1).sum(-1), rows["latency_ms"]
 
 
 class LatencyFitter(DeviceFitter):

@@ -38,6 +38,7 @@ device has ``latency_samples`` rows and after every ``latency_refit_every`` new 
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -46,12 +47,13 @@ from torch import Tensor
 
 from modec.emulation.devices import PROFILES
 from modec.learning.replay import ReplayBuffer
-from modec.learning.schedule import Schedule
+from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.latency import LatencyFitter
 from modec.policies.d2nn.networks import ControlNodes, D2NNNetwork, check_net, subset_index
-from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
@@ -82,15 +84,15 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
-class D2NNLearner:
+class D2NNLearner(ScheduledLearner):
     """All of D2NN's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, d2nn: D2NNConfig, seed: int) -> None:
         check_net(net)
         self.env, self.net, self.d2nn = env, net, d2nn
-        self.network = D2NNNetwork(env, net, d2nn.control_hidden)
+        network = D2NNNetwork(env, net, d2nn.control_hidden)
         self.sac = SAC(
-            self.network.base,
+            network.base,
             env.obs_dim,
             env.action_dim,
             sac,
@@ -98,7 +100,7 @@ class D2NNLearner:
             condition="module_mask",
             critic=make_critic(env, sac),
         )
-        self.q1 = self.network.control  # the acting control nodes
+        self.q1 = network.control  # the acting control nodes
         self.q2 = ControlNodes(env, net, d2nn.control_hidden)  # their twin, on the learner only
         self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
         self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
@@ -108,49 +110,29 @@ class D2NNLearner:
         self._online = [*self.q1.parameters(), *self.q2.parameters()]
         self._targets = [*self.q1_target.parameters(), *self.q2_target.parameters()]
         self.fitter = LatencyFitter(
-            self.network.latency, d2nn.latency_samples, d2nn.latency_quantile, d2nn.latency_refit_every
+            network.latency, d2nn.latency_samples, d2nn.latency_quantile, d2nn.latency_refit_every
         )
         self.penalty = d2nn.lambda_init  # lambda
         self.recent_miss_rate: float | None = None
-        self.counts = {"base": 0, "control": 0}
-        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
-        self.schedules = (
-            Schedule(
-                "base",
-                sac.replay_ratio,
-                sac.batch_size,
-                sac.learning_starts,
-                (*SAC_COLUMNS, "module_mask"),
-                ("regular nodes", "critic", "log_alpha"),
-            ),
-            Schedule(
-                "control",
-                d2nn.control_ratio,
-                d2nn.control_batch,
-                max(d2nn.control_batch, sac.learning_starts),
-                CONTROL_COLUMNS,
-                ("control nodes", "their twin"),
-                stop_step=d2nn.control_steps,
-            ),
+        control = Schedule(
+            "control",
+            d2nn.control_ratio,
+            d2nn.control_batch,
+            after_sac(sac, d2nn.control_batch),
+            CONTROL_COLUMNS,
+            ("control nodes", "their twin"),
+            stop_step=d2nn.control_steps,
         )
-
-    # ---------------------------------------------------------------- PolicyLearner
-    @property
-    def updates(self) -> int:
-        return sum(self.counts.values())
-
-    def done(self, schedule: str) -> int:
-        return self.counts.get(schedule, 0)
-
-    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        if schedule.name == "base":
-            info = self.sac.update(minibatch)
-        elif schedule.name == "control":
-            info = self._control_update(minibatch)
-        else:
-            raise ValueError(f"d2nn has no schedule {schedule.name!r}")
-        self.counts[schedule.name] += 1
-        return info
+        super().__init__(
+            network,
+            [
+                (
+                    sac_schedule("base", sac, ("module_mask",), ("regular nodes", "critic", "log_alpha")),
+                    self.sac.update,
+                ),
+                (control, self._control_update),
+            ],
+        )
 
     # ---------------------------------------------------------------- control nodes
     def _node_inputs(self, nodes: ControlNodes, minibatch: dict[str, Tensor]) -> list[Tensor]:
@@ -229,7 +211,7 @@ class D2NNLearner:
         self.penalty = min(self.d2nn.lambda_max, max(0.0, self.penalty + step))
 
     # ---------------------------------------------------------------- upkeep
-    def maintain(self, replay: ReplayBuffer, received_by_device: dict[str, int]) -> dict[str, float]:
+    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
         """Fit each device's latency table that is due (its figures: the weights change), and
         measure the recent miss rate of the control nodes' decisions (for lambda)."""
         if len(replay) == 0:
@@ -239,19 +221,12 @@ class D2NNLearner:
         self.recent_miss_rate = float(misses.mean()) if len(misses) else None
         return self.fitter.maintain(replay, received_by_device)
 
-    def phase(self, received: int) -> str:
-        """What is being learned now, for the progress line."""
-        parts = []
-        sampling = self.fitter.sampling()
-        if sampling:
-            parts.append("latency sampling " + ", ".join(sampling))
-        for s in self.schedules:
-            if received >= s.start_step and (s.stop_step is None or received < s.stop_step):
-                parts.append(s.name)
-        return " + ".join(parts) or "waiting"
+    def sampling(self) -> list[str]:
+        return self.fitter.sampling()
 
     def state_dict(self) -> dict[str, Any]:
         return {
+            **super().state_dict(),
             "sac": self.sac.state_dict(),  # the regular nodes are SAC's actor
             "q1": self.q1.state_dict(),
             "q2": self.q2.state_dict(),
@@ -262,10 +237,10 @@ class D2NNLearner:
             "fitter": self.fitter.state_dict(),
             "penalty": self.penalty,
             "recent_miss_rate": self.recent_miss_rate,
-            "counts": dict(self.counts),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
         self.sac.load_state_dict(state["sac"])
         self.q1.load_state_dict(state["q1"])
         self.q2.load_state_dict(state["q2"])
@@ -277,13 +252,12 @@ class D2NNLearner:
         self.penalty = float(state["penalty"])
         recent = state["recent_miss_rate"]
         self.recent_miss_rate = None if recent is None else float(recent)
-        self.counts.update({k: int(v) for k, v in state["counts"].items()})
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "d2nn": self.d2nn.model_dump(mode="json"),
-            "schedules": {s.name: s.describe() for s in self.schedules},
+            **super().describe(),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_ctrl": f"task reward - lambda * executed_fraction - {self.d2nn.miss_penalty} * deadline_miss",
             "lambda": round(self.penalty, 6),

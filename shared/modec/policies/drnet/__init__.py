@@ -46,11 +46,11 @@ pixel twin. ``--net.*`` gives only the image size: DRNet's shapes are ``--drnet.
 from __future__ import annotations
 
 from modec.errors import ConfigError
-from modec.policies import register
-from modec.policies.base import EnvSpec
+from modec.policies.base import EnvSpec, PolicyBuilder
 from modec.policies.drnet.acting import DRNetPolicy, units_for
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.learning import FIGURES, DRNetLearner
+from modec.policies.registry import register
 from modec.sac.config import SACConfig
 from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
@@ -63,24 +63,18 @@ def _image_size(env: EnvSpec, net: ModularNetConfig) -> int:
     return net.image_size
 
 
-class DRNetBuilder:
+class DRNetBuilder(PolicyBuilder):
     """The ``drnet`` policy: routed cells, SAC with a usage penalty, per-device latency tables."""
 
     name = "drnet"
+    config_class = DRNetConfig
     figures = FIGURES
 
-    def __init__(self, drnet: DRNetConfig | None = None) -> None:
-        self.drnet = drnet or DRNetConfig.preset("small")
-
-    def configure(self, settings: object) -> DRNetBuilder:
-        drnet = getattr(settings, "drnet", None)
-        return self if drnet is None else DRNetBuilder(drnet)
-
     def identity(self) -> dict[str, object]:
-        return self.drnet.shapes()
+        return self.config.shapes()
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
-        cells, n = len(self.drnet.cell_widths), self.drnet.nodes * (self.drnet.nodes + 1) // 2
+        cells, n = len(self.config.cell_widths), self.config.nodes * (self.config.nodes + 1) // 2
         return TransitionSpec.of(
             env.obs_dim,
             env.action_dim,
@@ -92,10 +86,10 @@ class DRNetBuilder:
         )
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> DRNetPolicy:
-        return DRNetPolicy(env, self.drnet, _image_size(env, net), device, seed)
+        return DRNetPolicy(env, self.config, _image_size(env, net), device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> DRNetLearner:
-        return DRNetLearner(env, self.drnet, _image_size(env, net), sac, seed)
+        return DRNetLearner(env, self.config, _image_size(env, net), sac, seed)
 
 
 BUILDER = register(DRNetBuilder())

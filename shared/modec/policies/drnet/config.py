@@ -3,7 +3,7 @@
 Only what is DRNet's own lives here: the cells' shape (stem, cell widths, intermediate nodes,
 RouterNet width, actor head), the usage penalty's Lagrange multiplier and how it is steered, the
 share of rows trained under random gates, and how each device's latency per conv branch is learned
-(``latency_*``, from :class:`modec.policies.config.PolicyConfig`). The SAC that trains it is
+(``latency_*``, from :class:`modec.policies.config.LatencyTableConfig`). The SAC that trains it is
 ``--sac.*``: ``--sac-preset paper`` carries Table A.6's values (lr 1e-4, tau 0.005, gamma 0.99,
 train frequency 12 with one gradient step = ratio 1/12, batch 60, buffer 1e5); its critic heads are
 ``--sac.critic-hidden`` (256-d fc x 2 in every preset but ``tiny``, as Table A.5 says).
@@ -16,10 +16,10 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 
 from modec.errors import ConfigError
-from modec.policies.config import PolicyConfig
+from modec.policies.config import LatencyTableConfig
 
 
-class DRNetConfig(PolicyConfig):
+class DRNetConfig(LatencyTableConfig):
     """Settings of the ``drnet`` policy beyond its SAC (``--sac.*``).
 
     Defaults are the seed's topology (Table A.5): 2 cells of 1 input node and 4 intermediate nodes,

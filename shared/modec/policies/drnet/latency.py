@@ -24,8 +24,8 @@ import torch
 from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES, device_index
+from modec.learning.replay import device_rows
 from modec.policies.choices import DeviceFitter
-from modec.transitions import LATENCY_COLUMNS
 
 RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the rows leave free
 
@@ -79,12 +79,11 @@ class BranchLatency(nn.Module):
         return figures
 
 
-def device_rows(replay: Any, device: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
+def branch_samples(replay: Any, device: str, samples: int) -> tuple[np.ndarray, np.ndarray]:
     """The latest ``samples`` rows of ``device``: (n, cells) conv branches run, (n,) decision latency."""
-    rows = np.nonzero(replay["device_id"] == device_index(device))[0][-samples:]
-    counts = np.asarray(replay["branch_mask"][rows]).sum(-1)
-    latency = sum(np.asarray(replay[c][rows], dtype=np.float64) for c in LATENCY_COLUMNS)
-    return counts, np.asarray(latency, dtype=np.float64).reshape(len(rows))
+    rows = device_rows(replay, device, samples, ["branch_mask"])
+    counts = np.asarray(rows["branch_mask"]).sum(-1)
+    return counts, rows["latency_ms"].reshape(len(counts))
 
 
 class BranchLatencyFitter(DeviceFitter):
@@ -95,7 +94,7 @@ class BranchLatencyFitter(DeviceFitter):
         self.table = table
 
     def fit_device(self, replay: Any, device: str) -> tuple[int, dict[str, float]] | None:
-        counts, latency = device_rows(replay, device, self.samples)
+        counts, latency = branch_samples(replay, device, self.samples)
         if len(latency) < self.table.cells + 1:
             return None
         return len(latency), self.table.fit(device, counts, latency, self.quantile)
@@ -108,4 +107,4 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
     **{f"{device}_abs_error_ms": ("latency table error, predicted vs charged", "ms") for device in PROFILES},
     **{f"{device}_margin": ("latency table safety margin", "fraction of prediction") for device in PROFILES},
 }
-__all__ = ["LATENCY_FIGURES", "BranchLatency", "BranchLatencyFitter", "device_rows"]
+__all__ = ["LATENCY_FIGURES", "BranchLatency", "BranchLatencyFitter", "branch_samples"]

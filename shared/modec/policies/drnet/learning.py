@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -45,12 +46,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from modec.learning.replay import ReplayBuffer
-from modec.learning.schedule import Schedule
+from modec.learning.schedule import sac_schedule
+from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.latency import LATENCY_FIGURES, BranchLatencyFitter
 from modec.policies.drnet.networks import DRNetCritic, DRNetNetwork
-from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES
+from modec.policies.sac import SAC_FIGURES
 from modec.sac.config import SACConfig
 from modec.sac.learning import sample_action
 
@@ -64,12 +66,12 @@ ROUTER_FIGURES: dict[str, tuple[str, str]] = {
 FIGURES = {"drnet": {**SAC_FIGURES, **ROUTER_FIGURES}, "adapter": LATENCY_FIGURES}
 
 
-class DRNetLearner:
+class DRNetLearner(ScheduledLearner):
     """All of DRNet's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, config: DRNetConfig, image_size: int, sac: SACConfig, seed: int) -> None:
         self.env, self.drnet, self.config = env, config, sac
-        self.network = DRNetNetwork(env, config, image_size)
+        self.network = network = DRNetNetwork(env, config, image_size)
         self.generator = torch.Generator().manual_seed(seed)  # critic init, action noise, random gates
         self.critic = DRNetCritic(self.network.trunk, env.action_dim, sac.critic_hidden, self.generator)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
@@ -85,26 +87,13 @@ class DRNetLearner:
         self.fitter = BranchLatencyFitter(
             self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
         )
-        self.count = 0
-        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
-        self.schedules = (
-            Schedule(
-                "drnet",
-                sac.replay_ratio,
-                sac.batch_size,
-                sac.learning_starts,
-                (*SAC_COLUMNS, "constraint_ms", "device_id", "branch_mask"),
-                ("routers", "actor head", "trunk and Q heads", "log_alpha", "lambda"),
-            ),
+        schedule = sac_schedule(
+            "drnet",
+            sac,
+            ("constraint_ms", "device_id", "branch_mask"),
+            ("routers", "actor head", "trunk and Q heads", "log_alpha", "lambda"),
         )
-
-    # ---------------------------------------------------------------- PolicyLearner
-    @property
-    def updates(self) -> int:
-        return self.count
-
-    def done(self, schedule: str) -> int:
-        return self.count
+        super().__init__(network, [(schedule, self._update)])
 
     def random_gates(self, rows: int) -> Tensor:
         """Gates of uniformly random usage, (rows, cells, n): k of n per cell, k uniform in 0..n."""
@@ -113,9 +102,8 @@ class DRNetLearner:
         k = torch.randint(0, n + 1, (rows, cells, 1), generator=self.generator)
         return keys.argsort(-1).argsort(-1) < k
 
-    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        if schedule.name != "drnet":
-            raise ValueError(f"drnet has no schedule {schedule.name!r}")
+    def _update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        """One update of the critic, the actor through the gates, the temperature and lambda (module doc)."""
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
         constraint, executed = minibatch["constraint_ms"], minibatch["branch_mask"]
@@ -171,7 +159,6 @@ class DRNetLearner:
                 bounds = (math.log(PENALTY_MIN), math.log(self.drnet.penalty_max))
                 self.log_penalty.add_(step).clamp_(*bounds)
             torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
-        self.count += 1
         with torch.no_grad():
             stats = torch.stack(
                 [critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]
@@ -181,19 +168,17 @@ class DRNetLearner:
         return dict(zip(names, stats, strict=True))
 
     # ---------------------------------------------------------------- latency tables
-    def maintain(self, replay: ReplayBuffer, received_by_device: dict[str, int]) -> dict[str, float]:
+    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
         """Fit the latency table of each device that has enough new samples; their figures."""
         return self.fitter.maintain(replay, received_by_device)
 
-    def phase(self, received: int) -> str:
-        """What is being learned now, for the progress line."""
-        sampling = self.fitter.sampling()
-        learning = "sac" if received >= self.schedules[0].learning_starts else "filling replay"
-        return " + ".join([*(["latency sampling " + ", ".join(sampling)] if sampling else []), learning])
+    def sampling(self) -> list[str]:
+        return self.fitter.sampling()
 
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {
+            **super().state_dict(),
             "network": self.network.state_dict(),
             "critic_q": self.critic.q.state_dict(),  # its trunk is the network's, saved once
             "critic_target": self.critic_target.state_dict(),
@@ -203,11 +188,11 @@ class DRNetLearner:
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "alpha_optimizer": self.alpha_optimizer.state_dict(),
             "generator": self.generator.get_state(),
-            "count": self.count,
             "fitter": self.fitter.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
         self.network.load_state_dict(state["network"])
         self.critic.q.load_state_dict(state["critic_q"])
         self.critic_target.load_state_dict(state["critic_target"])
@@ -218,14 +203,13 @@ class DRNetLearner:
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
         self.generator.set_state(state["generator"])
-        self.count = int(state["count"])
         self.fitter.load_state_dict(state["fitter"])
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.config.model_dump(mode="json"),
             "drnet": self.drnet.model_dump(mode="json"),
-            "schedules": {s.name: s.describe() for s in self.schedules},
+            **super().describe(),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "usage_loss": {
                 "lambda": round(math.exp(float(self.log_penalty)), 6),

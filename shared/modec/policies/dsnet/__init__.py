@@ -20,43 +20,37 @@ from __future__ import annotations
 
 from typing import Any
 
-from modec.policies import register
-from modec.policies.base import EnvSpec
+from modec.policies.base import EnvSpec, PolicyBuilder
 from modec.policies.dsnet.acting import DSNetPolicy
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.learning import COLUMN, FIGURES, DSNetLearner
+from modec.policies.registry import register
 from modec.sac.config import SACConfig
 from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class DSNetBuilder:
+class DSNetBuilder(PolicyBuilder):
     """The ``dsnet`` policy. Of the run's ``net`` settings it reads only ``image_size`` (the pixel
     input and the twin's size): its topology is its own (``--dsnet.*``)."""
 
     name = "dsnet"
+    config_class = DSNetConfig
     figures = FIGURES
-
-    def __init__(self, dsnet: DSNetConfig | None = None) -> None:
-        self.dsnet = dsnet or DSNetConfig()
-
-    def configure(self, settings: object) -> DSNetBuilder:
-        dsnet = getattr(settings, "dsnet", None)
-        return self if dsnet is None else DSNetBuilder(dsnet)
 
     def identity(self) -> dict[str, Any]:
         """What of its settings shapes the actor (a checkpoint must agree on it)."""
-        return self.dsnet.model_dump(mode="json", include={"encoder_width", "block_widths", "fc_widths", "activation"})
+        return self.config.model_dump(mode="json", include={"encoder_width", "block_widths", "fc_widths", "activation"})
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         column = Column(COLUMN, "int8", doc="width ratio that ran: index into 0.125, 0.25, 0.5, 0.75, 1.0")
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[column], obs_dtype=env.obs_dtype)
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> DSNetPolicy:
-        return DSNetPolicy(env, net.image_size, self.dsnet, device, seed)
+        return DSNetPolicy(env, net.image_size, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> DSNetLearner:
-        return DSNetLearner(env, net.image_size, sac, self.dsnet, seed)
+        return DSNetLearner(env, net.image_size, sac, self.config, seed)
 
 
 BUILDER = register(DSNetBuilder())

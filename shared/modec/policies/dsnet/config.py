@@ -2,7 +2,7 @@
 
 Only what is DS-Net's own lives here: the slimmable actor's widths and activation, the share of
 minibatch rows trained at other widths, and how each device's latency per width is learned
-(``latency_*``, from :class:`modec.policies.config.PolicyConfig`). The width ratios themselves are
+(``latency_*``, from :class:`modec.policies.config.LatencyTableConfig`). The width ratios themselves are
 the seed's five, fixed (:data:`modec.policies.dsnet.networks.RATIOS`). The SAC that trains the
 actor is ``--sac.*``: ``--sac-preset paper`` carries the seed's Table A.9 values for DS-Net (lr 1e-4,
 tau 0.005, gamma 0.99, train frequency 12 with one gradient step = ratio 1/12, batch 60, buffer 1e5).
@@ -15,10 +15,10 @@ from typing import ClassVar, Literal
 from pydantic import Field, model_validator
 
 from modec.errors import ConfigError
-from modec.policies.config import PolicyConfig
+from modec.policies.config import LatencyTableConfig
 
 
-class DSNetConfig(PolicyConfig):
+class DSNetConfig(LatencyTableConfig):
     """Settings of the ``dsnet`` policy beyond its SAC (``--sac.*``).
 
     Defaults are the seed's topology (Table A.8): state encoder 256, layer 1 two 256-wide

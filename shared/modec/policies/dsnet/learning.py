@@ -18,18 +18,20 @@ device's latency table fitted from that device's own samples.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from modec.emulation.devices import PROFILES
-from modec.learning.schedule import Schedule
+from modec.learning.schedule import sac_schedule
+from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import FULL, RATIOS, make_actor
-from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 
@@ -40,43 +42,21 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
 FIGURES = {"sac": SAC_FIGURES, "adapter": LATENCY_FIGURES}  # maintain's figures plot as "adapter"
 
 
-class DSNetLearner:
+class DSNetLearner(ScheduledLearner):
     """All of DS-Net's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, image_size: int, sac: SACConfig, dsnet: DSNetConfig, seed: int) -> None:
         self.dsnet = dsnet
-        self.network = make_actor(env, dsnet, image_size)
+        network = make_actor(env, dsnet, image_size)
         self.sac = SAC(
-            self.network, env.obs_dim, env.action_dim, sac, seed=seed, condition=COLUMN, critic=make_critic(env, sac)
+            network, env.obs_dim, env.action_dim, sac, seed=seed, condition=COLUMN, critic=make_critic(env, sac)
         )
         self.fitter = ChoiceFitter(
-            self.network.latency, COLUMN, dsnet.latency_samples, dsnet.latency_quantile, dsnet.latency_refit_every
+            network.latency, COLUMN, dsnet.latency_samples, dsnet.latency_quantile, dsnet.latency_refit_every
         )
         self.generator = torch.Generator().manual_seed(seed + 1)  # the widths rows are mixed to
-        self.schedules = (
-            Schedule(
-                "sac",
-                sac.replay_ratio,
-                sac.batch_size,
-                sac.learning_starts,
-                (*SAC_COLUMNS, COLUMN),
-                ("slimmable actor", "critic", "log_alpha"),
-            ),
-        )
-        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
-
-    # ---------------------------------------------------------------- PolicyLearner
-    @property
-    def updates(self) -> int:
-        return self.sac.num_updates
-
-    def done(self, schedule: str) -> int:
-        return self.sac.num_updates if schedule == "sac" else 0
-
-    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        if schedule.name != "sac":
-            raise ValueError(f"dsnet has no schedule {schedule.name!r}")
-        return self.sac.update(self.mix_widths(minibatch))
+        schedule = sac_schedule("sac", sac, (COLUMN,), ("slimmable actor", "critic", "log_alpha"))
+        super().__init__(network, [(schedule, lambda minibatch: self.sac.update(self.mix_widths(minibatch)))])
 
     def mix_widths(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
         """The minibatch with a share ``width_mix`` of its rows at a sandwich-rule width."""
@@ -94,23 +74,24 @@ class DSNetLearner:
         return {**minibatch, COLUMN: mixed}
 
     # ---------------------------------------------------------------- latency tables
-    def maintain(self, replay: Any, received_by_device: dict[str, int]) -> dict[str, float]:
+    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
         """Fit the latency table row of each device that has enough new samples; their figures."""
         return self.fitter.maintain(replay, received_by_device)
 
-    def phase(self, received: int) -> str:
-        sampling = self.fitter.sampling()
-        return " + ".join([*(["latency sampling " + ", ".join(sampling)] if sampling else []), "sac"])
+    def sampling(self) -> list[str]:
+        return self.fitter.sampling()
 
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {
+            **super().state_dict(),
             "sac": self.sac.state_dict(),  # the actor holds the latency table (buffers)
             "fitter": self.fitter.state_dict(),
             "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
         self.sac.load_state_dict(state["sac"])
         self.fitter.load_state_dict(state["fitter"])
         self.generator.set_state(state["generator"])
@@ -119,7 +100,7 @@ class DSNetLearner:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "dsnet": self.dsnet.model_dump(mode="json"),
-            "schedules": {s.name: s.describe() for s in self.schedules},
+            **super().describe(),
             "width_ratios": list(RATIOS),
             "latency_table": {d: dict(v) for d, v in self.fitter.log.items()},
             "width_training": f"executed width, {self.dsnet.width_mix:g} of rows by the sandwich rule",

@@ -9,26 +9,24 @@ distillation from pi_ims, and each adapter from its device's latency samples
 
 from __future__ import annotations
 
-from modec.policies import register
-from modec.policies.base import EnvSpec
+from modec.policies.base import EnvSpec, PolicyBuilder
 from modec.policies.modec.acting import ModecPolicy, modec_units
 from modec.policies.modec.config import MODEC_PRESETS, ModecConfig
 from modec.policies.modec.learning import FIGURES, ModecLearner
+from modec.policies.registry import register
 from modec.sac.config import SACConfig
 from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class ModecBuilder:
+class ModecBuilder(PolicyBuilder):
     name = "modec"
+    config_class = ModecConfig
     figures = FIGURES
 
-    def __init__(self, modec: ModecConfig | None = None) -> None:
-        self.modec = modec or ModecConfig()
-
-    def configure(self, settings: object) -> ModecBuilder:
-        modec = getattr(settings, "modec", None)
-        return self if modec is None else ModecBuilder(modec)
+    def identity(self) -> dict[str, object]:
+        """What of its settings shapes its networks (a checkpoint must agree on it)."""
+        return self.config.model_dump(mode="json", include={"selector", "selector_hidden", "adapter_hidden"})
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         return TransitionSpec.of(
@@ -42,10 +40,10 @@ class ModecBuilder:
         )
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ModecPolicy:
-        return ModecPolicy(env, net, self.modec, device, seed)
+        return ModecPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> ModecLearner:
-        return ModecLearner(env, net, sac, self.modec, seed)
+        return ModecLearner(env, net, sac, self.config, seed)
 
 
 BUILDER = register(ModecBuilder())

@@ -4,17 +4,17 @@ and its presets, ``paper`` (Table A.4's sizes and lengths) and ``default`` (size
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from modec.errors import ConfigError
+from modec.policies.config import PolicyConfig
 
 
-class ModecConfig(BaseModel):
+class ModecConfig(PolicyConfig):
     """Selector, distillation and device-adapter settings of the ``modec`` policy."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    POLICY: ClassVar[str] = "modec"
 
     selector: Literal["a3", "cpu"] = Field(
         default="cpu",
@@ -64,12 +64,6 @@ class ModecConfig(BaseModel):
         description='what is trained, e.g. ["adapter"] to add a device while everything else stays',
     )
 
-    @classmethod
-    def preset(cls, name: str) -> ModecConfig:
-        if name not in MODEC_PRESETS:
-            raise ConfigError(f"unknown modec preset {name!r}; choose one of {sorted(MODEC_PRESETS)}")
-        return MODEC_PRESETS[name]
-
 
 MODEC_PRESETS: dict[str, ModecConfig] = {
     "small": ModecConfig(),  # the default: `modec up --policy modec` in minutes here
@@ -85,3 +79,4 @@ MODEC_PRESETS: dict[str, ModecConfig] = {
         distill_lr=1e-4,
     ),
 }
+ModecConfig.PRESETS = MODEC_PRESETS

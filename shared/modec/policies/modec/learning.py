@@ -34,6 +34,7 @@ the prediction times (1 + the ``adapter_quantile`` of the samples' relative resi
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -42,16 +43,17 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from modec.emulation.devices import PROFILES
-from modec.learning.replay import ReplayBuffer
-from modec.learning.schedule import Schedule
+from modec.learning.replay import ReplayBuffer, device_rows
+from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.learning.scheduled import ScheduledLearner, UpdateFn
 from modec.policies.base import EnvSpec
+from modec.policies.choices import DeviceFitter
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
-from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
-from modec.transitions import LATENCY_COLUMNS
 
 SELECTOR_FIGURES: dict[str, tuple[str, str]] = {
     "critic_loss": ("selector critic loss", "R_ims^2"),
@@ -69,14 +71,30 @@ ADAPTER_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
-class ModecLearner:
+class AdapterFitter(DeviceFitter):
+    """When each device's adapter is (re)fitted, and the log of its fits (:class:`DeviceFitter`)."""
+
+    def __init__(self, learner: ModecLearner, modec: ModecConfig) -> None:
+        super().__init__(modec.adapter_samples, modec.adapter_quantile, modec.adapter_refit_every)
+        self.learner, self.min_samples = learner, modec.adapter_batch
+
+    def fit_device(self, replay: ReplayBuffer, device: str) -> tuple[int, dict[str, float]] | None:
+        counts, latency = self.learner.latest_samples(replay, device)
+        if len(latency) < self.min_samples:
+            return None  # its rows have left the replay: keep the adapter it has
+        return len(latency), self.learner.fit_adapter(device, counts, latency)
+
+
+class ModecLearner(ScheduledLearner):
     """All of MoDeC's training, behind the PolicyLearner interface."""
+
+    sampling_label = "adapter sampling"
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, modec: ModecConfig, seed: int) -> None:
         self.env, self.net, self.modec = env, net, modec
-        self.network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
+        network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
         self.sac = SAC(
-            self.network.base,
+            network.base,
             env.obs_dim,
             env.action_dim,
             sac,
@@ -91,79 +109,43 @@ class ModecLearner:
             lr=modec.selector_lr,
         )
         self.ims_actor_opt = torch.optim.Adam(self.ims.actor.parameters(), lr=modec.selector_lr)
-        self.distill_opt = torch.optim.Adam(self.network.selector.parameters(), lr=modec.distill_lr)
+        self.distill_opt = torch.optim.Adam(network.selector.parameters(), lr=modec.distill_lr)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.rng = np.random.default_rng([seed, 0x1E5])
-        self.counts = {"base": 0, "selector": 0, "distill": 0}
-        self.adapter_log: dict[str, dict[str, Any]] = {}  # device -> its last fit
         self.adapter_samples: dict[str, dict[str, Tensor]] = {}  # device -> the samples it was fitted on
-        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
-        self.schedules = self._schedules(sac, modec)
-        self._rows_seen = dict.fromkeys(PROFILES, 0)
+        self.fitter = AdapterFitter(self, modec)
+        super().__init__(network, self._schedules(sac, modec))
 
-    @staticmethod
-    def _schedules(sac: SACConfig, modec: ModecConfig) -> tuple[Schedule, ...]:
-        schedules = []
+    def _schedules(self, sac: SACConfig, modec: ModecConfig) -> list[tuple[Schedule, UpdateFn]]:
+        schedules: list[tuple[Schedule, UpdateFn]] = []
         if "base" in modec.train:
-            schedules.append(
-                Schedule(
-                    "base",
-                    sac.replay_ratio,
-                    sac.batch_size,
-                    sac.learning_starts,
-                    (*SAC_COLUMNS, "module_mask"),
-                    ("base actor", "critic", "log_alpha"),
-                )
-            )
+            base = sac_schedule("base", sac, ("module_mask",), ("base actor", "critic", "log_alpha"))
+            schedules.append((base, lambda minibatch: self.sac.update(self._mix_masks(minibatch))))
         if "selector" in modec.train:
-            schedules.append(
-                Schedule(
-                    "selector",
-                    modec.selector_ratio,
-                    modec.selector_batch,
-                    max(modec.selector_batch, sac.learning_starts),
-                    ("obs", "module_mask", "reward", "deadline_miss"),
-                    ("pi_ims actor", "pi_ims critics"),
-                    stop_step=modec.selector_steps,
-                )
+            selector = Schedule(
+                "selector",
+                modec.selector_ratio,
+                modec.selector_batch,
+                after_sac(sac, modec.selector_batch),
+                ("obs", "module_mask", "reward", "deadline_miss"),
+                ("pi_ims actor", "pi_ims critics"),
+                stop_step=modec.selector_steps,
             )
+            schedules.append((selector, self._selector_update))
         if "distill" in modec.train:
             stop = None if modec.distill_steps is None else modec.distill_start + modec.distill_steps
-            schedules.append(
-                Schedule(
-                    "distill",
-                    modec.distill_ratio,
-                    modec.distill_batch,
-                    max(modec.distill_batch, sac.learning_starts),
-                    ("obs",),
-                    ("pi_ms",),
-                    start_step=modec.distill_start,
-                    stop_step=stop,
-                )
+            distill = Schedule(
+                "distill",
+                modec.distill_ratio,
+                modec.distill_batch,
+                after_sac(sac, modec.distill_batch),
+                ("obs",),
+                ("pi_ms",),
+                start_step=modec.distill_start,
+                stop_step=stop,
             )
-        if not schedules:  # adapters only: a schedule that never falls due keeps flow control sane
-            schedules.append(Schedule("idle", 1e-9, 1, 0, (), ()))
-        return tuple(schedules)
-
-    # ---------------------------------------------------------------- PolicyLearner
-    @property
-    def updates(self) -> int:
-        return sum(self.counts.values())
-
-    def done(self, schedule: str) -> int:
-        return self.counts.get(schedule, 0)
-
-    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        if schedule.name == "base":
-            info = self.sac.update(self._mix_masks(minibatch))
-        elif schedule.name == "selector":
-            info = self._selector_update(minibatch)
-        elif schedule.name == "distill":
-            info = self._distill_update(minibatch["obs"])
-        else:
-            raise ValueError(f"modec has no schedule {schedule.name!r}")
-        self.counts[schedule.name] += 1
-        return info
+            schedules.append((distill, lambda minibatch: self._distill_update(minibatch["obs"])))
+        return schedules  # none (adapters only): the skeleton's idle schedule keeps flow control sane
 
     def _mix_masks(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Replace a share of the rows' masks by random feasible ones of every budget, so the base
@@ -286,36 +268,20 @@ class ModecLearner:
         return {"bce_loss": loss.item(), "agreement": agreement.item()}
 
     # ---------------------------------------------------------------- adapters
-    def maintain(self, replay: ReplayBuffer, received_by_device: dict[str, int]) -> dict[str, float]:
-        """Fit the adapter of each device that has enough new samples; returns their figures.
-
-        ``received_by_device``: transitions received from each device so far (all sessions).
-        """
-        if "adapter" not in self.modec.train or len(replay) == 0:
+    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
+        """Fit the adapter of each device that has enough new samples; returns their figures."""
+        if "adapter" not in self.modec.train:
             return {}
-        figures: dict[str, float] = {}
-        for index, device in enumerate(PROFILES):
-            total = self._rows_seen[device] = int(received_by_device.get(device, 0))
-            log = self.adapter_log.get(device)
-            if log is None:
-                due = total >= self.modec.adapter_samples
-            else:
-                due = bool(self.modec.adapter_refit_every) and total - log["rows"] >= self.modec.adapter_refit_every
-            if due:
-                counts, latency = self._latest_samples(replay, index)
-                if len(latency) < self.modec.adapter_batch:
-                    continue  # its rows have left the replay: keep the adapter it has
-                fit = self.fit_adapter(device, counts, latency)
-                self.adapter_log[device]["rows"] = total
-                figures[f"{device}_abs_error_ms"], figures[f"{device}_margin"] = fit["abs_error_ms"], fit["margin"]
-        return figures
+        return self.fitter.maintain(replay, received_by_device)
 
-    def _latest_samples(self, replay: ReplayBuffer, device_index: int) -> tuple[Tensor, Tensor]:
-        ids = replay["device_id"]
-        rows = np.nonzero(ids == device_index)[0][-self.modec.adapter_samples :]
-        masks = torch.from_numpy(replay["module_mask"][rows]).reshape(len(rows), self.net.layers * self.net.modules)
-        latency = sum(torch.from_numpy(replay[c][rows]) for c in LATENCY_COLUMNS)
-        return layer_counts(masks, self.net.layers, self.net.modules), latency
+    def sampling(self) -> list[str]:
+        return self.fitter.sampling() if "adapter" in self.modec.train else []
+
+    def latest_samples(self, replay: ReplayBuffer, device: str) -> tuple[Tensor, Tensor]:
+        """``device``'s latest ``adapter_samples`` rows: (modules per layer, decision latency ms)."""
+        rows = device_rows(replay, device, self.modec.adapter_samples, ["module_mask"], latency_dtype=np.float32)
+        masks = torch.from_numpy(rows["module_mask"]).reshape(-1, self.net.layers * self.net.modules)
+        return layer_counts(masks, self.net.layers, self.net.modules), torch.from_numpy(rows["latency_ms"])
 
     def fit_adapter(self, device: str, counts: Tensor, latency_ms: Tensor) -> dict[str, float]:
         """Fit ``device``'s adapter on (modules per layer, decision latency) samples."""
@@ -343,33 +309,12 @@ class ModecLearner:
             adapter.fitted.fill_(True)
             error = float((predicted - latency_ms).abs().mean())
         self.adapter_samples[device] = {"counts": counts.clone(), "latency_ms": latency_ms.clone()}
-        fits = self.adapter_log.get(device, {}).get("fits", 0) + 1
-        self.adapter_log[device] = {
-            "rows": 0,
-            "samples": n,
-            "abs_error_ms": round(error, 4),
-            "margin": round(margin, 4),
-            "fits": fits,
-        }
         return {"abs_error_ms": error, "margin": margin}
 
     # ---------------------------------------------------------------- bookkeeping
-    def phase(self, received: int) -> str:
-        """What is being learned now, for the progress line."""
-        parts = []
-        sampling = [d for d, n in self._rows_seen.items() if n > 0 and d not in self.adapter_log]
-        if sampling and "adapter" in self.modec.train:
-            parts.append(
-                "adapter sampling "
-                + ", ".join(f"{d} {self._rows_seen[d]}/{self.modec.adapter_samples}" for d in sampling)
-            )
-        for s in self.schedules:
-            if s.name != "idle" and received >= s.start_step and (s.stop_step is None or received < s.stop_step):
-                parts.append(s.name)
-        return " + ".join(parts) or "waiting"
-
     def state_dict(self) -> dict[str, Any]:
         return {
+            **super().state_dict(),
             "sac": self.sac.state_dict(),  # the base network is SAC's actor
             "selector": self.network.selector.state_dict(),
             "adapters": self.network.adapters.state_dict(),
@@ -379,13 +324,12 @@ class ModecLearner:
             "ims_actor_opt": self.ims_actor_opt.state_dict(),
             "distill_opt": self.distill_opt.state_dict(),
             "generator": self.generator.get_state(),
-            "counts": dict(self.counts),
-            "adapter_log": {d: dict(v) for d, v in self.adapter_log.items()},
+            "fitter": self.fitter.state_dict(),
             "adapter_samples": {d: dict(v) for d, v in self.adapter_samples.items()},
-            "rows_seen": dict(self._rows_seen),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
         self.sac.load_state_dict(state["sac"])
         self.network.selector.load_state_dict(state["selector"])
         self.network.adapters.load_state_dict(state["adapters"])
@@ -395,17 +339,15 @@ class ModecLearner:
         self.ims_actor_opt.load_state_dict(state["ims_actor_opt"])
         self.distill_opt.load_state_dict(state["distill_opt"])
         self.generator.set_state(state["generator"])
-        self.counts.update({k: int(v) for k, v in state["counts"].items()})
-        self.adapter_log = {d: dict(v) for d, v in state["adapter_log"].items()}
+        self.fitter.load_state_dict(state["fitter"])
         self.adapter_samples = {d: dict(v) for d, v in state["adapter_samples"].items()}
-        self._rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "modec": self.modec.model_dump(mode="json"),
-            "schedules": {s.name: s.describe() for s in self.schedules},
-            "adapters": {d: dict(v) for d, v in self.adapter_log.items()},
+            **super().describe(),
+            "adapters": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_ims": f"task reward - {self.modec.miss_penalty} * deadline_miss",
         }
 

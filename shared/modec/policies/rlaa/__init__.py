@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from modec.policies import register
-from modec.policies.base import EnvSpec
+from modec.policies.base import EnvSpec, PolicyBuilder
+from modec.policies.registry import register
 from modec.policies.rlaa.acting import RLAAPolicy, rlaa_units
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.learning import FIGURES, RLAALearner
@@ -24,21 +24,15 @@ from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class RLAABuilder:
+class RLAABuilder(PolicyBuilder):
     name = "rlaa"
+    config_class = RLAAConfig
     figures = FIGURES
-
-    def __init__(self, rlaa: RLAAConfig | None = None) -> None:
-        self.rlaa = rlaa or RLAAConfig.PRESETS["small"]
-
-    def configure(self, settings: object) -> RLAABuilder:
-        rlaa = getattr(settings, "rlaa", None)
-        return self if rlaa is None else RLAABuilder(rlaa)
 
     def identity(self) -> dict[str, Any]:
         """The settings that shape RL-AA's networks (a checkpoint must agree on them)."""
         shapes = {"trunk_widths", "head_hidden", "critic_hidden", "high_extractor", "high_hidden"}
-        return self.rlaa.model_dump(mode="json", include=shapes)
+        return self.config.model_dump(mode="json", include=shapes)
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         depth = Column("depth_option", "int8", doc="the low-level policy that ran: its depth - 1 (0: layer 1 only)")
@@ -46,10 +40,10 @@ class RLAABuilder:
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[depth, sampled], obs_dtype=env.obs_dtype)
 
     def make_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> RLAAPolicy:
-        return RLAAPolicy(env, net, self.rlaa, device, seed)
+        return RLAAPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> RLAALearner:
-        return RLAALearner(env, net, sac, self.rlaa, seed)
+        return RLAALearner(env, net, sac, self.config, seed)
 
 
 BUILDER = register(RLAABuilder())

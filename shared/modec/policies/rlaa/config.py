@@ -3,7 +3,7 @@
 Only what is RL-AA's own lives here: the low-level network's shape (a trunk of four layers, a head
 per depth), the high-level policy's shape and its discrete SAC, the reward R_high it learns from,
 and how each device's latency per depth is learned (``latency_*``, from
-:class:`modec.policies.config.PolicyConfig`). The SAC that trains the low-level policies is
+:class:`modec.policies.config.LatencyTableConfig`). The SAC that trains the low-level policies is
 ``--sac.*``: ``--sac-preset paper`` gives Table A.11's lr 1e-4 and batch 60; the seed's "train
 frequency 1" for RL-AA is ``--sac.replay-ratio 1`` on top of it (the paper SAC preset keeps MoDeC's
 1/12).
@@ -16,10 +16,10 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 
 from modec.errors import ConfigError
-from modec.policies.config import PolicyConfig
+from modec.policies.config import LatencyTableConfig
 
 
-class RLAAConfig(PolicyConfig):
+class RLAAConfig(LatencyTableConfig):
     """Settings of the ``rlaa`` policy beyond its low-level policies' SAC (``--sac.*``).
 
     Defaults are the seed's topology (Table A.10): trunk layers [6x6, 2, 128 / 256 / 384 / 512],

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -50,12 +51,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES
-from modec.learning.schedule import Schedule
+from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import HighLevelCritic, RLAANetwork, allowed_depths, depth_features
-from modec.policies.sac import SAC_COLUMNS, SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
@@ -85,15 +87,15 @@ TABLE_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
-class RLAALearner:
+class RLAALearner(ScheduledLearner):
     """All of RL-AA's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, rlaa: RLAAConfig, seed: int) -> None:
         self.env, self.rlaa = env, rlaa
-        self.network = RLAANetwork(env, rlaa)
+        network = RLAANetwork(env, rlaa)
         critic_config = sac if rlaa.critic_hidden is None else sac.replace(critic_hidden=rlaa.critic_hidden)
         self.sac = SAC(
-            self.network.low,
+            network.low,
             env.obs_dim,
             env.action_dim,
             critic_config,
@@ -101,7 +103,7 @@ class RLAALearner:
             condition="depth_option",
             critic=make_critic(env, critic_config),
         )
-        high = self.network.high
+        high = network.high
         self.high_critic = HighLevelCritic(high.extractor.out_dim, rlaa)
         # the target: the extractor and the Q-heads together, as the critic loss trains them
         self.high_target = copy.deepcopy(nn.ModuleDict({"extractor": high.extractor, "critic": self.high_critic}))
@@ -114,47 +116,22 @@ class RLAALearner:
         self.high_alpha_opt = torch.optim.Adam([self.high_log_alpha], lr=rlaa.high_lr)
         self.gamma = sac.gamma
         self.fitter = ChoiceFitter(
-            self.network.latency, "depth_option", rlaa.latency_samples, rlaa.latency_quantile, rlaa.latency_refit_every
+            network.latency, "depth_option", rlaa.latency_samples, rlaa.latency_quantile, rlaa.latency_refit_every
         )
         self.generator = torch.Generator().manual_seed(seed + 1)
-        self.counts = {"low": 0, "high": 0}
-        self.weights_every, self.checkpoint_every = sac.weights_every, sac.checkpoint_every
-        self.schedules = (
-            Schedule(
-                "low",
-                sac.replay_ratio,
-                sac.batch_size,
-                sac.learning_starts,
-                (*SAC_COLUMNS, "depth_option"),
-                ("low-level actor", "critic", "log_alpha"),
-            ),
-            Schedule(
-                "high",
-                rlaa.high_ratio,
-                rlaa.high_batch,
-                max(rlaa.high_batch, sac.learning_starts),
-                HIGH_COLUMNS,
-                ("high-level actor", "high-level critics"),
-            ),
+        high_schedule = Schedule(
+            "high",
+            rlaa.high_ratio,
+            rlaa.high_batch,
+            after_sac(sac, rlaa.high_batch),
+            HIGH_COLUMNS,
+            ("high-level actor", "high-level critics"),
         )
-
-    # ---------------------------------------------------------------- PolicyLearner
-    @property
-    def updates(self) -> int:
-        return sum(self.counts.values())
-
-    def done(self, schedule: str) -> int:
-        return self.counts.get(schedule, 0)
-
-    def update(self, schedule: Schedule, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        if schedule.name == "low":
-            info = self.sac.update(self.mix_depths(minibatch))
-        elif schedule.name == "high":
-            info = self.high_update(minibatch)
-        else:
-            raise ValueError(f"rlaa has no schedule {schedule.name!r}")
-        self.counts[schedule.name] += 1
-        return info
+        low = sac_schedule("low", sac, ("depth_option",), ("low-level actor", "critic", "log_alpha"))
+        super().__init__(
+            network,
+            [(low, lambda minibatch: self.sac.update(self.mix_depths(minibatch))), (high_schedule, self.high_update)],
+        )
 
     def mix_depths(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
         """A share ``depth_mix`` of the rows at a uniformly drawn depth (a new dict; the rest unchanged).
@@ -235,20 +212,17 @@ class RLAALearner:
         }
 
     # ---------------------------------------------------------------- latency table
-    def maintain(self, replay, received_by_device: dict[str, int]) -> dict[str, float]:
+    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
         """Fit the latency table of each device that has enough new samples; returns their figures."""
         return self.fitter.maintain(replay, received_by_device)
 
-    def phase(self, received: int) -> str:
-        """What is being learned now, for the progress line."""
-        sampling = self.fitter.sampling()
-        parts = ["latency sampling " + ", ".join(sampling)] if sampling else []
-        parts += [s.name for s in self.schedules if received >= s.start_step]
-        return " + ".join(parts) or "waiting"
+    def sampling(self) -> list[str]:
+        return self.fitter.sampling()
 
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {
+            **super().state_dict(),
             "sac": self.sac.state_dict(),  # the low-level network is SAC's actor
             "high": self.network.high.state_dict(),
             "high_critic": self.high_critic.state_dict(),
@@ -260,10 +234,10 @@ class RLAALearner:
             "latency": self.network.latency.state_dict(),
             "fitter": self.fitter.state_dict(),
             "generator": self.generator.get_state(),
-            "counts": dict(self.counts),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
         self.sac.load_state_dict(state["sac"])
         self.network.high.load_state_dict(state["high"])
         self.high_critic.load_state_dict(state["high_critic"])
@@ -276,13 +250,12 @@ class RLAALearner:
         self.network.latency.load_state_dict(state["latency"])
         self.fitter.load_state_dict(state["fitter"])
         self.generator.set_state(state["generator"])
-        self.counts.update({k: int(v) for k, v in state["counts"].items()})
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "rlaa": self.rlaa.model_dump(mode="json"),
-            "schedules": {s.name: s.describe() for s in self.schedules},
+            **super().describe(),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_high": f"task reward - {self.rlaa.efficiency} * latency_us - {self.rlaa.miss_penalty} * deadline_miss",
         }

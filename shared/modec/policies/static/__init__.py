@@ -13,10 +13,10 @@ import numpy as np
 
 from modec.emulation.devices import ExecutionTrace
 from modec.emulation.twins import full_network_units, modular_base_units
-from modec.policies import register
-from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.base import EnvSpec, PolicyBuilder, PolicyOutput
 from modec.policies.inference import SoftModularForward, draw_action
 from modec.policies.networks import SoftModularActor, make_base
+from modec.policies.registry import register
 from modec.policies.sac import SAC_FIGURES, SACLearner
 from modec.sac.config import SACConfig
 from modec.topology import ModularNetConfig
@@ -53,14 +53,11 @@ class StaticPolicy:
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
 
 
-class StaticBuilder:
-    """The ``static`` policy: full network, SAC on the core columns."""
+class StaticBuilder(PolicyBuilder):
+    """The ``static`` policy: full network, SAC on the core columns (it has no settings of its own)."""
 
     name = "static"
     figures = {"sac": SAC_FIGURES}  # what its learner reports, per schedule: figure -> (plot, unit)
-
-    def configure(self, settings: object) -> StaticBuilder:
-        return self  # static has no settings of its own
 
     def spec(self, env: EnvSpec, net: ModularNetConfig) -> TransitionSpec:
         return TransitionSpec.of(env.obs_dim, env.action_dim, executed=[mask_column(net)], obs_dtype=env.obs_dtype)
