@@ -1,5 +1,7 @@
-"""The ``modec`` command line: ``up``, ``actor``, ``learner``, ``budget``, ``bench``, ``summarize``,
-``view``.
+"""The ``modec`` command line: every command of ``modec --help`` (``up``, the services ``actor``,
+``learner``, ``budget``, ``evaluator``, ``eval-actor``, ``router``, and the commands ``eval``,
+``bench``, ``fuzz``, ``summarize``, ``view``, ``frames``, ``encoders ...``, ``clfd ...``), each one
+:class:`Command`: its settings class and what runs it.
 
 Every option is a settings field (``--help`` shows its one-line doc and its default); every
 option can also be given as an environment variable (``MODEC_UP_STEPS=2000``; nested:

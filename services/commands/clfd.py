@@ -251,8 +251,10 @@ def _trajectory_plot(panels: list[tuple[str, np.ndarray, np.ndarray]], path: Pat
 
 
 def run_eval(s: ClfdEvalSettings) -> int:
+    from modec.clfd.checkpoint import CheckpointError, load
     from modec.clfd.metrics import dtw_error, quaternion_error
-    from modec.clfd.training import SPREAD_FACTOR, CheckpointError, demonstration_spread, load, predict
+    from modec.clfd.results import SPREAD_FACTOR, demonstration_spread
+    from modec.clfd.training import predict
     from modec.files import write_json_atomic
 
     configure_logging(s.log_level)

@@ -308,7 +308,7 @@ class TrainingSettings(BaseModel):
 
 
 class ConstraintSettings(BaseModel):
-    """The inference-time constraints each actor gets (DESIGN decision 5)."""
+    """The inference-time constraints each actor gets (docs/design.md, decision 5)."""
 
     budget_presets: dict[str, BudgetSpec] = Field(
         default={},

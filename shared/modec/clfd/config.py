@@ -13,8 +13,8 @@ Every default cites the table of the seed's Appendix A it comes from. Values the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-from typing import Literal
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
 
 HypernetKind = Literal["hn", "chn"]
 TargetKind = Literal["node", "snode"]
@@ -245,3 +245,35 @@ def run_config(
         base = architecture_preset(hypernet, target, hypernet_layers or 3, target_layers or 3, **schedule)
     scaled = scale_config(base, p.width_scale)
     return replace(scaled, target=replace(scaled.target, state_dim=state_dim))
+
+
+# the config as JSON (checkpoints, the wire): tuples come back as tuples
+_TUPLE_FIELDS = ("hidden", "fhat_hidden", "v_hidden")
+
+
+def config_to_dict(config: ClfdConfig) -> dict[str, Any]:
+    """JSON-safe config; the target carries ``kind`` (``"node"`` or ``"snode"``)."""
+    d = asdict(config)
+    d["target"]["kind"] = "node" if isinstance(config.target, NodeConfig) else "snode"
+    return d
+
+
+def _with_tuples(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: tuple(v) if k in _TUPLE_FIELDS else v for k, v in d.items()}
+
+
+def config_from_dict(d: dict[str, Any]) -> ClfdConfig:
+    """Inverse of :func:`config_to_dict`; ValueError for an unknown target kind or field."""
+    try:
+        target = dict(d["target"])
+        kind = target.pop("kind")
+        if kind not in ("node", "snode"):
+            raise ValueError(f"unknown target kind {kind!r}")
+        target_cls = NodeConfig if kind == "node" else SNodeConfig
+        return ClfdConfig(
+            hypernet=HypernetConfig(**_with_tuples(d["hypernet"])),
+            target=target_cls(**_with_tuples(target)),
+            train=TrainConfig(**d["train"]),
+        )
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"malformed config: {e!r}") from e

@@ -8,7 +8,7 @@
 * :func:`field_units` and :class:`GeneratorPolicy` -- the learned field as an acting policy whose decisions the
   device charges by layer shapes.
 
-The services that run them are :mod:`services.clfd.stream`.
+The services that run them are in :mod:`services.clfd`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import safetensors.torch
 import torch
 from torch import Tensor, nn
 
-from modec.clfd.config import ClfdConfig
+from modec.clfd.checkpoint import save
+from modec.clfd.config import ClfdConfig, config_from_dict, config_to_dict
 from modec.clfd.data import Preprocessing
 from modec.clfd.demos import (
     GOAL,
@@ -40,16 +41,8 @@ from modec.clfd.demos import (
 )
 from modec.clfd.hypernetworks import build_networks
 from modec.clfd.node import StableNodeField, VectorField, odeint
-from modec.clfd.training import (
-    PreparedTask,
-    config_from_dict,
-    config_to_dict,
-    demonstration_spread,
-    evaluate_task,
-    prepare_task,
-    save,
-    train_task,
-)
+from modec.clfd.results import demonstration_spread
+from modec.clfd.training import PreparedTask, evaluate_task, prepare_task, train_task
 from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, linear
 from modec.emulation.devices import ExecutionTrace
 from modec.envs import STATE_DIM, resolve_tasks
@@ -218,7 +211,7 @@ class ContinualGenerator:
         )
 
     def save(self, folder: Path) -> Path:
-        """The checkpoint (:func:`modec.clfd.training.save`) and every task's demonstrations (``demos/<task>.npz``)."""
+        """The checkpoint (:func:`modec.clfd.checkpoint.save`) and each task's demonstrations (``demos/<task>.npz``)."""
         for p, recs in zip(self.prepared, self.records, strict=True):
             path = folder / "demos" / f"{p.name}.npz"
             path.parent.mkdir(parents=True, exist_ok=True)

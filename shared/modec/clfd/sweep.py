@@ -19,7 +19,7 @@ Aggregation (the seed's, where it says; choices otherwise):
 * Heatmaps and error tables: the errors after the last task, of all tasks, demonstrations and seeds pooled.
 * The gate: a system's comparisons count only when Adam (Kaiming, 3 layers) learns the first task: the median over
   seeds and demonstrations of task 1's DTW error right after task 1 is at most task 1's accuracy threshold
-  (:data:`~modec.clfd.training.SPREAD_FACTOR` x its demonstration spread).
+  (:data:`~modec.clfd.results.SPREAD_FACTOR` x its demonstration spread).
 """
 
 from __future__ import annotations

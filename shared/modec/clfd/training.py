@@ -35,75 +35,36 @@ preprocessing, so an evaluation can regenerate every task's trajectory later in 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from safetensors import safe_open
-from safetensors.torch import save as safetensors_bytes
 from torch import Tensor
 
-from modec.clfd.config import ClfdConfig, HypernetConfig, NodeConfig, SNodeConfig, TrainConfig
-from modec.clfd.data import Preprocessing, Task, fit_preprocessing, from_states, load_tasks, normalised_time, to_states
+from modec.clfd.config import ClfdConfig, TrainConfig
+from modec.clfd.data import Preprocessing, Task, fit_preprocessing, from_states, normalised_time, to_states
 from modec.clfd.hypernetworks import HypernetBase, build_networks, make_optimiser
-from modec.clfd.metrics import accuracy_matrix, cl_summary, dtw_error, quaternion_error
+from modec.clfd.metrics import dtw_error, quaternion_error
 from modec.clfd.node import ODE_METHODS, VectorField
-from modec.files import atomic_write
+from modec.clfd.results import ClfdResult, LossPoint, TaskLog, demonstration_spread
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
-    "SPREAD_FACTOR",
-    "Checkpoint",
-    "CheckpointError",
-    "ClfdResult",
-    "LossPoint",
     "PreparedTask",
-    "TaskLog",
-    "config_from_dict",
-    "demonstration_spread",
-    "config_to_dict",
     "evaluate_task",
-    "load",
     "predict",
     "prepare_task",
     "rollout",
-    "save",
     "train_continual",
     "train_continual_seeds",
+    "train_task",
 ]
 
 Array = NDArray[np.float64]
 Progress = Callable[[int, int, str], None]
-
-SPREAD_FACTOR = 1.5
-"""A prediction of task l is accurate when its DTW error is at most SPREAD_FACTOR x the task's demonstration spread.
-
-The seed gives no threshold (its ACC values are multiples of 1/2025, so threshold-based, seed Appendix B). The
-spread of task l (:func:`demonstration_spread`) is the median over its demonstrations of the DTW error of the
-mean demonstration against each: what one deterministic flow that ignores where a demonstration starts already
-achieves, computed on the same evaluation grid. A fixed per-point threshold (Auddy et al. 2023a count a LASA
-prediction accurate at a DTW error of 2191 for 1000 points, 2.191 units per point) does not carry over: on RoboTasks9
-the spread alone is 1.9 to 3.6 units per point at stride 100 and 0.9 to 2.7 at stride 10, so such a threshold
-marks some tasks unreachable and others easy. An explicit absolute threshold can still be passed to
-:meth:`ClfdResult.accuracy`.
-"""
-
-
-def demonstration_spread(task: Task) -> float:
-    """Median over demonstrations k of DTW(mean demonstration, demonstration k), positions, original units."""
-    mean = task.positions.mean(axis=0)
-    return float(np.median([dtw_error(mean, p) for p in task.positions]))
-
-
-CHECKPOINT_FORMAT = "modec.clfd.hypernet/1"
-
 
 # --------------------------------------------------------------------------- data on the device
 
@@ -177,26 +138,6 @@ def evaluate_task(
 
 
 # --------------------------------------------------------------------------- training
-
-
-@dataclass(frozen=True)
-class LossPoint:
-    """One logged training step: the loss before that step's update, and its two terms."""
-
-    iteration: int
-    loss: float
-    trajectory_loss: float
-    regulariser: float
-
-
-@dataclass
-class TaskLog:
-    """Training record of one task: iterations run, wall-clock seconds (training only) and the logged losses."""
-
-    name: str
-    iterations: int
-    seconds: float
-    curve: list[LossPoint]
 
 
 def _log_every(iterations: int, log_points: int) -> int:
@@ -490,266 +431,3 @@ def train_continual_seeds(
             )
         )
     return results
-
-
-# --------------------------------------------------------------------------- results
-
-
-def _json_safe(x: Any) -> Any:
-    """NaN -> None, +-inf -> "inf" / "-inf", arrays and tuples -> lists (strict JSON)."""
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float | np.floating):
-        if math.isnan(x):
-            return None
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return float(x)
-    return x
-
-
-@dataclass(eq=False)
-class ClfdResult:
-    """Outcome of :func:`train_continual` over the n tasks trained (fewer than given when stopped).
-
-    Attributes:
-        dtw_errors: (n, n, demos), ``[m, l, k]`` the DTW error of demonstration k of task l after training task m,
-            NaN for l > m, in the data's position units (+inf for a diverged rollout).
-        quaternion_errors: the same for orientations, radians (RoboTasks9), or None (LASA).
-        logs: per task, iterations run, training seconds and loss curve.
-        num_params: ``phi`` (hypernetwork weights, chunk embeddings included), ``task_embedding`` (size of one e_m)
-            and ``target`` (generated parameters per task).
-        model_sizes: |Phi| + (m + 1) |e| after each task, for MS (Auddy et al. 2023a).
-        eval_points: time steps of every evaluated trajectory.
-        spreads: per task trained, :func:`demonstration_spread` (for the default thresholds).
-        hnet, target, tasks: the trained networks and the prepared tasks (for :meth:`save`; not in :meth:`to_json`).
-    """
-
-    config: ClfdConfig
-    task_names: list[str]
-    dataset: str
-    dtw_errors: Array
-    quaternion_errors: Array | None
-    logs: list[TaskLog]
-    num_params: dict[str, int]
-    model_sizes: list[int]
-    eval_points: int
-    spreads: list[float]
-    stopped: bool
-    seed: int
-    method: str
-    hnet: HypernetBase = field(repr=False)
-    target: VectorField = field(repr=False)
-    tasks: list[PreparedTask] = field(repr=False)
-
-    @property
-    def train_seconds(self) -> list[float]:
-        return [log.seconds for log in self.logs]
-
-    def default_threshold(self) -> Array:
-        """Per task: :data:`SPREAD_FACTOR` x its demonstration spread."""
-        return SPREAD_FACTOR * np.asarray(self.spreads, dtype=np.float64)
-
-    def _thresholds(self, threshold: float | Sequence[float] | None) -> Array:
-        thr = self.default_threshold() if threshold is None else np.asarray(threshold, dtype=np.float64)
-        thr = np.broadcast_to(thr, (len(self.task_names),)).astype(np.float64)
-        if not np.all(np.isfinite(thr)) or np.any(thr < 0):
-            raise ValueError(f"thresholds must be finite and non-negative, got {thr}")
-        return thr
-
-    def accuracy(self, threshold: float | Sequence[float] | None = None) -> Array:
-        """Accuracy matrix (n, n) of the DTW errors (:func:`~modec.clfd.metrics.accuracy_matrix`), NaN above the
-        diagonal. ``threshold``: one value for every task, one per task, or None for :meth:`default_threshold`.
-        Diverged (+inf) rollouts count as inaccurate.
-        """
-        errors = np.where(np.isposinf(self.dtw_errors), np.finfo(np.float64).max, self.dtw_errors)
-        return accuracy_matrix(errors, self._thresholds(threshold))
-
-    def summary(self, threshold: float | Sequence[float] | None = None, fs: float = 0.0) -> dict[str, float]:
-        """The seed's Appendix B row (ACC, REM, MS, TE, FS, SSS, CL_sco, CL_stab); needs at least 2 tasks.
-
-        ``fs``: this run's :func:`~modec.clfd.metrics.final_model_size` among the compared methods (0.0, the value
-        of the largest, when compared with nothing). SSS is 1: hypernetworks store no samples.
-        """
-        if len(self.task_names) < 2:
-            raise ValueError(f"the CL summary needs at least 2 trained tasks, got {len(self.task_names)}")
-        return cl_summary(self.accuracy(threshold), self.model_sizes, self.train_seconds, fs=fs)
-
-    def to_dict(self, threshold: float | Sequence[float] | None = None) -> dict[str, Any]:
-        """JSON-safe summary: config, task names, error tensors (NaN -> null), logs, sizes, accuracy, CL summary."""
-        thr = self._thresholds(threshold) if self.task_names else np.zeros(0)
-        out: dict[str, Any] = {
-            "config": config_to_dict(self.config),
-            "dataset": self.dataset,
-            "task_names": self.task_names,
-            "seed": self.seed,
-            "method": self.method,
-            "eval_points": self.eval_points,
-            "spreads": self.spreads,
-            "stopped": self.stopped,
-            "dtw_errors": self.dtw_errors,
-            "quaternion_errors": self.quaternion_errors,
-            "train_seconds": self.train_seconds,
-            "iterations": [log.iterations for log in self.logs],
-            "loss_curves": [[asdict(p) for p in log.curve] for log in self.logs],
-            "num_params": self.num_params,
-            "model_sizes": self.model_sizes,
-            "threshold": thr,
-            "accuracy": self.accuracy(thr) if self.task_names else [],
-            "summary": self.summary(thr) if len(self.task_names) >= 2 else None,
-        }
-        return _json_safe(out)
-
-    def to_json(self, threshold: float | Sequence[float] | None = None, indent: int | None = 2) -> str:
-        return json.dumps(self.to_dict(threshold), indent=indent, allow_nan=False)
-
-    def save(self, path: str | Path) -> Path:
-        """:func:`save` of this run's hypernetwork, config and tasks."""
-        return save(path, self.hnet, self.config, self.tasks, method=self.method)
-
-
-# --------------------------------------------------------------------------- checkpoints
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file is missing, damaged, or not in :data:`CHECKPOINT_FORMAT`."""
-
-
-_TUPLE_FIELDS = ("hidden", "fhat_hidden", "v_hidden")
-
-
-def config_to_dict(config: ClfdConfig) -> dict[str, Any]:
-    """JSON-safe config; the target carries ``kind`` (``"node"`` or ``"snode"``)."""
-    d = asdict(config)
-    d["target"]["kind"] = "node" if isinstance(config.target, NodeConfig) else "snode"
-    return d
-
-
-def _with_tuples(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: tuple(v) if k in _TUPLE_FIELDS else v for k, v in d.items()}
-
-
-def config_from_dict(d: dict[str, Any]) -> ClfdConfig:
-    """Inverse of :func:`config_to_dict`; ValueError for an unknown target kind or field."""
-    try:
-        target = dict(d["target"])
-        kind = target.pop("kind")
-        if kind not in ("node", "snode"):
-            raise ValueError(f"unknown target kind {kind!r}")
-        target_cls = NodeConfig if kind == "node" else SNodeConfig
-        return ClfdConfig(
-            hypernet=HypernetConfig(**_with_tuples(d["hypernet"])),
-            target=target_cls(**_with_tuples(target)),
-            train=TrainConfig(**d["train"]),
-        )
-    except (KeyError, TypeError) as e:
-        raise ValueError(f"malformed config: {e!r}") from e
-
-
-def _task_meta(prepared: PreparedTask) -> dict[str, Any]:
-    t = prepared.task
-    return {
-        "name": t.name,
-        "dataset": t.dataset,
-        "stride": t.stride,
-        "demos": list(t.demos),
-        "preprocessing": prepared.preprocessing.to_dict(),
-    }
-
-
-def save(
-    path: str | Path, hnet: HypernetBase, config: ClfdConfig, tasks: Sequence[PreparedTask], method: str = "rk4"
-) -> Path:
-    """Write the hypernetwork (Phi and every task embedding) as safetensors with JSON metadata.
-
-    Metadata keys: ``format`` (:data:`CHECKPOINT_FORMAT`), ``config`` (:func:`config_to_dict`), ``task_names``, and
-    ``tasks`` (per task: name, dataset, stride, demonstration indices, fitted :class:`~modec.clfd.data.Preprocessing`)
-    and ``method``, the ODE solver the tasks were learned with (a field learned through Euler steps is regenerated
-    with Euler steps).
-    """
-    if method not in ODE_METHODS:
-        raise ValueError(f"unknown ODE method {method!r}; expected one of {ODE_METHODS}")
-    if len(tasks) != len(hnet.task_embeddings):
-        raise ValueError(f"{len(hnet.task_embeddings)} task embeddings but {len(tasks)} tasks to describe")
-    path = Path(path)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in hnet.state_dict().items()}
-    metadata = {
-        "format": CHECKPOINT_FORMAT,
-        "config": json.dumps(config_to_dict(config)),
-        "task_names": json.dumps([t.name for t in tasks]),
-        "tasks": json.dumps([_task_meta(t) for t in tasks]),
-        "method": method,
-    }
-    data = safetensors_bytes(tensors, metadata=metadata)
-    atomic_write(path, lambda f: f.write(data), fsync=False)  # an interrupted save never leaves half a file
-    return path
-
-
-@dataclass(eq=False)
-class Checkpoint:
-    """A loaded checkpoint: the config, the networks, and each task's data description and preprocessing."""
-
-    config: ClfdConfig
-    hnet: HypernetBase
-    target: VectorField
-    tasks: list[dict[str, Any]]
-    method: str = "rk4"
-
-    @property
-    def task_names(self) -> list[str]:
-        return [t["name"] for t in self.tasks]
-
-    def preprocessing(self, task_id: int) -> Preprocessing:
-        return Preprocessing.from_dict(self.tasks[task_id]["preprocessing"])
-
-    def load_task(self, task_id: int, *, device: str | torch.device = "cpu") -> PreparedTask:
-        """Reload task ``task_id``'s shipped data (same stride and demonstrations) with the stored preprocessing."""
-        meta = self.tasks[task_id]
-        (task,) = load_tasks(meta["dataset"], [meta["name"]], stride=meta["stride"], demos=meta["demos"])
-        return prepare_task(task, self.preprocessing(task_id), device=device)
-
-    def predict(self, task_id: int, method: str | None = None) -> tuple[Array, Array | None]:
-        """Regenerate task ``task_id``'s trajectories from its demonstrations' starts, in original units, with the
-        solver it was learned with unless ``method`` says otherwise."""
-        return predict(self.hnet, self.target, task_id, self.load_task(task_id), method or self.method)
-
-
-def load(path: str | Path) -> Checkpoint:
-    """Read a :func:`save` checkpoint; :class:`CheckpointError` names a missing/damaged file or a format mismatch."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file {path} is missing")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-            names = f.keys()  # safe_open is not a mapping
-            tensors = {k: f.get_tensor(k) for k in names}
-    except Exception as e:  # safetensors raises SafetensorError, OSError, ... for a damaged file
-        raise CheckpointError(f"checkpoint file {path} is damaged or not a safetensors file: {e}") from e
-    if metadata.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(
-            f"checkpoint file {path} has format {metadata.get('format')!r}; expected {CHECKPOINT_FORMAT!r}"
-        )
-    try:
-        config = config_from_dict(json.loads(metadata["config"]))
-        tasks = json.loads(metadata["tasks"])
-        method = metadata.get("method", "rk4")  # checkpoints written before the solver was recorded: rk4
-        if method not in ODE_METHODS:
-            raise ValueError(f"unknown ODE method {method!r}")
-        for meta in tasks:
-            Preprocessing.from_dict(meta["preprocessing"])
-    except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
-        raise CheckpointError(f"checkpoint file {path} has malformed metadata: {e}") from e
-    with torch.random.fork_rng(devices=[]):
-        hnet, target = build_networks(config)
-    for _ in tasks:
-        hnet.add_task()
-    try:
-        hnet.load_state_dict(tensors, strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint file {path}: tensors do not match its stored config: {e}") from e
-    return Checkpoint(config, hnet, target, tasks, method)

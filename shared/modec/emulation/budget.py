@@ -1,4 +1,4 @@
-"""Inference-time constraints (DESIGN decision 5): a budget spec per device or actor.
+"""Inference-time constraints (docs/design.md, decision 5): a budget spec per device or actor.
 
 A spec is one of (:func:`parse_spec`):
 

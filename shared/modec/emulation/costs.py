@@ -1,4 +1,4 @@
-"""What a unit of a network costs to run, from its shape (DESIGN decision 3).
+"""What a unit of a network costs to run, from its shape (docs/design.md, decision 3).
 
 A policy executes *units* (a module of a layer, the routing network, a width slice, a depth);
 each unit is a short sequence of :class:`Op` (a convolution, a linear layer, a pooling, a

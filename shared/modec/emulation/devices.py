@@ -1,4 +1,4 @@
-"""Device emulation (DESIGN decision 3): how long would what just ran take on this device?
+"""Device emulation (docs/design.md, decision 3): how long would what just ran take on this device?
 
 The actor really runs the policy on the host CPU; a profile then charges latency for exactly the
 units the policy executed, each priced from its shape by the device's cost model
@@ -46,7 +46,7 @@ from modec.errors import ConfigError
 from modec.topology import ModularNetConfig
 
 COMPONENTS = ("encoder", "selection", "adapter", "base")
-"""Components of decision latency (DESIGN decision 4), in the order they run."""
+"""Components of decision latency (docs/design.md, decision 4), in the order they run."""
 
 A12_FULL_BASE_MS = 11.64
 A12_SELECTION_MS = 2.45
@@ -229,7 +229,7 @@ def device_index(name: str) -> int:
 def apply_deadline(
     action: np.ndarray, previous_action: np.ndarray, latency_ms: float, constraint_ms: float
 ) -> tuple[np.ndarray, bool]:
-    """The deadline rule (DESIGN decision 4), the only place it lives.
+    """The deadline rule (docs/design.md, decision 4), the only place it lives.
 
     A decision that takes longer than the step's constraint misses its deadline: the environment
     receives the previous action (zero-order hold) instead. Returns (action to execute, missed).

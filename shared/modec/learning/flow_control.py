@@ -1,4 +1,4 @@
-"""Flow control (DESIGN decision 7): the learner owns the replay ratio and grants actors credits.
+"""Flow control (docs/design.md, decision 7): the learner owns the replay ratio and grants actors credits.
 
 An actor may take env steps up to its cumulative grant. The learner grants more only while the
 collected total stays within what its updates justify (every schedule of its policy up to date:

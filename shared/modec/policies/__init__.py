@@ -1,4 +1,4 @@
-"""Policies behind one interface, each one builder found by name (docs/design.md, "Policies").
+"""Policies behind one interface, each one builder found by name (docs/design.md, "How a policy is added").
 
 A policy is one folder that registers its builder when imported; the line below that imports it
 is all the rest of the code needs. ``get_builder(name)`` finds it; the settings ``--<name>.*`` and

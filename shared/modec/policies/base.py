@@ -1,4 +1,4 @@
-"""What a policy is (DESIGN decision 6): one builder per policy name, as an Acme agent is.
+"""What a policy is (docs/design.md, decision 6): one builder per policy name, as an Acme agent is.
 
 A :class:`PolicyBuilder` gives, for one policy:
 

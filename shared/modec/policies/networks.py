@@ -1,4 +1,4 @@
-"""Soft-modular base network (DESIGN "MoDeC, as we implement it"), state configuration.
+"""Soft-modular base network (docs/design.md, "MoDeC, as we implement it"), state configuration.
 
 L layers x M modules. A state encoder and a task encoder feed a routing network that emits the
 routing weights between consecutive layers' modules and over the last layer's modules

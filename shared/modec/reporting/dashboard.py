@@ -1,5 +1,5 @@
 """The run's dashboard: which entity paths every process logs, how each is styled, and the Rerun
-blueprint that lays them out (DESIGN decision 9).
+blueprint that lays them out (docs/design.md, decision 9).
 
 One definition serves three readers: the processes (paths and styles), the blueprint that every
 process sends (so the layout applies however the files are opened), and the test that every

@@ -1,4 +1,4 @@
-"""The run's results as files a person can read: summary.json and summary.md (DESIGN decision 10)."""
+"""The run's results as files a person can read: summary.json and summary.md (docs/design.md, decision 10)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Metrics boundary (DESIGN decision 9): Rerun for real, an in-memory recording for tests.
+"""Metrics boundary (docs/design.md, decision 9): Rerun for real, an in-memory recording for tests.
 
 Entity paths are ``<service>/<instance>/<group>/<metric>``; timelines are ``env_step``,
 ``learner_step`` and ``policy_version``, and every value is also logged on the shared

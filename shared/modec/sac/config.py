@@ -1,4 +1,4 @@
-"""SAC hyper-parameters: one frozen model and its named presets (DESIGN decision 7)."""
+"""SAC hyper-parameters: one frozen model and its named presets (docs/design.md, decision 7)."""
 
 from __future__ import annotations
 

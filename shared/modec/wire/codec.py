@@ -1,4 +1,4 @@
-"""The one codec: pydantic message <-> msgpack bytes (DESIGN decision 2).
+"""The one codec: pydantic message <-> msgpack bytes (docs/design.md, decision 2).
 
 Decoding order: cap the payload size, unpack msgpack (no extension types, nothing executable),
 check the message kind and schema version, then validate with pydantic.

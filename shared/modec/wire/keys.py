@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of the system, built in one place (DESIGN decision 1).
+"""Every Zenoh key expression of the system, built in one place (docs/design.md, decision 1).
 
 All keys live under ``modec/<run_id>/``. Services never write a key by hand: they call these.
 """

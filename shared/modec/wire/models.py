@@ -339,7 +339,7 @@ class GeneratorWeights(Message):
     version: int = Field(ge=1, le=MAX_COUNT, description="one more per task learned")
     published_at: float = Field(allow_inf_nan=False)
     method: Literal["euler", "rk4"] = Field(description="the ODE step the field was trained with")
-    config: str = Field(min_length=2, max_length=64 * KiB, description="JSON of modec.clfd.training.config_to_dict")
+    config: str = Field(min_length=2, max_length=64 * KiB, description="JSON of modec.clfd.config.config_to_dict")
     tasks: list[GeneratorTask] = Field(min_length=1, max_length=MAX_GENERATOR_TASKS, description="task id order")
     tensors: bytes = Field(min_length=8, description="safetensors serialisation of the hypernetwork's state dict")
 

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from conftest import Running, wait_until
 
-from modec.clfd import training
+from modec.clfd import checkpoint as clfd_checkpoint
 from modec.clfd.demos import DemoConfig, record_demonstrations
 from modec.clfd.stream import ContinualGenerator, GeneratorPolicy, load_generator
 from modec.emulation.devices import get_profile
@@ -89,7 +89,7 @@ def test_learner_learns_streamed_tasks_in_order_keeps_the_first_and_publishes_ve
     for records in learner.generator.records:  # the same demonstrations, learned without it
         unregularised.learn(records)
     assert unregularised.dtw[1][0] > KEEP_FACTOR * before  # measured: 5.8 x
-    checkpoint = training.load(tmp_path / "learner" / "generator.safetensors")
+    checkpoint = clfd_checkpoint.load(tmp_path / "learner" / "generator.safetensors")
     assert checkpoint.task_names == ["reach-v3", "reach-wall-v3"] and checkpoint.method == NET.method
     assert (tmp_path / "learner" / "demos" / "reach-wall-v3.npz").is_file()
     assert load_generator(versions[-1]).tasks.keys() == {"reach-v3", "reach-wall-v3"}

@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import save_file
 
 import modec.clfd
+from modec.clfd.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load
 from modec.clfd.config import ClfdConfig, HypernetConfig, NodeConfig, SNodeConfig, TrainConfig
 from modec.clfd.data import (
     Task,
@@ -40,17 +41,8 @@ from modec.clfd.data import (
     to_states,
 )
 from modec.clfd.metrics import dtw_error
-from modec.clfd.training import (
-    CHECKPOINT_FORMAT,
-    SPREAD_FACTOR,
-    CheckpointError,
-    ClfdResult,
-    demonstration_spread,
-    load,
-    rollout,
-    train_continual,
-    train_continual_seeds,
-)
+from modec.clfd.results import SPREAD_FACTOR, ClfdResult, demonstration_spread
+from modec.clfd.training import rollout, train_continual, train_continual_seeds
 
 REPO = Path(__file__).resolve().parents[3]
 TASKS = ("openbox", "bottle2shelf")  # the first two of sequence.txt

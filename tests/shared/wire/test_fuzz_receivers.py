@@ -527,9 +527,10 @@ def test_progress_counts_what_it_drops() -> None:
 @pytest.mark.parametrize("field", ["kind", "schema_version"])
 def test_a_field_nested_a_thousand_deep_is_dropped_not_raised(learner: LearnerService, field: str, caplog) -> None:
     """Found by modec fuzz: the codec's error message was a repr of the value (RecursionError)."""
-    from modec.wire.fuzz import _nesting, _pack_with, wire_form
+    from modec.wire.fuzz import _nesting
+    from modec.wire.fuzz_form import pack_with, wire_form
 
-    payload = _pack_with(wire_form(eval_report(learner.started_at, 1)), (field,), _nesting("map", 1010))
+    payload = pack_with(wire_form(eval_report(learner.started_at, 1)), (field,), _nesting("map", 1010))
     rejected = learner.evaluation.rejected
     learner._evaluations(delivered(KEYS.eval_report(), payload))
     assert learner.evaluation.rejected == rejected + 1 and warned(caplog)

@@ -1,4 +1,4 @@
-"""``modec``: the deadline-aware soft-modular policy (seed 000; DESIGN, "MoDeC, as we implement it").
+"""``modec``: the deadline-aware soft-modular policy (seed 000; docs/design.md, "MoDeC, as we implement it").
 
 On the device: a per-device adapter turns the step's constraint into a module budget, the module
 selection network pi_ms picks the modules, the base network runs only those. On the learner: the
