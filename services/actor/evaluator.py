@@ -93,7 +93,7 @@ class EvalActorService:
         self.episodes = settings.episodes or len(self.task_ids)  # per cell and seed: as set, or one per task
         self.env_spec = EnvSpec.of_settings(settings)
         self.builder = get_builder(settings.policy).configure(settings)
-        self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
+        self.policy = self.builder.build_policy(self.env_spec, settings.net, settings.device, settings.seed)
         self.weights = WeightsApplier(self.policy.network)
 
     def _fetch_weights(self, stop: threading.Event) -> None:
@@ -200,7 +200,7 @@ class EvaluatorService:
         self.env = self._fresh_env()
         builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec.of_settings(settings)
-        self.policy = builder.make_policy(env_spec, settings.net, settings.device, settings.seed)
+        self.policy = builder.build_policy(env_spec, settings.net, settings.device, settings.seed)
         # the full network's latency does not depend on what it sees: a blank observation leaves the env unused
         blank = np.zeros(self.env.obs_dim, dtype=np.uint8 if self.env.pixels else np.float32)
         full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))

@@ -19,6 +19,7 @@ from modec.emulation.devices import COMPONENTS, get_profile
 from modec.encoders.frozen import encoding_ms, observation_env
 from modec.envs import MultiTaskEnv, assign_tasks, resolve_tasks
 from modec.errors import TransportError
+from modec.imitation.config import LearningPlan
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import Telemetry
 from modec.runtime import PartFile
@@ -42,7 +43,7 @@ class ActorService:
         torch.manual_seed(settings.seed * 7919 + settings.actor_index)
         seed = settings.seed * 1000 + settings.actor_index  # env and latency-jitter streams
         task_names = resolve_tasks(settings.tasks)
-        task_ids = assign_tasks(task_names, settings.n_actors, settings.actor_index)
+        task_ids = assign_tasks(task_names, settings.n_actors, settings.actor_index, settings.task_split)
         self.env = MultiTaskEnv(
             task_names,
             task_ids,
@@ -56,9 +57,11 @@ class ActorService:
         self.device = get_profile(settings.device)
         builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec.of_env(self.env)
-        self.policy = builder.make_policy(env_spec, settings.net, settings.device, seed)
+        self.policy = builder.build_policy(env_spec, settings.net, settings.device, seed)
         self.weights = WeightsApplier(self.policy.network)
-        self.rollout = Rollout(self.env, self.policy, self.device, seed=seed)
+        self.rollout = Rollout(self.env, self.policy, self.device, seed=seed, experts=True)  # every row labelled
+        self.learning = LearningPlan.of(settings)
+        self.rollout.mean_action = self.learning.dagger
         self.full_latency_ms = full_latency_ms(self.policy, self.device, self.rollout.obs, np.random.default_rng(0))
         self.full_latency_ms += encoding_ms(self.env, self.device)
         self.budget = BudgetClient(
@@ -91,6 +94,7 @@ class ActorService:
         self.transitions_sent = 0
         self.transition_bytes_sent = 0  # encoded batches, first sends only
         self.deadline_misses = 0
+        self.expert_steps = 0  # steps that executed the expert's action (DAgger)
         self.rejected = 0
         self.credit_wait_s = 0.0
         self.stepping_s = 0.0  # from the first step to the last, credit waits included
@@ -271,8 +275,11 @@ class ActorService:
                 self.offline_steps_taken += int(s.flow_control and self.rollout.env_step >= self.granted)
                 episodes_before = self.rollout.stats.episodes
                 constraint = self.budget.next(self.rollout.episode_started)
+                if self.learning.dagger:  # beta: the share of steps the expert's action is executed
+                    self.rollout.expert_share = self.learning.imitation.beta_at(self.rollout.env_step)
                 record = self.rollout.step(constraint, self.policy_version)
                 self.deadline_misses += int(record.deadline_miss)
+                self.expert_steps += int(record.expert_acted)
                 self.metrics.record(record)
                 if self.rollout.stats.episodes > episodes_before:
                     self.metrics.episode_end(
@@ -326,6 +333,8 @@ class ActorService:
             "deadline_miss_rate": round(self.deadline_misses / max(1, self.rollout.env_step), 4),
             "episodes": self.rollout.stats.episodes,
             "success_rate": round(self.rollout.stats.success_rate, 4),
+            "learning": self.learning.mode,
+            "expert_steps": self.expert_steps,
             "latency_ms": self.metrics.latency_percentiles(),
             "full_network_latency_ms": round(self.full_latency_ms, 4),
             "latency_components": list(COMPONENTS),

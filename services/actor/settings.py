@@ -10,6 +10,7 @@ from modec.settings import (
     DeviceName,
     ExperimentSettings,
     FleetModeSettings,
+    LearningModeSettings,
     RunLengthSettings,
     ServiceSettings,
 )
@@ -43,7 +44,9 @@ class ActorTuning(BaseModel):
     )
 
 
-class ActorSettings(ActorTuning, RunLengthSettings, FleetModeSettings, ExperimentSettings, ServiceSettings):
+class ActorSettings(
+    ActorTuning, RunLengthSettings, FleetModeSettings, LearningModeSettings, ExperimentSettings, ServiceSettings
+):
     """An actor emulates one embedded device: it acts under sampled deadlines and streams transitions."""
 
     model_config = SettingsConfigDict(env_prefix="MODEC_ACTOR_")

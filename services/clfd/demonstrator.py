@@ -35,7 +35,7 @@ class ClfdDemonstratorService:
         self.s, self.transport, self.telemetry = settings, transport, telemetry
         self.keys = Keys(settings.run_id)
         self.task_names = resolve_tasks(settings.tasks)
-        self.task_ids = assign_tasks(self.task_names, settings.n_actors, settings.actor_index)
+        self.task_ids = assign_tasks(self.task_names, settings.n_actors, settings.actor_index, "partition")
         self.incarnation = secrets.token_hex(4)
         self.sent: dict[str, int] = {}
         self.dropped: dict[str, dict[str, int]] = {}

@@ -96,7 +96,7 @@ def learner_settings(run: Path) -> LearnerSettings:
     recorded = json.loads(path.read_text())["settings"]
     # only the run's own policy's settings: another policy's may have changed since (its fields are not this run's)
     policy = str(recorded.get("policy", "static"))
-    keep = {"policy", "tasks", "obs", "net", "sac_preset", "sac", "seed", policy, f"{policy}_preset"}
+    keep = {"policy", "tasks", "obs", "obs_norm", "net", "sac_preset", "sac", "seed", policy, f"{policy}_preset"}
     return LearnerSettings(**{k: v for k, v in recorded.items() if k in keep})
 
 
@@ -112,7 +112,7 @@ def acting_weights(run: Path, which: str) -> tuple[LearnerSettings, bytes, int]:
         return settings, safetensors.torch.save(tensors), int(meta["version"])
     builder = get_builder(settings.policy).configure(settings)
     env = EnvSpec.of_settings(settings)
-    learner = builder.make_learner(env, settings.net, settings.sac, settings.seed)
+    learner = builder.build_learner(env, settings.net, settings.sac, settings.seed)
     learner.load_state_dict(unflatten_state(tensors, meta["learner"]))
     return settings, policy_state_bytes(learner.network), int(meta["version"])
 
@@ -169,6 +169,7 @@ def run_eval(s: EvalSettings) -> int:
                     policy=settings.policy,
                     tasks=settings.tasks,
                     obs=settings.obs,
+                    obs_norm=settings.obs_norm,
                     encoder=settings.encoder,
                     visit=visit,
                     net=settings.net,

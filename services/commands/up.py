@@ -34,6 +34,7 @@ from modec.settings import (
     DeviceName,
     ExperimentSettings,
     FleetModeSettings,
+    LearningModeSettings,
     RunLengthSettings,
     RunSettings,
     TrainingEvalGroup,
@@ -93,6 +94,7 @@ class UpSettings(
     FleetModeSettings,
     ConstraintSettings,
     TrainingSettings,
+    LearningModeSettings,
     ExperimentSettings,
     RunSettings,
 ):

@@ -12,6 +12,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
+from modec.envs import resolve_tasks
 from modec.errors import ConfigError
 from modec.files import read_json, write_json_atomic
 from modec.learning.checkpoint import flatten_state, load_checkpoint, save_checkpoint, unflatten_state
@@ -61,7 +62,7 @@ class LearnerService:
         telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
         # the learner owns its copy of the acting network (what gets trained and published)
-        self.learner = builder.make_learner(self.env, settings.net, self.config, settings.seed)
+        self.learner = builder.build_learner(self.env, settings.net, self.config, settings.seed)
         self.plan = TrainingPlan(self.learner.schedules)
         self.replay = ReplayBuffer(self.spec, self.config.buffer_size, seed=settings.seed)
         self.ingest = Ingest(self.spec, settings.policy)
@@ -158,6 +159,7 @@ class LearnerService:
         identity = {
             "policy": self.s.policy,
             "obs_dim": self.env.obs_dim,
+            "obs_norm": self.s.obs_norm,
             "net": self.s.net.model_dump(mode="json"),
             "sac": self.config.model_dump(mode="json", include={"critic_hidden", "buffer_size"}),
         }
@@ -183,6 +185,7 @@ class LearnerService:
             if index >= from_record:  # after the checkpoint: counted again
                 rows = self.ingest.restore(payload)
                 self.recovered_from_log += 1
+                self.learner.observe(rows)  # the running statistics had not seen them either
             else:
                 rows = replay_rows(decode(payload, TransitionBatch))
             if index >= replay_from:
@@ -236,6 +239,7 @@ class LearnerService:
         if rows is not None:
             self.log.append(sample.payload, len(rows["reward"]))  # persisted before it is acknowledged
             self.replay.add(rows)
+            self.learner.observe(rows)
             self.ingest.stored(time.time())
         if self.ingest.last_stream is not None:  # taken or dropped as a repeat: acknowledge it
             self._seen[self.ingest.last_stream] = time.monotonic()
@@ -473,6 +477,18 @@ class LearnerService:
         done = self.learner.done(schedule.name)
         return {"configured": schedule.ratio, "achieved": round(done / received, 4) if received else 0.0}
 
+    def _by_task(self) -> dict[str, dict[str, int]]:
+        """Rows received per task (by name), in all and per device: how much data each task got."""
+        names = resolve_tasks(self.s.tasks)
+        out: dict[str, dict[str, int]] = {}
+        for key, count in sorted(self.ingest.received_by_device_task.items()):
+            device, task = key.rsplit("/", 1)
+            name = names[int(task)] if int(task) < len(names) else task
+            entry = out.setdefault(name, {"all": 0})
+            entry["all"] += count
+            entry[device] = count
+        return out
+
     def summary(self, elapsed_s: float) -> dict:
         received = self.ingest.total
         return {
@@ -480,6 +496,7 @@ class LearnerService:
             "transitions_received_session": received - self.received_before,
             "transitions_received_by_actor": dict(self.ingest.received),
             "transitions_received_by_stream": dict(self.ingest.received_by_stream),
+            "transitions_received_by_task": self._by_task(),
             "transitions_rejected": self.ingest.rejected,
             "messages_rejected": self.ingest.messages_rejected + self.stats_rejected,
             "transition_queue": self._queue_figures(),

@@ -7,7 +7,13 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import SettingsConfigDict
 
-from modec.settings import ExperimentSettings, ServiceSettings, TrainingEvalGroup, TrainingSettings
+from modec.settings import (
+    ExperimentSettings,
+    LearningModeSettings,
+    ServiceSettings,
+    TrainingEvalGroup,
+    TrainingSettings,
+)
 
 
 class LearnerTuning(BaseModel):
@@ -40,7 +46,9 @@ class LearnerTuning(BaseModel):
     )
 
 
-class LearnerSettings(LearnerTuning, TrainingEvalGroup, TrainingSettings, ExperimentSettings, ServiceSettings):
+class LearnerSettings(
+    LearnerTuning, TrainingEvalGroup, TrainingSettings, LearningModeSettings, ExperimentSettings, ServiceSettings
+):
     """The learner trains the policy on every actor's transitions and publishes its weights."""
 
     model_config = SettingsConfigDict(env_prefix="MODEC_LEARNER_")

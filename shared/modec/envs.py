@@ -120,12 +120,15 @@ def resolve_tasks(spec: str = "seed10") -> tuple[str, ...]:
     return tuple(names)
 
 
-def assign_tasks(tasks: Sequence[str], n_actors: int, index: int) -> tuple[int, ...]:
-    """Task ids (indices into ``tasks``) that actor ``index`` of ``n_actors`` runs.
+def assign_tasks(tasks: Sequence[str], n_actors: int, index: int, split: str = "all") -> tuple[int, ...]:
+    """Task ids (indices into ``tasks``) that actor ``index`` of ``n_actors`` runs, in visiting order.
 
-    Round-robin split: the ids of ``tasks[index::n_actors]``; with more actors than tasks every
-    actor still gets one task, ``index % len(tasks)``. Raises :class:`ConfigError` if ``tasks``
-    is empty, ``n_actors < 1`` or ``index`` is not in ``[0, n_actors)``.
+    ``split="all"`` (training's default): every actor runs every task, starting ``index x
+    len(tasks) / n_actors`` tasks on, so every task is collected on every device and the actors
+    start on different tasks. ``split="partition"``: the ids of ``tasks[index::n_actors]`` (each
+    task on one actor; with more actors than tasks every actor still gets one task,
+    ``index % len(tasks)``). Raises :class:`ConfigError` if ``tasks`` is empty, ``n_actors < 1``,
+    ``index`` is not in ``[0, n_actors)`` or ``split`` is neither.
     """
     if len(tasks) == 0:
         raise ConfigError("task set is empty; cannot assign tasks to actors")
@@ -133,6 +136,11 @@ def assign_tasks(tasks: Sequence[str], n_actors: int, index: int) -> tuple[int, 
         raise ConfigError(f"n_actors must be >= 1, got {n_actors}")
     if not 0 <= index < n_actors:
         raise ConfigError(f"actor index must be in [0, {n_actors}), got {index}")
+    if split == "all":
+        start = index * len(tasks) // n_actors
+        return tuple((start + i) % len(tasks) for i in range(len(tasks)))
+    if split != "partition":
+        raise ConfigError(f"task split {split!r}: choose all or partition")
     if index < len(tasks):
         return tuple(range(index, len(tasks), n_actors))
     return (index % len(tasks),)

@@ -23,6 +23,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model,
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from modec.errors import ConfigError
+from modec.imitation.config import ImitationConfig, Learning
 from modec.policies import available, builders
 from modec.sac.config import DEFAULT_PRESET, PRESETS, SACConfig
 from modec.topology import ModularNetConfig
@@ -228,6 +229,13 @@ class _ExperimentBase(BaseModel):
     obs: Literal["state", "pixels"] = Field(
         default="state", description="observation: the 39-d state, or the corner camera at --net.image-size px"
     )
+    obs_norm: bool = Field(
+        default=False,
+        description=(
+            "normalise the state part of observations by running mean and std (the statistics travel with "
+            "the published weights)"
+        ),
+    )
     net: ModularNetConfig = Field(default_factory=ModularNetConfig, description="policy network sizes")
     encoder: Path | None = Field(
         default=None,
@@ -307,6 +315,20 @@ class TrainingSettings(BaseModel):
         return _lay_over_preset(data, "sac", "sac_preset", SACConfig, DEFAULT_PRESET)
 
 
+class LearningModeSettings(BaseModel):
+    """How the run learns: SAC alone, SAC with behaviour cloning, or DAgger (:mod:`modec.imitation.config`).
+
+    The actors read it too: they label every transition with the expert's action, and under
+    ``dagger`` execute it on a decaying share of their steps and act with the mean action."""
+
+    learning: Learning = Field(
+        default="sac", description="sac (the seed's protocol), sac-bc (SAC + behaviour cloning) or dagger"
+    )
+    imitation: ImitationConfig = Field(
+        default_factory=ImitationConfig, description="learning from the expert: BC weight, DAgger beta, regression"
+    )
+
+
 class ConstraintSettings(BaseModel):
     """The inference-time constraints each actor gets (docs/design.md, decision 5)."""
 
@@ -331,6 +353,10 @@ class FleetModeSettings(BaseModel):
         default=False, description="pace actors to their emulated clock (one control period = the constraint)"
     )
     flow_control: bool = Field(default=True, description="actors wait for the learner's credits (replay ratio)")
+    task_split: Literal["all", "partition"] = Field(
+        default="all",
+        description="all: every actor runs every task (from its own start); partition: each task on one actor",
+    )
     offline_steps: int = Field(
         default=2000,
         ge=0,

@@ -45,6 +45,13 @@ def core_columns(obs_dim: int, action_dim: int, obs_dtype: str = "float32") -> t
         Column("task_id", "int32", doc="index into the run's task set"),
         Column("obs", obs_dtype, (obs_dim,), "state (or frame) followed by the task one-hot"),
         Column("action", "float32", (action_dim,), "what the environment received (the held action on a miss)"),
+        Column(
+            "expert_action",
+            "float32",
+            (action_dim,),
+            "Meta-World's scripted expert's action for obs (computed off the device's clock)",
+        ),
+        Column("expert_acted", "bool", doc="the expert's action was executed instead of the policy's (DAgger)"),
         Column("reward", "float32"),
         Column("next_obs", obs_dtype, (obs_dim,)),
         Column("terminated", "bool"),

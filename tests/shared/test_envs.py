@@ -73,15 +73,24 @@ def test_duplicates_are_rejected() -> None:
         resolve_tasks("reach,push,reach-v3")
 
 
-def test_assign_tasks() -> None:
+def test_assign_tasks_partition() -> None:
     tasks = [f"t{i}" for i in range(10)]
-    assert assign_tasks(tasks, 1, 0) == tuple(range(10))
-    assert assign_tasks(tasks, 3, 0) == (0, 3, 6, 9)
-    assert assign_tasks(tasks, 3, 2) == (2, 5, 8)
+    assert assign_tasks(tasks, 1, 0, "partition") == tuple(range(10))
+    assert assign_tasks(tasks, 3, 0, "partition") == (0, 3, 6, 9)
+    assert assign_tasks(tasks, 3, 2, "partition") == (2, 5, 8)
     # every task is covered exactly once when actors <= tasks
-    assert sorted(i for a in range(4) for i in assign_tasks(tasks, 4, a)) == list(range(10))
+    assert sorted(i for a in range(4) for i in assign_tasks(tasks, 4, a, "partition")) == list(range(10))
     # more actors than tasks: one task each, wrapping
-    assert [assign_tasks(tasks[:3], 5, a) for a in range(5)] == [(0,), (1,), (2,), (0,), (1,)]
+    assert [assign_tasks(tasks[:3], 5, a, "partition") for a in range(5)] == [(0,), (1,), (2,), (0,), (1,)]
+
+
+def test_by_default_every_actor_runs_every_task_from_its_own_start() -> None:
+    tasks = [f"t{i}" for i in range(10)]
+    orders = [assign_tasks(tasks, 3, a) for a in range(3)]
+    assert orders == [tuple(range(10)), (3, 4, 5, 6, 7, 8, 9, 0, 1, 2), (6, 7, 8, 9, 0, 1, 2, 3, 4, 5)]
+    assert assign_tasks(tasks[:2], 3, 2) == (1, 0)
+    with pytest.raises(ConfigError, match="choose all or partition"):
+        assign_tasks(tasks, 1, 0, "half")
 
 
 @pytest.mark.parametrize(("n_actors", "index"), [(3, 3), (3, -1), (0, 0)])

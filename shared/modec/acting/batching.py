@@ -53,6 +53,8 @@ class TransitionBatcher:
         c["task_id"][i] = record.task_id
         c["obs"][i] = record.obs
         c["action"][i] = record.action
+        c["expert_action"][i] = 0.0 if record.expert_action is None else record.expert_action
+        c["expert_acted"][i] = record.expert_acted
         c["reward"][i] = record.reward
         c["next_obs"][i] = record.next_obs
         c["terminated"][i] = record.terminated

@@ -37,6 +37,8 @@ class StepRecord:
     executed_fraction: float
     policy_version: int
     executed: Mapping[str, np.ndarray]  # the policy's own columns: what it executed (mask, width, depth)
+    expert_action: np.ndarray | None = None  # the scripted expert's action for obs (None: not asked for)
+    expert_acted: bool = False  # the expert's action was executed instead of the policy's
 
 
 @dataclass
@@ -52,14 +54,31 @@ class EpisodeStats:
 
 
 class Rollout:
-    """Steps ``env`` with ``policy`` on ``device``; the previous action starts at zero each episode."""
+    """Steps ``env`` with ``policy`` on ``device``; the previous action starts at zero each episode.
+
+    ``experts``: each step also asks the environment's scripted expert for its action on the
+    observation the policy decided on (off the device's clock: it is a label, not part of the
+    decision). ``expert_share`` (DAgger's beta, settable between steps) is the probability that a
+    step executes the expert's action instead of the policy's; the policy still decides, is
+    charged and judged by the deadline rule (a miss holds the previous action, whoever proposed).
+    """
 
     def __init__(
-        self, env: MultiTaskEnv, policy: ActingPolicy, device: DeviceProfile, seed: int, deterministic: bool = False
+        self,
+        env: MultiTaskEnv,
+        policy: ActingPolicy,
+        device: DeviceProfile,
+        seed: int,
+        deterministic: bool = False,
+        experts: bool = False,
     ) -> None:
         self.env, self.policy, self.device = env, policy, device
         self.deterministic = deterministic  # evaluation: the mean action, no exploration
+        self.experts = experts
+        self.expert_share = 0.0
+        self.mean_action = False  # DAgger: act with the mean action (the choices still explore)
         self.rng = np.random.default_rng([seed, 0x1A7])  # latency jitter stream
+        self.expert_rng = np.random.default_rng([seed, 0xE7])  # which steps the expert acts (its own stream)
         self.env_step = 0
         self.stats = EpisodeStats()
         self.episode_return = 0.0
@@ -70,12 +89,17 @@ class Rollout:
 
     def step(self, constraint_ms: float, policy_version: int) -> StepRecord:
         self.episode_started = False
-        decision = self.policy.act(self.obs, constraint_ms, deterministic=self.deterministic)
+        decision = self.policy.act(
+            self.obs, constraint_ms, deterministic=self.deterministic, mean_action=self.mean_action
+        )
         latency = self.device.charge(decision.trace, self.rng)
         encoding = getattr(self.env, "encoding_trace", None)  # a frozen encoder made this obs (--encoder)
         if encoding is not None:
             latency = self.device.charge(encoding, self.rng) + latency
-        action, missed = apply_deadline(decision.action, self.previous_action, latency.total_ms, constraint_ms)
+        expert = np.asarray(self.env.expert_action(self.obs), dtype=np.float32) if self.experts else None
+        expert_acted = expert is not None and self.expert_share > 0 and self.expert_rng.random() < self.expert_share
+        proposed = expert if expert_acted else decision.action
+        action, missed = apply_deadline(proposed, self.previous_action, latency.total_ms, constraint_ms)
         task_id = self.env.task_id
         result = self.env.step(action)
         record = StepRecord(
@@ -94,6 +118,8 @@ class Rollout:
             executed_fraction=decision.trace.executed_fraction,
             policy_version=policy_version,
             executed=decision.executed,
+            expert_action=expert,
+            expert_acted=bool(expert_acted),
         )
         self.env_step += 1
         self.episode_return += result.reward

@@ -346,7 +346,9 @@ class GeneratorPolicy:
             y_next = odeint(lambda tt, yy: target(task.theta, yy, tt), y, grid, self.generator.method)[-1]
         return goal + task.offset + task.scale * y_next.numpy().astype(np.float64)
 
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         start = time.perf_counter()
         task = self.tasks[int(np.argmax(obs[STATE_DIM:]))]
         hand, goal = obs[HAND].astype(np.float64), obs[GOAL].astype(np.float64)

@@ -42,6 +42,8 @@ class Ingest:
         self.received: Counter[str] = Counter()  # transitions per actor, every incarnation
         self.received_by_stream: Counter[str] = Counter()  # per "actor_id/incarnation"
         self.received_by_device: Counter[str] = Counter()
+        self.received_by_task: Counter[str] = Counter()  # task id (as a string, JSON's key) -> rows
+        self.received_by_device_task: Counter[str] = Counter()  # "<device>/<task id>" -> rows
         self.batches: Counter[str] = Counter()
         self.rejected = 0  # transitions refused (an undecodable message counts as one)
         self.messages_rejected = 0
@@ -145,6 +147,10 @@ class Ingest:
         self.received[batch.actor_id] += batch.size
         self.received_by_stream[stream] += batch.size
         self.received_by_device[batch.device] += batch.size
+        tasks, counts = np.unique(batch["task_id"], return_counts=True)
+        for task, count in zip(tasks.tolist(), counts.tolist(), strict=True):
+            self.received_by_task[str(task)] += count
+            self.received_by_device_task[f"{batch.device}/{task}"] += count
         self.batches[batch.actor_id] += 1
         return replay_rows(batch)
 
@@ -158,12 +164,15 @@ class Ingest:
             "received": dict(self.received),
             "received_by_stream": dict(self.received_by_stream),
             "received_by_device": dict(self.received_by_device),
+            "received_by_task": dict(self.received_by_task),
+            "received_by_device_task": dict(self.received_by_device_task),
             "batches": dict(self.batches),
             "next_seq": dict(self.next_seq),
         }
 
     def load_counters(self, counters: dict) -> None:
-        for name in ("received", "received_by_stream", "received_by_device", "batches"):
+        names = ("received", "received_by_stream", "received_by_device", "received_by_task", "received_by_device_task")
+        for name in (*names, "batches"):
             getattr(self, name).update(counters.get(name, {}))
         self.next_seq.update(counters.get("next_seq", {}))
 

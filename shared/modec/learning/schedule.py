@@ -73,7 +73,7 @@ def sac_schedule(
         sac.replay_ratio,
         sac.batch_size,
         sac.learning_starts,
-        (*SAC_COLUMNS, *extra_columns),
+        (*SAC_COLUMNS, *extra_columns, *(("task_id",) if sac.alpha_per_task else ())),
         tuple(networks),
     )
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+import numpy as np
+import torch
 from torch import Tensor, nn
 
 from modec.learning.schedule import Schedule
@@ -38,6 +40,25 @@ class ScheduledLearner:
         self.schedules: tuple[Schedule, ...] = tuple(s for s, _ in pairs)
         self._update_fns: dict[str, UpdateFn] = {s.name: fn for s, fn in pairs}
         self.counts: dict[str, int] = dict.fromkeys(names, 0)
+        self.obs_norm: Any = None  # an ObsNormalizer on the acting network, with its running moments
+        self.moments: Any = None
+
+    def normalise_observations(self, state_dim: int) -> None:
+        """From now on learn on observations whose first ``state_dim`` entries are normalised by the
+        running statistics of every row observed (:mod:`modec.learning.normalizer`); the
+        normaliser joins the acting network as ``obs_norm``, so it is published with it."""
+        from modec.learning.normalizer import ObsNormalizer, RunningMoments
+
+        self.obs_norm, self.moments = ObsNormalizer(state_dim), RunningMoments(state_dim)
+        self.network.add_module("obs_norm", self.obs_norm)
+
+    def observe(self, rows: Mapping[str, Any]) -> None:
+        """Rows that arrived (before they are sampled): the running statistics take them in."""
+        if self.moments is None:
+            return
+        self.moments.update(np.asarray(rows["obs"])[:, : self.obs_norm.state_dim])
+        self.obs_norm.mean.copy_(torch.from_numpy(self.moments.mean))
+        self.obs_norm.std.copy_(torch.from_numpy(self.moments.std))
 
     @property
     def updates(self) -> int:
@@ -53,6 +74,12 @@ class ScheduledLearner:
         fn = self._update_fns.get(schedule.name)
         if fn is None:
             raise ValueError(f"{type(self).__name__} has no schedule {schedule.name!r}; it has {list(self.counts)}")
+        if self.obs_norm is not None:
+            with torch.no_grad():
+                minibatch = {
+                    **minibatch,
+                    **{k: self.obs_norm(minibatch[k]) for k in ("obs", "next_obs") if k in minibatch},
+                }
         figures = fn(minibatch)
         self.counts[schedule.name] += 1
         return figures
@@ -77,11 +104,19 @@ class ScheduledLearner:
         return " + ".join(parts) or "waiting"
 
     def state_dict(self) -> dict[str, Any]:
-        """The counts; a subclass adds its networks, optimisers and the rest."""
-        return {"counts": dict(self.counts)}
+        """The counts (and the running moments); a subclass adds its networks, optimisers and the rest."""
+        state: dict[str, Any] = {"counts": dict(self.counts)}
+        if self.moments is not None:
+            state["moments"] = self.moments.state_dict()
+            # a copy: where the acting network is saved whole its buffers are in its state too
+            state["obs_norm"] = {k: v.clone() for k, v in self.obs_norm.state_dict().items()}
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.counts.update({k: int(v) for k, v in state["counts"].items() if k in self.counts})
+        if self.moments is not None:
+            self.moments.load_state_dict(state["moments"])
+            self.obs_norm.load_state_dict(state["obs_norm"])
 
     def describe(self) -> dict[str, Any]:
         """The effective hyper-parameters (JSON-able), for ``summary.json``; a subclass adds its own."""

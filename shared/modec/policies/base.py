@@ -25,6 +25,7 @@ from modec.emulation.costs import UnitCatalog
 from modec.emulation.devices import ExecutionTrace
 from modec.envs import ACTION_DIM, STATE_DIM, resolve_tasks
 from modec.errors import ConfigError
+from modec.imitation.config import LearningPlan
 from modec.learning.schedule import Schedule
 from modec.policies.config import PolicyConfig
 from modec.sac.config import SACConfig
@@ -108,13 +109,17 @@ class ActingPolicy(Protocol):
     ``network`` is the module whose parameters the learner trains and publishes; ``act`` runs only
     as much of it as the constraint allows and reports what ran. A policy never reads a device
     profile: what it knows of a device it learns from that device's latency samples.
+    ``deterministic`` (evaluation): the mean action and greedy choices; ``mean_action`` (DAgger's
+    collection): the mean action, while what decides how much to run still explores as in training.
     """
 
     name: str
     network: nn.Module
     units: UnitCatalog  # what its traces count, each unit with the shape of its pixel twin
 
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput: ...
 
     def smallest_units(self) -> Mapping[str, Mapping[str, int]]:
         """Units of the cheapest decision it can make (what no constraint below can be met with)."""
@@ -153,6 +158,9 @@ class PolicyLearner(Protocol):
         """What is being learned now, for the progress line."""
         return "train"
 
+    def observe(self, rows: Mapping[str, Any]) -> None:
+        """Rows that arrived, before any is sampled (running statistics of the observations). Default: nothing."""
+
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
@@ -177,19 +185,42 @@ class PolicyBuilder:
     config_class: ClassVar[type[PolicyConfig] | None] = None
     figures: ClassVar[Mapping[str, Mapping[str, tuple[str, str]]]] = {}  # schedule -> figure -> (plot, unit)
 
-    def __init__(self, config: PolicyConfig | None = None) -> None:
+    def __init__(
+        self, config: PolicyConfig | None = None, learning: LearningPlan | None = None, obs_norm: bool = False
+    ) -> None:
         if config is None and self.config_class is not None:
             config = self.config_class.preset(self.config_class.DEFAULT_PRESET)
         self.config = config  # this policy's own settings (None: it has none)
+        self.learning = learning or LearningPlan()  # --learning and --imitation.*: what its learner does
+        self.obs_norm = obs_norm  # --obs-norm: the state part normalised by running statistics
 
     def configure(self, settings: Any) -> Self:
-        """This builder bound to the policy's own settings in a run's settings (``settings.<name>``)."""
-        own = getattr(settings, self.name, None)
-        if own is None or self.config_class is None:
-            return self
-        if not isinstance(own, self.config_class):
+        """This builder bound to a run's settings: the policy's own (``settings.<name>``) and how the
+        run learns (``settings.learning``, ``settings.imitation``)."""
+        own = getattr(settings, self.name, None) if self.config_class is not None else None
+        if own is not None and not isinstance(own, self.config_class):  # type: ignore[arg-type]
             raise ConfigError(f"{self.name}: settings of type {type(own).__name__}, need {self.config_class.__name__}")
-        return type(self)(own)
+        obs_norm = bool(getattr(settings, "obs_norm", False))
+        return type(self)(own if own is not None else self.config, LearningPlan.of(settings), obs_norm)
+
+    def build_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ActingPolicy:
+        """What the services run: :meth:`make_policy`, seeing its observations through the
+        published ``obs_norm`` when the run normalises them."""
+        policy = self.make_policy(env, net, device, seed)
+        if not self.obs_norm:
+            return policy
+        from modec.learning.normalizer import ObsNormalizer
+        from modec.policies.normalized import NormalizedPolicy
+
+        return NormalizedPolicy(policy, ObsNormalizer(_normalised_dim(env)))
+
+    def build_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> PolicyLearner:
+        """What the learner service runs: :meth:`make_learner`, with the running statistics of the
+        observations when the run normalises them (their ``obs_norm`` joins the acting network)."""
+        learner = self.make_learner(env, net, sac, seed)
+        if self.obs_norm:
+            learner.normalise_observations(_normalised_dim(env))  # type: ignore[attr-defined]
+        return learner
 
     def identity(self) -> dict[str, Any]:
         """What of its own settings shapes its networks (a checkpoint must agree on it). Default: nothing."""
@@ -206,3 +237,9 @@ class PolicyBuilder:
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> PolicyLearner:
         """The learner; it builds its own copy of the acting network."""
         raise NotImplementedError
+
+
+def _normalised_dim(env: EnvSpec) -> int:
+    if env.pixels:
+        raise ConfigError("obs_norm normalises a state or an encoder's latent: drop --obs-norm with --obs pixels")
+    return env.state_dim

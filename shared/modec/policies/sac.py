@@ -9,11 +9,14 @@ the twin critic every one of them uses, :data:`SAC_FIGURES` what a SAC update re
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from torch import nn
+from torch import Tensor, nn
 
-from modec.learning.schedule import sac_schedule
+from modec.imitation.config import LearningPlan
+from modec.imitation.losses import Regression
+from modec.learning.schedule import Schedule, sac_schedule
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.sac.config import SACConfig
@@ -27,6 +30,8 @@ SAC_FIGURES: dict[str, tuple[str, str]] = {
     "entropy": ("entropy", "nats"),
     "alpha": ("temperature", "alpha"),
     "alpha_loss": ("temperature loss", "-alpha*[log pi + target]"),
+    "bc_loss": ("behaviour cloning loss", "squared distance to the expert's action"),
+    "bc_weight": ("behaviour cloning weight", "x (1 + mean |Q|)"),
 }
 """What a SAC schedule reports per update, for telemetry and the dashboard."""
 
@@ -49,24 +54,110 @@ def sac_optimisers(config: SACConfig) -> dict[str, str]:
     }
 
 
-class SACLearner(ScheduledLearner):
-    """Plain SAC on the core columns, at ``config.replay_ratio`` updates per env step."""
+Minibatch = dict[str, Tensor]
 
-    def __init__(self, network: nn.Module, env: EnvSpec, config: SACConfig, seed: int) -> None:
-        self.config = config
-        self.sac = SAC(network, env.obs_dim, env.action_dim, config, seed=seed, critic=make_critic(env, config))
-        super().__init__(network, [(sac_schedule("sac", config), self.sac.update)])
+
+def acting_schedule(
+    name: str, sac: SACConfig, learning: LearningPlan, extra_columns: Sequence[str] = (), networks: Sequence[str] = ()
+) -> Schedule:
+    """The schedule that trains the acting network in the run's learning mode: SAC's (``sac``, and
+    ``sac-bc`` with the expert's action too), or DAgger's regression on the expert's labels
+    (``--imitation.ratio``, ``batch-size``, ``learning-starts``; no critic)."""
+    networks = tuple(networks) or ("actor", "critic", "log_alpha")
+    if learning.dagger:
+        im = learning.imitation
+        return Schedule(
+            name, im.ratio, im.batch_size, im.learning_starts, ("obs", "expert_action", *extra_columns), networks[:1]
+        )
+    return sac_schedule(name, sac, (*extra_columns, *(("expert_action",) if learning.bc else ())), networks)
+
+
+class ActingUpdate:
+    """One update of an acting network ``sac.actor(obs, *condition) -> (mean, log_std)`` in the
+    run's learning mode: SAC, SAC with the BC term at its decayed weight, or DAgger's regression.
+
+    ``transform`` rewrites a minibatch first (e.g. rows trained at other widths or masks);
+    ``means`` gives the pre-tanh means to regress under DAgger (default: the actor under each
+    row's own condition; RL-AA gives every depth's). ``done()`` is the updates this schedule has
+    done, so the BC weight follows the env steps they stand for (updates / ratio)."""
+
+    def __init__(
+        self,
+        sac: SAC,
+        learning: LearningPlan,
+        schedule: Schedule,
+        done: Callable[[], int],
+        transform: Callable[[Minibatch], Minibatch] | None = None,
+        means: Callable[[Minibatch], Tensor] | None = None,
+    ) -> None:
+        self.sac, self.learning, self.schedule, self.done = sac, learning, schedule, done
+        self.transform = transform or (lambda minibatch: minibatch)
+        self.means = means or self._own_means
+        self.regression = Regression(sac.actor.parameters(), learning.imitation.lr) if learning.dagger else None
+
+    def _own_means(self, minibatch: Minibatch) -> Tensor:
+        condition = () if self.sac.condition is None else (minibatch[self.sac.condition],)
+        return self.sac.actor(minibatch["obs"], *condition)[0]
+
+    def __call__(self, minibatch: Minibatch) -> dict[str, float]:
+        minibatch = self.transform(minibatch)
+        if self.regression is not None:
+            return self.regression.update(minibatch, self.means)
+        weight = self.learning.sac_bc_weight(self.done() / self.schedule.ratio)
+        figures = self.sac.update(minibatch, bc_weight=weight)
+        if self.learning.bc:
+            figures["bc_weight"] = weight
+        return figures
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "sac": self.sac.state_dict()}
+        return {} if self.regression is None else {"regression": self.regression.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.regression is not None:
+            self.regression.load_state_dict(state["regression"])
+
+
+class SACLearner(ScheduledLearner):
+    """The acting network alone, by SAC (``sac``, ``sac-bc``) or DAgger's regression, at the
+    schedule's rate (``--sac.replay-ratio``, or ``--imitation.ratio`` under DAgger)."""
+
+    def __init__(
+        self, network: nn.Module, env: EnvSpec, config: SACConfig, seed: int, learning: LearningPlan | None = None
+    ) -> None:
+        self.config, self.learning = config, learning or LearningPlan()
+        self.sac = SAC(
+            network,
+            env.obs_dim,
+            env.action_dim,
+            config,
+            seed=seed,
+            critic=make_critic(env, config),
+            n_tasks=env.n_tasks,
+        )
+        schedule = acting_schedule("sac", config, self.learning)
+        self.acting = ActingUpdate(self.sac, self.learning, schedule, lambda: self.done("sac"))
+        super().__init__(network, [(schedule, self.acting)])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "sac": self.sac.state_dict(), "acting": self.acting.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.sac.load_state_dict(state["sac"])
+        self.acting.load_state_dict(state["acting"])
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.config.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "optimisers": sac_optimisers(self.config),
         }
+
+
+def describe_learning(learning: LearningPlan) -> dict[str, Any]:
+    """The run's learning mode and, beside SAC, its imitation settings (``summary.json``)."""
+    return {
+        "learning": learning.mode,
+        **({"imitation": learning.imitation.model_dump()} if learning.mode != "sac" else {}),
+    }

@@ -30,6 +30,10 @@ class SACConfig(BaseModel):
     learning_starts: int = Field(1_000, description="env steps in the buffer before updates start")
     replay_ratio: float = Field(0.25, description="gradient updates per collected env step (> 0; 1/12 in the seed)")
     critic_hidden: tuple[int, ...] = Field((256, 256), description="hidden widths of each critic")
+    critic_layernorm: bool = Field(False, description="LayerNorm after each hidden layer of the (state) critics")
+    alpha_per_task: bool = Field(
+        False, description="one entropy temperature per task (MT-SAC), each towards the target entropy"
+    )
     # ~2 versions/s at this CPU's update rate; each is ~1.7 MB
     weights_every: int = Field(25, description="publish actor weights every K updates")
     checkpoint_every: int = Field(5_000, description="write a checkpoint every K updates; 0 = only at the end")

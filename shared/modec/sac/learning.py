@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from modec.errors import ConfigError
+from modec.imitation.losses import bc_loss
 from modec.sac.adam import GroupAdam
 from modec.sac.config import SACConfig
 
@@ -59,6 +60,7 @@ class TwinCritic(nn.Module):
         action_dim: int,
         hidden: Sequence[int],
         generator: torch.Generator | None = None,
+        layernorm: bool = False,
     ) -> None:
         super().__init__()
         sizes = [obs_dim + action_dim, *hidden, 1]
@@ -70,18 +72,25 @@ class TwinCritic(nn.Module):
             bias = torch.empty(2, 1, fan_out).uniform_(-bound, bound, generator=generator)
             self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(bias))
+        # LayerNorm after each hidden layer, its gain and shift per Q-network
+        self.norm_gains = nn.ParameterList([nn.Parameter(torch.ones(2, 1, w)) for w in hidden] if layernorm else [])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(2, 1, w)) for w in hidden] if layernorm else [])
 
     def forward(self, obs: Tensor, action: Tensor, frozen: bool = False) -> Tensor:
         """Both Q-values, shape (2, batch). ``frozen``: through detached parameters (gradients
         reach the inputs, never the critic)."""
         weights, biases = self.weights, self.biases
+        gains, shifts = list(self.norm_gains), list(self.norm_shifts)
         if frozen:
             weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
+            gains, shifts = [g.detach() for g in gains], [s.detach() for s in shifts]
         x = torch.cat([obs, action], dim=-1).expand(2, -1, -1)
         last = len(weights) - 1
         for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
             x = torch.baddbmm(bias, x, weight)
             if i < last:
+                if gains:
+                    x = torch.addcmul(shifts[i], F.layer_norm(x, x.shape[-1:]), gains[i])
                 x = torch.relu(x)
         return x.squeeze(-1)
 
@@ -102,6 +111,7 @@ class SAC:
         seed: int,
         condition: str | None = None,
         critic: nn.Module | None = None,
+        n_tasks: int = 1,
     ) -> None:
         self.actor = actor
         # a minibatch column the actor takes as its second input, e.g. each row's module mask
@@ -111,10 +121,15 @@ class SAC:
         self.generator = torch.Generator().manual_seed(seed)  # critic init and action noise
         # ``critic(obs, action) -> (2, B)``: twin MLPs on the state unless given (pixels: conv trunks)
         self.critic = (
-            critic if critic is not None else TwinCritic(obs_dim, action_dim, config.critic_hidden, self.generator)
+            critic
+            if critic is not None
+            else TwinCritic(obs_dim, action_dim, config.critic_hidden, self.generator, config.critic_layernorm)
         )
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = torch.tensor(math.log(config.init_alpha), requires_grad=True)
+        # one temperature, or one per task (MT-SAC): a row's is its task's (the replay's task_id)
+        self.per_task = config.alpha_per_task and n_tasks > 1
+        shape = (n_tasks,) if self.per_task else ()
+        self.log_alpha = torch.full(shape, math.log(config.init_alpha), requires_grad=True)
         # One Adam over three groups, stepped by the fused kernel directly (modec.sac.adam).
         groups = [
             {"name": "actor", "params": list(actor.parameters()), "lr": config.actor_lr},
@@ -128,7 +143,8 @@ class SAC:
 
     @property
     def alpha(self) -> float:
-        return math.exp(self.log_alpha.item())
+        """The temperature (the mean over tasks when there is one per task)."""
+        return float(self.log_alpha.detach().exp().mean())
 
     def _frozen_q(self, obs: Tensor, action: Tensor) -> Tensor:
         """The critic's (2, B) Q-values through detached parameters: gradients reach ``action``."""
@@ -137,21 +153,25 @@ class SAC:
         detached = {name: p.detach() for name, p in self.critic.named_parameters()}
         return functional_call(self.critic, detached, (obs, action))
 
-    def update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
+    def update(self, minibatch: dict[str, Tensor], bc_weight: float = 0.0) -> dict[str, float]:
         """One gradient step of critic, actor and temperature, then the soft target update.
 
         ``minibatch``: obs (B, obs_dim), action (B, action_dim), reward (B,), next_obs, and
         terminated (B,) bool, plus the ``condition`` column when there is one. Only
         ``terminated`` cuts bootstrapping; truncation must not.
+        ``bc_weight`` > 0 (SAC+BC, :mod:`modec.imitation`): the actor's loss adds ``bc_weight``
+        x (1 + the minibatch's mean |Q|) x :func:`~modec.imitation.losses.bc_loss` of its mean action
+        against the minibatch's ``expert_action`` (TD3+BC's scaling: the two terms in one unit).
         Returns critic_loss, actor_loss, alpha_loss, alpha (the value this update used),
-        entropy (-mean log pi of the fresh actions) and q_mean.
+        entropy (-mean log pi of the fresh actions) and q_mean (and bc_loss with a BC term).
         """
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
         extra = () if self.condition is None else (minibatch[self.condition],)
         if reward.dim() != 1 or terminated.shape != reward.shape:
             raise ValueError(f"reward {reward.shape} and terminated {terminated.shape} must be (B,)")
-        alpha = self.log_alpha.detach().exp()
+        log_alpha = self.log_alpha[minibatch["task_id"].long()] if self.per_task else self.log_alpha
+        alpha = log_alpha.detach().exp()  # a scalar, or each row's task's
 
         # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
         with torch.no_grad():
@@ -166,13 +186,21 @@ class SAC:
 
         # Actor: maximise min Q - alpha log pi at a fresh action; the critic's parameters are
         # read detached, so this loss moves the actor only.
-        new_action, log_prob = sample_action(*self.actor(obs, *extra), self.generator)
+        mean, log_std = self.actor(obs, *extra)
+        new_action, log_prob = sample_action(mean, log_std, self.generator)
         q_new = torch.amin(self._frozen_q(obs, new_action), dim=0)
         actor_loss = (alpha * log_prob - q_new).mean()
+        bc = None
+        if bc_weight > 0:
+            bc = bc_loss(mean, minibatch["expert_action"])
+            actor_loss = actor_loss + bc_weight * (1 + q_new.detach().abs().mean()) * bc
 
         # Temperature: raise alpha while the entropy is below target, lower it while above.
         mean_log_prob = log_prob.detach().mean()
-        alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
+        if self.per_task:  # each task's temperature by its own rows' entropy
+            alpha_loss = (-log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        else:
+            alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
 
         # Each loss reaches only its own parameters, so one backward gives every group its gradient.
         self.optimizer.zero_grad()
@@ -185,9 +213,18 @@ class SAC:
         self.num_updates += 1
 
         with torch.no_grad():  # one stack and one tolist instead of six .item() calls
-            stats = torch.stack([critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]).tolist()
-        names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-        return dict(zip(names, stats, strict=True))
+            figures = [
+                critic_loss,
+                actor_loss,
+                alpha_loss,
+                alpha.mean(),
+                -mean_log_prob,
+                q.mean(),
+                *([bc] if bc is not None else []),
+            ]
+            stats = torch.stack(figures).tolist()
+        names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", "bc_loss")
+        return dict(zip(names, stats, strict=False))
 
     def state_dict(self) -> dict[str, object]:
         """Everything needed to resume exactly: networks, temperature, optimisers, noise RNG."""

@@ -122,3 +122,43 @@ def test_latency_jitter_is_seeded_by_the_rollout_seed(env) -> None:
     first = latencies(1)
     assert first == latencies(1) and first != latencies(2)
     assert np.median(first) == pytest.approx(18.0, rel=0.1)  # Xavier is 1.5x Orin
+
+
+def test_every_row_carries_the_experts_label_and_dagger_executes_it_on_its_share_of_steps(env, twin) -> None:
+    rollout = make_rollout(env)
+    rollout.experts = True
+    labels = make_env()  # the same env again: the expert's action for the same observations
+    labels.reset()
+    records = []
+    for share in (0.0, 1.0, 0.5):
+        rollout.expert_share = share
+        for _ in range(EPISODE):
+            records.append(rollout.step(GENEROUS_MS, 0))
+    replay_matches(twin, records)  # what the env received is what was recorded, expert or policy
+    for r in records:  # the label is the expert's action for the row's own observation
+        assert np.array_equal(r.expert_action, labels.expert_action(r.obs))
+        if r.expert_acted:
+            assert np.array_equal(r.action, r.expert_action)
+    acted = [r.expert_acted for r in records]
+    assert not any(acted[:EPISODE]) and all(acted[EPISODE : 2 * EPISODE])
+    assert 0 < sum(acted[2 * EPISODE :]) < EPISODE  # beta 0.5: some steps, not all
+    labels.close()
+
+
+def test_a_missed_deadline_holds_the_previous_action_whoever_proposed_it(env) -> None:
+    rollout = make_rollout(env)
+    rollout.experts, rollout.expert_share = True, 1.0
+    first = rollout.step(GENEROUS_MS, 0)
+    held = rollout.step(IMPOSSIBLE_MS, 0)
+    assert first.expert_acted and held.expert_acted and held.deadline_miss
+    assert np.array_equal(held.action, first.action)  # the expert's proposal was not executed: the hold was
+
+
+def test_the_mean_action_is_the_deterministic_one() -> None:
+    with make_env() as a, make_env() as b:
+        sampled, mean, greedy = make_rollout(a), make_rollout(b), make_rollout(make_env())
+        mean.mean_action, greedy.deterministic = True, True
+        for _ in range(5):
+            s, m, g = sampled.step(GENEROUS_MS, 0), mean.step(GENEROUS_MS, 0), greedy.step(GENEROUS_MS, 0)
+            assert np.array_equal(m.action, g.action) and not np.array_equal(s.action, m.action)
+        greedy.env.close()

@@ -67,9 +67,11 @@ class ExamplePolicy:
     def smallest_units(self) -> dict[str, dict[str, int]]:
         return dict(self._units)
 
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         start = time.perf_counter()
-        action = draw_action(self.network, None, obs, self.rng, deterministic)
+        action = draw_action(self.network, None, obs, self.rng, deterministic or mean_action)
         trace = ExecutionTrace(self._units, {"base": (time.perf_counter() - start) * 1e3}, self.units)
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
 

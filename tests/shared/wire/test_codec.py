@@ -43,6 +43,8 @@ def transition_columns(n: int = N, seed: int = 0) -> dict[str, np.ndarray]:
         "task_id": rng.integers(0, 10, n).astype(np.int32),
         "obs": rng.standard_normal((n, OBS_DIM)).astype(np.float32),
         "action": rng.uniform(-1, 1, (n, ACTION_DIM)).astype(np.float32),
+        "expert_action": rng.uniform(-1, 1, (n, ACTION_DIM)).astype(np.float32),
+        "expert_acted": rng.random(n) < 0.4,
         "reward": rng.standard_normal(n).astype(np.float32),
         "next_obs": rng.standard_normal((n, OBS_DIM)).astype(np.float32),
         "terminated": rng.random(n) < 0.1,
@@ -549,3 +551,29 @@ def test_negative_policy_version_is_rejected() -> None:
     fields["columns"]["policy_version"] = fields["columns"]["policy_version"] - 5
     with pytest.raises(InvalidMessage, match="policy_version"):
         decode(encode(TransitionBatch.model_construct(**fields)), TransitionBatch)
+
+
+def test_the_experts_label_travels_with_every_row_into_the_learners_replay() -> None:
+    from modec.learning.ingest import Ingest
+    from modec.learning.replay import ReplayBuffer
+    from modec.policies import EnvSpec, get_builder
+    from modec.topology import ModularNetConfig
+    from modec.wire.transport import Sample
+
+    spec = get_builder("static").spec(EnvSpec(OBS_DIM, ACTION_DIM), ModularNetConfig())
+    assert spec["expert_action"].shape == (ACTION_DIM,) and spec["expert_acted"].dtype == "bool"
+    columns = transition_columns()
+    payload = encode(TransitionBatch(**{**transition_fields(**columns), "seq": 0}))
+    decoded = decode(payload, TransitionBatch)
+    assert np.array_equal(decoded["expert_action"], columns["expert_action"])
+    assert np.array_equal(decoded["expert_acted"], columns["expert_acted"])
+    ingest = Ingest(spec, "static")
+    rows = ingest.accept(Sample("modec/r/actor/orin-0/transitions", payload), 3)
+    assert rows is not None
+    replay = ReplayBuffer(spec, 64, seed=0)
+    replay.add(rows)
+    assert np.array_equal(replay["expert_action"], columns["expert_action"])
+    assert np.array_equal(replay["expert_acted"], columns["expert_acted"])
+    assert ingest.received_by_task == {
+        str(k): int(v) for k, v in zip(*np.unique(columns["task_id"], return_counts=True))
+    }

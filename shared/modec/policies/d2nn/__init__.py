@@ -58,7 +58,7 @@ class D2NNBuilder(PolicyBuilder):
         return D2NNPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> D2NNLearner:
-        return D2NNLearner(env, net, sac, self.config, seed)
+        return D2NNLearner(env, net, sac, self.config, seed, self.learning)
 
 
 BUILDER = register(D2NNBuilder())

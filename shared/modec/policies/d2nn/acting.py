@@ -90,7 +90,9 @@ class D2NNPolicy:
         return int(self.rng.choice(len(p), p=p / p.sum()))
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         cfg, control = self.config, self.network.control
         m = cfg.modules
         x = torch.from_numpy(obs).unsqueeze(0)
@@ -118,7 +120,7 @@ class D2NNPolicy:
         t1 = time.perf_counter()
         mask = before.reshape(cfg.layers, m).bool()
         mean, log_std = self.network.base(x, mask)
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
         t2 = time.perf_counter()
         base = {**dict.fromkeys(FIXED_UNITS, 1), **{module_unit(layer): n for layer, n in enumerate(counts)}}
         trace = ExecutionTrace(

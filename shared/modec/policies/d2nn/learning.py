@@ -46,14 +46,15 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from modec.emulation.devices import PROFILES
+from modec.imitation.config import LearningPlan
 from modec.learning.replay import ReplayBuffer
-from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.learning.schedule import Schedule, after_sac
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.latency import LatencyFitter
 from modec.policies.d2nn.networks import ControlNodes, D2NNNetwork, check_net, subset_index
-from modec.policies.sac import SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, ActingUpdate, acting_schedule, describe_learning, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
@@ -87,9 +88,17 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
 class D2NNLearner(ScheduledLearner):
     """All of D2NN's training, behind the PolicyLearner interface."""
 
-    def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, d2nn: D2NNConfig, seed: int) -> None:
+    def __init__(
+        self,
+        env: EnvSpec,
+        net: ModularNetConfig,
+        sac: SACConfig,
+        d2nn: D2NNConfig,
+        seed: int,
+        learning: LearningPlan | None = None,
+    ) -> None:
         check_net(net)
-        self.env, self.net, self.d2nn = env, net, d2nn
+        self.env, self.net, self.d2nn, self.learning = env, net, d2nn, learning or LearningPlan()
         network = D2NNNetwork(env, net, d2nn.control_hidden)
         self.sac = SAC(
             network.base,
@@ -99,6 +108,7 @@ class D2NNLearner(ScheduledLearner):
             seed=seed,
             condition="module_mask",
             critic=make_critic(env, sac),
+            n_tasks=env.n_tasks,
         )
         self.q1 = network.control  # the acting control nodes
         self.q2 = ControlNodes(env, net, d2nn.control_hidden)  # their twin, on the learner only
@@ -123,16 +133,9 @@ class D2NNLearner(ScheduledLearner):
             ("control nodes", "their twin"),
             stop_step=d2nn.control_steps,
         )
-        super().__init__(
-            network,
-            [
-                (
-                    sac_schedule("base", sac, ("module_mask",), ("regular nodes", "critic", "log_alpha")),
-                    self.sac.update,
-                ),
-                (control, self._control_update),
-            ],
-        )
+        base = acting_schedule("base", sac, self.learning, ("module_mask",), ("regular nodes", "critic", "log_alpha"))
+        self.acting = ActingUpdate(self.sac, self.learning, base, lambda: self.done("base"))
+        super().__init__(network, [(base, self.acting), (control, self._control_update)])
 
     # ---------------------------------------------------------------- control nodes
     def _node_inputs(self, nodes: ControlNodes, minibatch: dict[str, Tensor]) -> list[Tensor]:
@@ -237,6 +240,7 @@ class D2NNLearner(ScheduledLearner):
             "fitter": self.fitter.state_dict(),
             "penalty": self.penalty,
             "recent_miss_rate": self.recent_miss_rate,
+            "acting": self.acting.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -252,12 +256,14 @@ class D2NNLearner(ScheduledLearner):
         self.penalty = float(state["penalty"])
         recent = state["recent_miss_rate"]
         self.recent_miss_rate = None if recent is None else float(recent)
+        self.acting.load_state_dict(state["acting"])
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "d2nn": self.d2nn.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_ctrl": f"task reward - lambda * executed_fraction - {self.d2nn.miss_penalty} * deadline_miss",
             "lambda": round(self.penalty, 6),

@@ -89,7 +89,7 @@ class DRNetBuilder(PolicyBuilder):
         return DRNetPolicy(env, self.config, _image_size(env, net), device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> DRNetLearner:
-        return DRNetLearner(env, self.config, _image_size(env, net), sac, seed)
+        return DRNetLearner(env, self.config, _image_size(env, net), sac, seed, self.learning)
 
 
 BUILDER = register(DRNetBuilder())

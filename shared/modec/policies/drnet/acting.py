@@ -53,12 +53,14 @@ class DRNetPolicy:
         return gates
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         sampling = not bool(self.network.latency.fitted[self.device_index])
         x = torch.from_numpy(obs).unsqueeze(0)
         decision = self.network.decide(x, constraint_ms, self.device_index, self._draw if sampling else None)
         mean, log_std = decision.mean, decision.log_std
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
         ran = decision.gates.sum(1).tolist()
         trace = ExecutionTrace(
             units=decision_units(self.config, ran),

@@ -45,14 +45,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from modec.imitation.config import LearningPlan
+from modec.imitation.losses import bc_loss
 from modec.learning.replay import ReplayBuffer
-from modec.learning.schedule import sac_schedule
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.latency import LATENCY_FIGURES, BranchLatencyFitter
 from modec.policies.drnet.networks import DRNetCritic, DRNetNetwork
-from modec.policies.sac import SAC_FIGURES
+from modec.policies.sac import SAC_FIGURES, acting_schedule, describe_learning
 from modec.sac.config import SACConfig
 from modec.sac.learning import sample_action
 
@@ -69,11 +70,21 @@ FIGURES = {"drnet": {**SAC_FIGURES, **ROUTER_FIGURES}, "adapter": LATENCY_FIGURE
 class DRNetLearner(ScheduledLearner):
     """All of DRNet's training, behind the PolicyLearner interface."""
 
-    def __init__(self, env: EnvSpec, config: DRNetConfig, image_size: int, sac: SACConfig, seed: int) -> None:
-        self.env, self.drnet, self.config = env, config, sac
+    def __init__(
+        self,
+        env: EnvSpec,
+        config: DRNetConfig,
+        image_size: int,
+        sac: SACConfig,
+        seed: int,
+        learning: LearningPlan | None = None,
+    ) -> None:
+        self.env, self.drnet, self.config, self.learning = env, config, sac, learning or LearningPlan()
         self.network = network = DRNetNetwork(env, config, image_size)
         self.generator = torch.Generator().manual_seed(seed)  # critic init, action noise, random gates
-        self.critic = DRNetCritic(self.network.trunk, env.action_dim, sac.critic_hidden, self.generator)
+        self.critic = DRNetCritic(
+            self.network.trunk, env.action_dim, sac.critic_hidden, self.generator, sac.critic_layernorm
+        )
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.target_entropy = sac.entropy_target(env.action_dim)
         self.log_alpha = torch.tensor(math.log(sac.init_alpha), requires_grad=True)
@@ -87,12 +98,21 @@ class DRNetLearner(ScheduledLearner):
         self.fitter = BranchLatencyFitter(
             self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
         )
-        schedule = sac_schedule(
-            "drnet",
-            sac,
-            ("constraint_ms", "device_id", "branch_mask"),
-            ("routers", "actor head", "trunk and Q heads", "log_alpha", "lambda"),
-        )
+        # DAgger: the routers, the head and the trunk (no critic trains it then) regress on the labels
+        self.regression = torch.optim.Adam(self.network.parameters(), lr=self.learning.imitation.lr)
+        columns = ("constraint_ms", "device_id", "branch_mask")
+        if self.learning.dagger:
+            schedule = acting_schedule(
+                "drnet", sac, self.learning, columns, ("routers, actor head and trunk", "lambda")
+            )
+        else:
+            schedule = acting_schedule(
+                "drnet",
+                sac,
+                self.learning,
+                columns,
+                ("routers", "actor head", "trunk and Q heads", "log_alpha", "lambda"),
+            )
         super().__init__(network, [(schedule, self._update)])
 
     def random_gates(self, rows: int) -> Tensor:
@@ -103,15 +123,80 @@ class DRNetLearner(ScheduledLearner):
         return keys.argsort(-1).argsort(-1) < k
 
     def _update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
-        """One update of the critic, the actor through the gates, the temperature and lambda (module doc)."""
+        """One update in the run's learning mode: SAC's (critic, actor through the gates plus the
+        usage penalty, temperature; with the BC term under ``sac-bc``) or DAgger's (the routers,
+        head and trunk regress on the expert's action through the gates, plus the usage penalty;
+        no critic); then lambda by dual ascent (module doc)."""
+        constraint, executed = minibatch["constraint_ms"], minibatch["branch_mask"]
+        device = minibatch["device_id"].long()
+        unfitted = ~self.network.latency.fitted[device]  # these rows keep the gates they ran
+        obs = minibatch["obs"]
+        if self.learning.dagger:
+            mixed, override = self._gates(executed)
+            mean, _, routes = self.network.route_rows(obs, constraint, device, override, unfitted | mixed)
+            usage_loss, overshoot, penalty, judged = self._usage(routes, constraint)
+            bc = bc_loss(mean, minibatch["expert_action"])
+            loss = bc + usage_loss
+            self.regression.zero_grad(set_to_none=True)
+            loss.backward()
+            self.regression.step()
+            self._dual_step(overshoot, judged)
+            with torch.no_grad():
+                stats = torch.stack([bc, routes.usage.mean(), overshoot, usage_loss, penalty]).tolist()
+            return dict(zip(("bc_loss", *ROUTER_FIGURES), stats, strict=True))
+        alpha = self.log_alpha.detach().exp()
+        features, q, critic_loss = self._critic_step(minibatch, alpha, unfitted)
+
+        # Actor (routers and head, through the gates) plus the usage penalty.
+        mixed, override = self._gates(executed)
+        mean, log_std, routes = self.network.route_rows(obs, constraint, device, override, unfitted | mixed, True)
+        new_action, log_prob = sample_action(mean, log_std, self.generator)
+        self.critic.q.requires_grad_(False)  # the Q heads judge the new action on this update's trunk features
+        q_new = torch.amin(self.critic.q(features.detach(), new_action), dim=0)
+        self.critic.q.requires_grad_(True)
+        usage_loss, overshoot, penalty, judged = self._usage(routes, constraint)
+        scale = 1 + q_new.detach().abs().mean()  # in the actor loss's own units, as the values grow
+        actor_loss = (alpha * log_prob - q_new).mean() + scale * usage_loss
+        weight = self.learning.sac_bc_weight(self.done("drnet") / self.schedules[0].ratio)
+        bc = bc_loss(mean, minibatch["expert_action"]) if weight > 0 else None
+        if bc is not None:
+            actor_loss = actor_loss + weight * scale * bc
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+
+        # Temperature, as SAC's; then lambda by dual ascent on the share of requests that overshoot.
+        mean_log_prob = log_prob.detach().mean()
+        alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
+        self.alpha_optimizer.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_optimizer.step()
+        self._dual_step(overshoot, judged)
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
+            stats = torch.stack(
+                [critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]
+                + [routes.usage.mean(), overshoot, usage_loss, penalty]
+            ).tolist()
+        names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", *ROUTER_FIGURES)
+        figures = dict(zip(names, stats, strict=True))
+        if bc is not None:
+            figures.update(bc_loss=bc.item(), bc_weight=weight)
+        return figures
+
+    def _gates(self, executed: Tensor) -> tuple[Tensor, Tensor]:
+        """Which rows run random gates of any usage (``random_gate_share``), and every row's gates to run."""
+        mixed = torch.rand(len(executed), generator=self.generator) < self.drnet.random_gate_share
+        return mixed, torch.where(mixed[:, None, None], self.random_gates(len(executed)), executed)
+
+    def _critic_step(
+        self, minibatch: dict[str, Tensor], alpha: Tensor, unfitted: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Critic (and the trunk): r + gamma * (min target Q - alpha log pi) at the next action."""
         obs, action, next_obs = minibatch["obs"], minibatch["action"], minibatch["next_obs"]
         reward, terminated = minibatch["reward"], minibatch["terminated"]
         constraint, executed = minibatch["constraint_ms"], minibatch["branch_mask"]
         device = minibatch["device_id"].long()
-        unfitted = ~self.network.latency.fitted[device]  # these rows keep the gates they ran
-        alpha = self.log_alpha.detach().exp()
-
-        # Critic (and the trunk): r + gamma * (min target Q - alpha log pi) at the next action.
         with torch.no_grad():
             mean, log_std, _ = self.network.route_rows(next_obs, constraint, device, executed, unfitted)
             next_action, next_log_prob = sample_action(mean, log_std, self.generator)
@@ -124,15 +209,10 @@ class DRNetLearner(ScheduledLearner):
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
+        return features, q, critic_loss
 
-        # Actor (routers and head, through the gates) plus the usage penalty.
-        mixed = torch.rand(len(obs), generator=self.generator) < self.drnet.random_gate_share
-        override = torch.where(mixed[:, None, None], self.random_gates(len(obs)), executed)
-        mean, log_std, routes = self.network.route_rows(obs, constraint, device, override, unfitted | mixed, True)
-        new_action, log_prob = sample_action(mean, log_std, self.generator)
-        self.critic.q.requires_grad_(False)  # the Q heads judge the new action on this update's trunk features
-        q_new = torch.amin(self.critic.q(features.detach(), new_action), dim=0)
-        self.critic.q.requires_grad_(True)
+    def _usage(self, routes: Any, constraint: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The usage loss of the routers' requests, the share that overshoots, lambda, and the rows judged."""
         judged = torch.isfinite(routes.remaining_ms) & (routes.remaining_ms >= 0)  # fitted, feasible
         remaining = torch.where(judged, routes.remaining_ms, 0.0)
         gap = (routes.request_ms - remaining) / constraint.clamp_min(1e-3)  # > 0: over the budget
@@ -140,32 +220,17 @@ class DRNetLearner(ScheduledLearner):
         pinball = torch.where(gap > 0, penalty * gap, -gap)
         judged_rows = judged.sum().clamp_min(1)
         usage_loss = torch.where(judged, pinball, 0.0).sum() / judged_rows
-        scale = 1 + q_new.detach().abs().mean()  # in the actor loss's own units, as the values grow
-        actor_loss = (alpha * log_prob - q_new).mean() + scale * usage_loss
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
-
-        # Temperature, as SAC's; then lambda by dual ascent on the share of requests that overshoot.
-        mean_log_prob = log_prob.detach().mean()
-        alpha_loss = -self.log_alpha * (mean_log_prob + self.target_entropy)
-        self.alpha_optimizer.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_optimizer.step()
         with torch.no_grad():
             overshoot = ((routes.request_ms > remaining) & judged).sum() / judged_rows
+        return usage_loss, overshoot, penalty, judged
+
+    def _dual_step(self, overshoot: Tensor, judged: Tensor) -> None:
+        """log lambda += penalty_lr * (overshoot - overshoot_target), clipped (when any row was judged)."""
+        with torch.no_grad():
             if bool(judged.any()):
                 step = self.drnet.penalty_lr * (overshoot - self.drnet.overshoot_target)
                 bounds = (math.log(PENALTY_MIN), math.log(self.drnet.penalty_max))
                 self.log_penalty.add_(step).clamp_(*bounds)
-            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
-        with torch.no_grad():
-            stats = torch.stack(
-                [critic_loss, actor_loss, alpha_loss, alpha, -mean_log_prob, q.mean()]
-                + [routes.usage.mean(), overshoot, usage_loss, penalty]
-            ).tolist()
-        names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", *ROUTER_FIGURES)
-        return dict(zip(names, stats, strict=True))
 
     # ---------------------------------------------------------------- latency tables
     def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
@@ -187,6 +252,7 @@ class DRNetLearner(ScheduledLearner):
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "regression": self.regression.state_dict(),
             "generator": self.generator.get_state(),
             "fitter": self.fitter.state_dict(),
         }
@@ -202,6 +268,7 @@ class DRNetLearner(ScheduledLearner):
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.regression.load_state_dict(state["regression"])
         self.generator.set_state(state["generator"])
         self.fitter.load_state_dict(state["fitter"])
 
@@ -210,6 +277,7 @@ class DRNetLearner(ScheduledLearner):
             "sac": self.config.model_dump(mode="json"),
             "drnet": self.drnet.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "usage_loss": {
                 "lambda": round(math.exp(float(self.log_penalty)), 6),

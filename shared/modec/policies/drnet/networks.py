@@ -365,10 +365,17 @@ class DRNetNetwork(nn.Module):
 class DRNetCritic(nn.Module):
     """Twin Q heads on the actor's trunk (shared, every conv branch open): Q(obs, action) -> (2, B)."""
 
-    def __init__(self, trunk: Trunk, action_dim: int, hidden: tuple[int, ...], generator: torch.Generator) -> None:
+    def __init__(
+        self,
+        trunk: Trunk,
+        action_dim: int,
+        hidden: tuple[int, ...],
+        generator: torch.Generator,
+        layernorm: bool = False,
+    ) -> None:
         super().__init__()
         self.trunk = trunk
-        self.q = TwinCritic(trunk.feature_dim, action_dim, hidden, generator)
+        self.q = TwinCritic(trunk.feature_dim, action_dim, hidden, generator, layernorm)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
         return self.q(self.trunk.full(obs), action)

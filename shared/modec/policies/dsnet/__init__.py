@@ -50,7 +50,7 @@ class DSNetBuilder(PolicyBuilder):
         return DSNetPolicy(env, net.image_size, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> DSNetLearner:
-        return DSNetLearner(env, net.image_size, sac, self.config, seed)
+        return DSNetLearner(env, net.image_size, sac, self.config, seed, self.learning)
 
 
 BUILDER = register(DSNetBuilder())

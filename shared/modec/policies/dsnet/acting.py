@@ -46,11 +46,13 @@ class DSNetPolicy:
         return {"base": dict(self._units[0])}
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         start = time.perf_counter()
         option = self.network.latency.choose(self.device, constraint_ms, self.rng)
         mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0), option)
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(
             {"base": self._units[option]}, {"base": wall_ms}, self.units, executed_fraction=self._fraction[option]

@@ -25,13 +25,13 @@ import torch
 from torch import Tensor
 
 from modec.emulation.devices import PROFILES
-from modec.learning.schedule import sac_schedule
+from modec.imitation.config import LearningPlan
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import FULL, RATIOS, make_actor
-from modec.policies.sac import SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, ActingUpdate, acting_schedule, describe_learning, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 
@@ -45,18 +45,34 @@ FIGURES = {"sac": SAC_FIGURES, "adapter": LATENCY_FIGURES}  # maintain's figures
 class DSNetLearner(ScheduledLearner):
     """All of DS-Net's training, behind the PolicyLearner interface."""
 
-    def __init__(self, env: EnvSpec, image_size: int, sac: SACConfig, dsnet: DSNetConfig, seed: int) -> None:
-        self.dsnet = dsnet
+    def __init__(
+        self,
+        env: EnvSpec,
+        image_size: int,
+        sac: SACConfig,
+        dsnet: DSNetConfig,
+        seed: int,
+        learning: LearningPlan | None = None,
+    ) -> None:
+        self.dsnet, self.learning = dsnet, learning or LearningPlan()
         network = make_actor(env, dsnet, image_size)
         self.sac = SAC(
-            network, env.obs_dim, env.action_dim, sac, seed=seed, condition=COLUMN, critic=make_critic(env, sac)
+            network,
+            env.obs_dim,
+            env.action_dim,
+            sac,
+            seed=seed,
+            condition=COLUMN,
+            critic=make_critic(env, sac),
+            n_tasks=env.n_tasks,
         )
         self.fitter = ChoiceFitter(
             network.latency, COLUMN, dsnet.latency_samples, dsnet.latency_quantile, dsnet.latency_refit_every
         )
         self.generator = torch.Generator().manual_seed(seed + 1)  # the widths rows are mixed to
-        schedule = sac_schedule("sac", sac, (COLUMN,), ("slimmable actor", "critic", "log_alpha"))
-        super().__init__(network, [(schedule, lambda minibatch: self.sac.update(self.mix_widths(minibatch)))])
+        schedule = acting_schedule("sac", sac, self.learning, (COLUMN,), ("slimmable actor", "critic", "log_alpha"))
+        self.acting = ActingUpdate(self.sac, self.learning, schedule, lambda: self.done("sac"), self.mix_widths)
+        super().__init__(network, [(schedule, self.acting)])
 
     def mix_widths(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
         """The minibatch with a share ``width_mix`` of its rows at a sandwich-rule width."""
@@ -88,6 +104,7 @@ class DSNetLearner(ScheduledLearner):
             "sac": self.sac.state_dict(),  # the actor holds the latency table (buffers)
             "fitter": self.fitter.state_dict(),
             "generator": self.generator.get_state(),
+            "acting": self.acting.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -95,12 +112,14 @@ class DSNetLearner(ScheduledLearner):
         self.sac.load_state_dict(state["sac"])
         self.fitter.load_state_dict(state["fitter"])
         self.generator.set_state(state["generator"])
+        self.acting.load_state_dict(state["acting"])
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "dsnet": self.dsnet.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "width_ratios": list(RATIOS),
             "latency_table": {d: dict(v) for d, v in self.fitter.log.items()},
             "width_training": f"executed width, {self.dsnet.width_mix:g} of rows by the sandwich rule",

@@ -43,7 +43,7 @@ class ModecBuilder(PolicyBuilder):
         return ModecPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> ModecLearner:
-        return ModecLearner(env, net, sac, self.config, seed)
+        return ModecLearner(env, net, sac, self.config, seed, self.learning)
 
 
 BUILDER = register(ModecBuilder())

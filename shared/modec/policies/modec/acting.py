@@ -70,7 +70,9 @@ class ModecPolicy:
         return {"selection": dict(self._selection), "adapter": dict(self._adapter), "base": base}
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         cfg = self.config
         x = torch.from_numpy(obs).unsqueeze(0)
         t0 = time.perf_counter()
@@ -87,7 +89,7 @@ class ModecPolicy:
             choice = int(self.rng.integers(0, len(ks)))
         t2 = time.perf_counter()
         mask = masks[choice].reshape(cfg.layers, cfg.modules)
-        action = draw_action(self.network.base, self.forward, obs, self.noise, deterministic, mask)
+        action = draw_action(self.network.base, self.forward, obs, self.noise, deterministic or mean_action, mask)
         t3 = time.perf_counter()
         counts = mask.sum(1).tolist()
         base = {**self._fixed, **{module_unit(layer): int(n) for layer, n in enumerate(counts)}}

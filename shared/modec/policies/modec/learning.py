@@ -43,14 +43,15 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from modec.emulation.devices import PROFILES
+from modec.imitation.config import LearningPlan
 from modec.learning.replay import ReplayBuffer, device_rows
-from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.learning.schedule import Schedule, after_sac
 from modec.learning.scheduled import ScheduledLearner, UpdateFn
 from modec.policies.base import EnvSpec
 from modec.policies.choices import DeviceFitter
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
-from modec.policies.sac import SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, ActingUpdate, acting_schedule, describe_learning, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
@@ -90,8 +91,16 @@ class ModecLearner(ScheduledLearner):
 
     sampling_label = "adapter sampling"
 
-    def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, modec: ModecConfig, seed: int) -> None:
-        self.env, self.net, self.modec = env, net, modec
+    def __init__(
+        self,
+        env: EnvSpec,
+        net: ModularNetConfig,
+        sac: SACConfig,
+        modec: ModecConfig,
+        seed: int,
+        learning: LearningPlan | None = None,
+    ) -> None:
+        self.env, self.net, self.modec, self.learning = env, net, modec, learning or LearningPlan()
         network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
         self.sac = SAC(
             network.base,
@@ -101,6 +110,7 @@ class ModecLearner(ScheduledLearner):
             seed=seed,
             condition="module_mask",
             critic=make_critic(env, sac),
+            n_tasks=env.n_tasks,
         )
         self.ims = IterativeSelector(env, net, modec.selector_hidden)
         self.ims_target = copy.deepcopy(self.ims).requires_grad_(False)
@@ -114,13 +124,15 @@ class ModecLearner(ScheduledLearner):
         self.rng = np.random.default_rng([seed, 0x1E5])
         self.adapter_samples: dict[str, dict[str, Tensor]] = {}  # device -> the samples it was fitted on
         self.fitter = AdapterFitter(self, modec)
+        self.acting: ActingUpdate | None = None  # the base network's update (when it is trained)
         super().__init__(network, self._schedules(sac, modec))
 
     def _schedules(self, sac: SACConfig, modec: ModecConfig) -> list[tuple[Schedule, UpdateFn]]:
         schedules: list[tuple[Schedule, UpdateFn]] = []
         if "base" in modec.train:
-            base = sac_schedule("base", sac, ("module_mask",), ("base actor", "critic", "log_alpha"))
-            schedules.append((base, lambda minibatch: self.sac.update(self._mix_masks(minibatch))))
+            base = acting_schedule("base", sac, self.learning, ("module_mask",), ("base actor", "critic", "log_alpha"))
+            self.acting = ActingUpdate(self.sac, self.learning, base, lambda: self.done("base"), self._mix_masks)
+            schedules.append((base, self.acting))
         if "selector" in modec.train:
             selector = Schedule(
                 "selector",
@@ -325,6 +337,7 @@ class ModecLearner(ScheduledLearner):
             "distill_opt": self.distill_opt.state_dict(),
             "generator": self.generator.get_state(),
             "fitter": self.fitter.state_dict(),
+            "acting": self.acting.state_dict() if self.acting is not None else {},
             "adapter_samples": {d: dict(v) for d, v in self.adapter_samples.items()},
         }
 
@@ -340,6 +353,8 @@ class ModecLearner(ScheduledLearner):
         self.distill_opt.load_state_dict(state["distill_opt"])
         self.generator.set_state(state["generator"])
         self.fitter.load_state_dict(state["fitter"])
+        if self.acting is not None:
+            self.acting.load_state_dict(state["acting"])
         self.adapter_samples = {d: dict(v) for d, v in state["adapter_samples"].items()}
 
     def describe(self) -> dict[str, Any]:
@@ -347,6 +362,7 @@ class ModecLearner(ScheduledLearner):
             "sac": self.sac.config.model_dump(mode="json"),
             "modec": self.modec.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "adapters": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_ims": f"task reward - {self.modec.miss_penalty} * deadline_miss",
         }

@@ -43,7 +43,7 @@ class RLAABuilder(PolicyBuilder):
         return RLAAPolicy(env, net, self.config, device, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> RLAALearner:
-        return RLAALearner(env, net, sac, self.config, seed)
+        return RLAALearner(env, net, sac, self.config, seed, self.learning)
 
 
 BUILDER = register(RLAABuilder())

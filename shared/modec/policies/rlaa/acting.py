@@ -140,7 +140,9 @@ class RLAAPolicy:
         return int(self.rng.choice(self.depths, p=probs / probs.sum()))
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         x = torch.from_numpy(obs).unsqueeze(0)
         t0 = time.perf_counter()
         features = depth_features(self.network.latency.bound_ms[self.row][None], torch.tensor([constraint_ms]))
@@ -149,7 +151,7 @@ class RLAAPolicy:
         sampled = not math.isinf(constraint_ms) and not bool(self.network.latency.fitted[self.row])
         t1 = time.perf_counter()
         mean, log_std = self.network.low(x, depth)
-        action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
         t2 = time.perf_counter()
         trace = ExecutionTrace(
             units={"selection": self._selection, "base": self._base[depth]},

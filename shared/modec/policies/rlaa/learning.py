@@ -51,13 +51,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES
-from modec.learning.schedule import Schedule, after_sac, sac_schedule
+from modec.imitation.config import LearningPlan
+from modec.learning.schedule import Schedule, after_sac
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import HighLevelCritic, RLAANetwork, allowed_depths, depth_features
-from modec.policies.sac import SAC_FIGURES, make_critic
+from modec.policies.sac import SAC_FIGURES, ActingUpdate, acting_schedule, describe_learning, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
 from modec.topology import ModularNetConfig
@@ -90,8 +91,16 @@ TABLE_FIGURES: dict[str, tuple[str, str]] = {
 class RLAALearner(ScheduledLearner):
     """All of RL-AA's training, behind the PolicyLearner interface."""
 
-    def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, rlaa: RLAAConfig, seed: int) -> None:
-        self.env, self.rlaa = env, rlaa
+    def __init__(
+        self,
+        env: EnvSpec,
+        net: ModularNetConfig,
+        sac: SACConfig,
+        rlaa: RLAAConfig,
+        seed: int,
+        learning: LearningPlan | None = None,
+    ) -> None:
+        self.env, self.rlaa, self.learning = env, rlaa, learning or LearningPlan()
         network = RLAANetwork(env, rlaa)
         critic_config = sac if rlaa.critic_hidden is None else sac.replace(critic_hidden=rlaa.critic_hidden)
         self.sac = SAC(
@@ -102,6 +111,7 @@ class RLAALearner(ScheduledLearner):
             seed=seed,
             condition="depth_option",
             critic=make_critic(env, critic_config),
+            n_tasks=env.n_tasks,
         )
         high = network.high
         self.high_critic = HighLevelCritic(high.extractor.out_dim, rlaa)
@@ -127,11 +137,18 @@ class RLAALearner(ScheduledLearner):
             HIGH_COLUMNS,
             ("high-level actor", "high-level critics"),
         )
-        low = sac_schedule("low", sac, ("depth_option",), ("low-level actor", "critic", "log_alpha"))
-        super().__init__(
-            network,
-            [(low, lambda minibatch: self.sac.update(self.mix_depths(minibatch))), (high_schedule, self.high_update)],
+        low = acting_schedule("low", sac, self.learning, ("depth_option",), ("low-level actor", "critic", "log_alpha"))
+        # SAC trains a share of rows at other depths; DAgger regresses every depth on every row's label
+        self.acting = ActingUpdate(
+            self.sac, self.learning, low, lambda: self.done("low"), self.mix_depths, means=self.every_depths_means
         )
+        super().__init__(network, [(low, self.acting), (high_schedule, self.high_update)])
+
+    def every_depths_means(self, minibatch: dict[str, Tensor]) -> Tensor:
+        """Each low-level policy's pre-tanh mean for every row: (depths, B, action_dim)."""
+        obs = minibatch["obs"]
+        depth = torch.zeros(obs.shape[0], dtype=minibatch["depth_option"].dtype)
+        return torch.stack([self.network.low(obs, depth + d)[0] for d in range(self.rlaa.depths)])
 
     def mix_depths(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
         """A share ``depth_mix`` of the rows at a uniformly drawn depth (a new dict; the rest unchanged).
@@ -234,6 +251,7 @@ class RLAALearner(ScheduledLearner):
             "latency": self.network.latency.state_dict(),
             "fitter": self.fitter.state_dict(),
             "generator": self.generator.get_state(),
+            "acting": self.acting.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -250,12 +268,14 @@ class RLAALearner(ScheduledLearner):
         self.network.latency.load_state_dict(state["latency"])
         self.fitter.load_state_dict(state["fitter"])
         self.generator.set_state(state["generator"])
+        self.acting.load_state_dict(state["acting"])
 
     def describe(self) -> dict[str, Any]:
         return {
             "sac": self.sac.config.model_dump(mode="json"),
             "rlaa": self.rlaa.model_dump(mode="json"),
             **super().describe(),
+            **describe_learning(self.learning),
             "latency_tables": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_high": f"task reward - {self.rlaa.efficiency} * latency_us - {self.rlaa.miss_penalty} * deadline_miss",
         }

@@ -45,9 +45,11 @@ class StaticPolicy:
     def smallest_units(self) -> dict[str, dict[str, int]]:
         return dict(self._units)  # static cannot shrink
 
-    def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput:
+    def act(
+        self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
+    ) -> PolicyOutput:
         start = time.perf_counter()
-        action = draw_action(self.network, self.forward, obs, self.rng, deterministic)
+        action = draw_action(self.network, self.forward, obs, self.rng, deterministic or mean_action)
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
@@ -66,7 +68,7 @@ class StaticBuilder(PolicyBuilder):
         return StaticPolicy(env, net, seed)
 
     def make_learner(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, seed: int) -> SACLearner:
-        return SACLearner(make_base(env, net), env, sac, seed)
+        return SACLearner(make_base(env, net), env, sac, seed, self.learning)
 
 
 BUILDER = register(StaticBuilder())
