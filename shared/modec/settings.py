@@ -17,7 +17,7 @@ from the command line, the environment and ``--config``, in that order of preced
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Protocol
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
@@ -82,7 +82,14 @@ def configurable_policies() -> list[Any]:
 DEVICE_CHOICES = "nano, xavier, orin, host"
 
 
-def _lay_over_preset(data: Any, group: str, setting: str, model: type, default: str) -> Any:
+class _Presets(Protocol):
+    """A settings model with named presets (a policy's config, SACConfig, EncoderConfig)."""
+
+    @classmethod
+    def preset(cls, name: str) -> BaseModel: ...
+
+
+def _lay_over_preset(data: Any, group: str, setting: str, model: type[_Presets], default: str) -> Any:
     """``data[group]`` given as a (partial) mapping is laid over the preset ``data[setting]`` names."""
     if not isinstance(data, dict) or isinstance(data.get(group), model):
         return data

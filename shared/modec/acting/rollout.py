@@ -8,7 +8,6 @@ the environment and return the transition. It is pure enough to test without pro
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +15,7 @@ import numpy as np
 from modec.emulation.devices import DeviceProfile, LatencyBreakdown, apply_deadline
 from modec.envs import MultiTaskEnv  # or an EncodedEnv (modec.encoders.frozen), which charges its encoding
 from modec.policies import ActingPolicy
+from modec.policies.base import ExecutedColumns
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class StepRecord:
     deadline_miss: bool
     executed_fraction: float
     policy_version: int
-    executed: Mapping[str, np.ndarray]  # the policy's own columns: what it executed (mask, width, depth)
+    executed: ExecutedColumns  # the policy's own columns: what it executed (mask, width, depth)
 
 
 @dataclass

@@ -11,7 +11,7 @@ and :meth:`describe`. The service owns the rest (when to publish, when to checkp
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from torch import Tensor, nn
 
@@ -24,13 +24,19 @@ IDLE = Schedule("idle", 1e-9, 1, 0, (), ())
 """A schedule that never falls due: what a learner that trains nothing runs (flow control stays sane)."""
 
 
-class ScheduledLearner:
-    """Schedules, their update functions and counts; the hooks of :class:`~modec.policies.base.PolicyLearner`."""
+N = TypeVar("N", bound=nn.Module)
+
+
+class ScheduledLearner(Generic[N]):
+    """Schedules, their update functions and counts; the hooks of :class:`~modec.policies.base.PolicyLearner`.
+
+    Generic over the acting network's type (``ScheduledLearner[ModecNetwork]``), so a subclass's
+    ``self.network`` is its own network."""
 
     sampling_label = "latency sampling"  # how the progress line names the devices still sampling
 
-    def __init__(self, network: nn.Module, schedules: Sequence[tuple[Schedule, UpdateFn]]) -> None:
-        self.network = network  # the acting network: what the service publishes
+    def __init__(self, network: N, schedules: Sequence[tuple[Schedule, UpdateFn]]) -> None:
+        self.network: N = network  # the acting network: what the service publishes
         pairs = list(schedules) or [(IDLE, _never)]
         names = [s.name for s, _ in pairs]
         if len(set(names)) != len(names):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, Self
+from typing import Any, ClassVar, Generic, Protocol, Self, TypeVar, cast
 
 import numpy as np
 from torch import Tensor, nn
@@ -93,13 +93,17 @@ class EnvSpec:
         return cls.of_tasks(settings.tasks, settings.obs, settings.net.image_size, latent)
 
 
+ExecutedColumns = Mapping[str, np.ndarray | np.generic]
+"""What a policy executed, per policy column of its spec: an array (a mask) or a scalar (a width, a depth)."""
+
+
 @dataclass(frozen=True)
 class PolicyOutput:
     """An action, what was executed to compute it, and the executed columns of its transition."""
 
     action: np.ndarray  # float32 (action_dim,), in [-1, 1]
     trace: ExecutionTrace
-    executed: Mapping[str, np.ndarray] = field(default_factory=dict)  # the spec's policy columns
+    executed: ExecutedColumns = field(default_factory=dict)  # the spec's policy columns
 
 
 class ActingPolicy(Protocol):
@@ -111,8 +115,11 @@ class ActingPolicy(Protocol):
     """
 
     name: str
-    network: nn.Module
     units: UnitCatalog  # what its traces count, each unit with the shape of its pixel twin
+
+    @property
+    def network(self) -> nn.Module:  # read-only here, so a policy may hold a subclass of Module
+        ...
 
     def act(self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False) -> PolicyOutput: ...
 
@@ -128,8 +135,11 @@ class PolicyLearner(Protocol):
     acting network and when to checkpoint (``--sac.weights-every``, ``--sac.checkpoint-every``).
     """
 
-    network: nn.Module  # the acting network, published to the actors
     schedules: tuple[Schedule, ...]
+
+    @property
+    def network(self) -> nn.Module:  # the acting network, published to the actors (read-only here: any Module)
+        ...
 
     @property
     def updates(self) -> int:
@@ -162,7 +172,10 @@ class PolicyLearner(Protocol):
         return {}
 
 
-class PolicyBuilder:
+C = TypeVar("C", bound=PolicyConfig | None)
+
+
+class PolicyBuilder(Generic[C]):
     """Everything one policy is, behind its name (an Acme agent's builder).
 
     A policy is one folder: a subclass of this class that sets ``name``, ``config_class`` (its
@@ -171,16 +184,25 @@ class PolicyBuilder:
     :meth:`make_learner`, and registers an instance (:func:`modec.policies.register`). The
     settings ``--<name>.*`` and ``--<name>-preset`` are built from the registry, and the services
     call nothing but these methods. The hooks with defaults: :meth:`configure`, :meth:`identity`.
+
+    The builder is generic over its config type (``PolicyBuilder[DSNetConfig]``; ``PolicyBuilder[None]``
+    for a policy without settings), so ``self.config`` is that type; ``config_class`` is its class.
     """
 
     name: ClassVar[str] = ""
     config_class: ClassVar[type[PolicyConfig] | None] = None
     figures: ClassVar[Mapping[str, Mapping[str, tuple[str, str]]]] = {}  # schedule -> figure -> (plot, unit)
 
-    def __init__(self, config: PolicyConfig | None = None) -> None:
-        if config is None and self.config_class is not None:
-            config = self.config_class.preset(self.config_class.DEFAULT_PRESET)
-        self.config = config  # this policy's own settings (None: it has none)
+    def __init__(self, config: C | None = None) -> None:
+        if config is None:
+            config = self._default_config()
+        self.config: C = config  # this policy's own settings (None: it has none)
+
+    @classmethod
+    def _default_config(cls) -> C:
+        """``config_class``'s default preset; None for a policy without settings of its own."""
+        default = None if cls.config_class is None else cls.config_class.preset(cls.config_class.DEFAULT_PRESET)
+        return cast(C, default)  # config_class is C's class (a ClassVar cannot name C), None when C is None
 
     def configure(self, settings: Any) -> Self:
         """This builder bound to the policy's own settings in a run's settings (``settings.<name>``)."""
@@ -189,7 +211,7 @@ class PolicyBuilder:
             return self
         if not isinstance(own, self.config_class):
             raise ConfigError(f"{self.name}: settings of type {type(own).__name__}, need {self.config_class.__name__}")
-        return type(self)(own)
+        return type(self)(cast(C, own))  # own is a config_class, i.e. a C
 
     def identity(self) -> dict[str, Any]:
         """What of its own settings shapes its networks (a checkpoint must agree on it). Default: nothing."""

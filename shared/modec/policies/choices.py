@@ -13,10 +13,11 @@ the step's constraint runs (options are ordered cheapest first); the cheapest wh
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES, device_index
 from modec.learning.replay import device_rows
@@ -25,6 +26,9 @@ from modec.learning.replay import device_rows
 class ChoiceLatency(nn.Module):
     """Per device (``modec.emulation.devices.PROFILES`` order) and option: the latency bound in ms (a buffer,
     so it travels with the weights), inf while the device's row is not fitted."""
+
+    bound_ms: Tensor  # buffers (register_buffer), declared for the type checker
+    fitted: Tensor
 
     def __init__(self, n_options: int) -> None:
         super().__init__()
@@ -102,7 +106,7 @@ class DeviceFitter:
         """The telemetry figures of one fit (default: every figure, prefixed by the device)."""
         return {f"{device}_{k}": v for k, v in fit.items()}
 
-    def maintain(self, replay, received_by_device: dict[str, int]) -> dict[str, float]:
+    def maintain(self, replay, received_by_device: Mapping[str, int]) -> dict[str, float]:
         """Fit each device that is due; the figures of the fits done (empty: nothing changed)."""
         figures: dict[str, float] = {}
         if len(replay) == 0:

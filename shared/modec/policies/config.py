@@ -12,6 +12,7 @@ each device's latency of them (the baselines' tables).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -24,7 +25,7 @@ class PolicyConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     POLICY: ClassVar[str] = ""
-    PRESETS: ClassVar[dict[str, PolicyConfig]] = {}
+    PRESETS: ClassVar[Mapping[str, PolicyConfig]] = {}
     DEFAULT_PRESET: ClassVar[str] = "small"
 
     @classmethod

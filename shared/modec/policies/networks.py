@@ -9,12 +9,17 @@ modules that are selected.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from modec.envs import STATE_DIM
 from modec.topology import ModularNetConfig
+
+if TYPE_CHECKING:
+    from modec.policies.pixels import PixelModularActor
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -130,7 +135,7 @@ class SoftModularActor(nn.Module):
         return mean, log_std
 
 
-def make_base(env, config: ModularNetConfig) -> nn.Module:
+def make_base(env: Any, config: ModularNetConfig) -> SoftModularActor | PixelModularActor:
     """The soft-modular base network for ``env`` (a :class:`modec.policies.EnvSpec`): MLP modules
     over the state, or conv modules over pixels (:mod:`modec.policies.pixels`)."""
     if env.pixels:

@@ -12,6 +12,9 @@ the acting path, and per-row masks on the training path. The critic is Table A.2
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -163,5 +166,8 @@ class PixelTwinCritic(nn.Module):
         """Both Q-values, shape (2, batch)."""
         image, onehot = split(obs, self.image_size)
         return torch.stack(
-            [net["head"](torch.cat([net["trunk"](image), onehot, action], 1)).squeeze(-1) for net in self.q]
+            [
+                net["head"](torch.cat([net["trunk"](image), onehot, action], 1)).squeeze(-1)
+                for net in cast(Iterable[nn.ModuleDict], self.q)
+            ]
         )

@@ -13,6 +13,7 @@ import importlib
 import logging
 import os
 from importlib.metadata import entry_points
+from typing import Any, TypeVar
 
 from modec.errors import ConfigError
 from modec.policies.base import PolicyBuilder
@@ -21,10 +22,11 @@ log = logging.getLogger(__name__)
 
 POLICY_MODULES_ENV = "MODEC_POLICY_MODULES"
 ENTRY_POINT_GROUP = "modec.policies"
-_BUILDERS: dict[str, PolicyBuilder] = {}
+_BUILDERS: dict[str, PolicyBuilder[Any]] = {}
+B = TypeVar("B", bound=PolicyBuilder[Any])
 
 
-def register(builder: PolicyBuilder) -> PolicyBuilder:
+def register(builder: B) -> B:
     """Make ``builder`` available under ``builder.name``."""
     if not builder.name or not builder.name.isidentifier() or builder.name != builder.name.lower():
         raise ValueError(f"policy name {builder.name!r}: a lower-case identifier is needed (it names --<name>.*)")
@@ -39,12 +41,12 @@ def available() -> tuple[str, ...]:
     return tuple(_BUILDERS)
 
 
-def builders() -> tuple[PolicyBuilder, ...]:
+def builders() -> tuple[PolicyBuilder[Any], ...]:
     """Every registered builder, in registration order."""
     return tuple(_BUILDERS.values())
 
 
-def get_builder(name: str) -> PolicyBuilder:
+def get_builder(name: str) -> PolicyBuilder[Any]:
     """The builder of policy ``name``; ConfigError naming the choices otherwise."""
     try:
         return _BUILDERS[name]

@@ -49,7 +49,7 @@ def sac_optimisers(config: SACConfig) -> dict[str, str]:
     }
 
 
-class SACLearner(ScheduledLearner):
+class SACLearner(ScheduledLearner[nn.Module]):
     """Plain SAC on the core columns, at ``config.replay_ratio`` updates per env step."""
 
     def __init__(self, network: nn.Module, env: EnvSpec, config: SACConfig, seed: int) -> None:

@@ -30,7 +30,7 @@ from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class D2NNBuilder(PolicyBuilder):
+class D2NNBuilder(PolicyBuilder[D2NNConfig]):
     name = "d2nn"
     config_class = D2NNConfig
     figures = FIGURES

@@ -30,7 +30,7 @@ import torch
 from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, linear
 from modec.emulation.devices import ExecutionTrace
 from modec.emulation.twins import modular_base_units, module_unit, selector_unit
-from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
 from modec.policies.d2nn.config import D2NNConfig
 from modec.policies.d2nn.latency import SLACK_RANGE
 from modec.policies.d2nn.networks import FEATURES, D2NNNetwork, check_net
@@ -100,7 +100,8 @@ class D2NNPolicy:
         known = torch.tensor([float(budget is not None)])
         features = control.features(x)
         before = torch.zeros(1, cfg.layers * m)
-        slack, fit, counts = np.zeros(cfg.layers, np.float32), np.full(cfg.layers, m, np.int8), []
+        slack, fit = np.zeros(cfg.layers, np.float32), np.full(cfg.layers, m, np.int8)
+        counts: list[int] = []
         for layer in range(cfg.layers):
             if budget is not None and not unlimited:
                 slack[layer], fit[layer] = budget.node(constraint_ms, layer, counts)
@@ -127,7 +128,7 @@ class D2NNPolicy:
             catalog=self.units,
             executed_fraction=sum(counts) / mask.numel(),
         )
-        executed = {
+        executed: ExecutedColumns = {
             "module_mask": mask.numpy().copy(),
             "control_slack": slack,
             "control_fit": fit,

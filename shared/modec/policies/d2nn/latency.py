@@ -59,9 +59,13 @@ class LayerBudget:
 class LayerLatency(nn.Module):
     """Per device (``modec.emulation.devices.PROFILES`` order): fixed ms, ms per module of each layer, margin."""
 
+    coef_ms: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    margin: torch.Tensor
+    fitted: torch.Tensor
+
     def __init__(self, layers: int, modules: int) -> None:
         super().__init__()
-        self.layers, self.modules = layers, modules
+        self.layers, self.n_modules = layers, modules  # not self.modules: nn.Module.modules() is a method
         self.register_buffer("coef_ms", torch.zeros(len(PROFILES), layers + 1))  # fixed, then per layer
         self.register_buffer("margin", torch.zeros(len(PROFILES)))
         self.register_buffer("fitted", torch.zeros(len(PROFILES), dtype=torch.bool))
@@ -75,7 +79,7 @@ class LayerLatency(nn.Module):
         if not bool(self.fitted[row]):
             return None
         coef = self.coef_ms[row].tolist()
-        return LayerBudget(coef[0], tuple(coef[1:]), float(self.margin[row]), self.modules)
+        return LayerBudget(coef[0], tuple(coef[1:]), float(self.margin[row]), self.n_modules)
 
     def bound_ms(self, device: str, counts: torch.Tensor) -> torch.Tensor:
         """The latency a mask with ``counts`` (..., L) modules per layer is expected to stay within."""
@@ -95,7 +99,7 @@ class LayerLatency(nn.Module):
         self.coef_ms[row] = torch.as_tensor(coef, dtype=torch.float32)
         self.margin[row] = margin
         self.fitted[row] = True
-        full = (coef[0] + self.modules * coef[1:].sum()) * (1 + margin)
+        full = (coef[0] + self.n_modules * coef[1:].sum()) * (1 + margin)
         return {
             "fixed_ms": float(coef[0]),
             "full_bound_ms": float(full),

@@ -84,7 +84,7 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
-class D2NNLearner(ScheduledLearner):
+class D2NNLearner(ScheduledLearner[D2NNNetwork]):
     """All of D2NN's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, d2nn: D2NNConfig, seed: int) -> None:
@@ -107,8 +107,8 @@ class D2NNLearner(ScheduledLearner):
         self.control_opt = torch.optim.Adam(
             [*self.q1.parameters(), *self.q2.parameters()], lr=d2nn.control_lr, fused=True
         )
-        self._online = [*self.q1.parameters(), *self.q2.parameters()]
-        self._targets = [*self.q1_target.parameters(), *self.q2_target.parameters()]
+        self._online: list[Tensor] = [*self.q1.parameters(), *self.q2.parameters()]
+        self._targets: list[Tensor] = [*self.q1_target.parameters(), *self.q2_target.parameters()]
         self.fitter = LatencyFitter(
             network.latency, d2nn.latency_samples, d2nn.latency_quantile, d2nn.latency_refit_every
         )

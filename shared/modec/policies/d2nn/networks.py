@@ -64,6 +64,10 @@ def subset_index(mask: Tensor) -> Tensor:
 class ControlNodes(nn.Module):
     """The L control nodes: ``q(layer, x)`` gives node ``layer``'s Q-value of every subset."""
 
+    subsets: Tensor  # buffers (register_buffer), declared for the type checker
+    sizes: Tensor
+    log_prior: Tensor
+
     def __init__(self, env, config: ModularNetConfig, hidden: int = 256) -> None:
         super().__init__()
         check_net(config)

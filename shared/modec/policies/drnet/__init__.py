@@ -63,7 +63,7 @@ def _image_size(env: EnvSpec, net: ModularNetConfig) -> int:
     return net.image_size
 
 
-class DRNetBuilder(PolicyBuilder):
+class DRNetBuilder(PolicyBuilder[DRNetConfig]):
     """The ``drnet`` policy: routed cells, SAC with a usage penalty, per-device latency tables."""
 
     name = "drnet"

@@ -16,7 +16,7 @@ import torch
 
 from modec.emulation.costs import UnitCatalog
 from modec.emulation.devices import ExecutionTrace, device_index
-from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
 from modec.policies.drnet.config import DRNetConfig
 from modec.policies.drnet.networks import DRNetNetwork
 from modec.policies.drnet.twins import decision_units, drnet_units
@@ -67,7 +67,7 @@ class DRNetPolicy:
             executed_fraction=sum(ran) / (self.cells * self.n),  # the share of conv branches that ran
         )
         closed = int((decision.request & ~decision.gates).sum()) if not sampling else 0
-        executed = {"branch_mask": decision.gates.numpy().copy(), "branches_closed": np.int16(closed)}
+        executed: ExecutedColumns = {"branch_mask": decision.gates.numpy().copy(), "branches_closed": np.int16(closed)}
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
 
 

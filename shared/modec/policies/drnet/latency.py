@@ -34,6 +34,10 @@ class BranchLatency(nn.Module):
     """Per device (``modec.emulation.devices.PROFILES`` order): fixed ms, ms per conv branch of each cell,
     margin, and whether it is fitted (buffers, so they are published with the weights)."""
 
+    coef: Tensor  # buffers (register_buffer), declared for the type checker
+    margin: Tensor
+    fitted: Tensor
+
     def __init__(self, cells: int) -> None:
         super().__init__()
         self.cells = cells

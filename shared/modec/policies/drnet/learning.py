@@ -66,7 +66,7 @@ ROUTER_FIGURES: dict[str, tuple[str, str]] = {
 FIGURES = {"drnet": {**SAC_FIGURES, **ROUTER_FIGURES}, "adapter": LATENCY_FIGURES}
 
 
-class DRNetLearner(ScheduledLearner):
+class DRNetLearner(ScheduledLearner[DRNetNetwork]):
     """All of DRNet's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, config: DRNetConfig, image_size: int, sac: SACConfig, seed: int) -> None:
@@ -82,8 +82,8 @@ class DRNetLearner(ScheduledLearner):
         self.actor_optimizer = torch.optim.Adam(actor, lr=sac.actor_lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=sac.critic_lr, fused=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=sac.alpha_lr, fused=True)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.fitter = BranchLatencyFitter(
             self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
         )

@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -74,6 +75,7 @@ def _linear(n_in: int, n_out: int) -> tuple[Tensor, Tensor]:
 
 def _conv(c_in: int, c_out: int, kernel: int) -> tuple[Tensor, Tensor]:
     layer = nn.Conv2d(c_in, c_out, kernel)
+    assert layer.bias is not None  # Conv2d has a bias unless bias=False
     return layer.weight.detach().clone(), layer.bias.detach().clone()
 
 
@@ -152,11 +154,14 @@ class Cell(nn.Module):
                     y = y * w.reshape(*w.shape, *([1] * (y.dim() - 2)))
                 for position, k in enumerate(range(count) if which is None else which):
                     j = source + 1 + k  # the target node
-                    extra[j] = y[:, position] if extra[j] is None else extra[j] + y[:, position]
+                    so_far = extra[j]
+                    extra[j] = y[:, position] if so_far is None else so_far + y[:, position]
             j = source + 1
-            node = (earlier if extra[j] is None else earlier + extra[j]) / j  # the skips, then the convs
+            convs = extra[j]
+            node = (earlier if convs is None else earlier + convs) / j  # the skips, then the convs
             earlier = earlier + node
             total = node if total is None else total + node
+        assert total is not None  # nodes >= 1 (DRNetConfig.nodes)
         return total / self.nodes
 
 
@@ -193,10 +198,14 @@ class Trunk(nn.Module):
         flat = x.flatten(1)
         return flat if onehot is None else torch.cat([flat, onehot], 1)
 
+    def each_cell(self) -> Iterator[Cell]:
+        """The cells, in order (typed: iterating an nn.ModuleList yields Modules)."""
+        return cast(Iterator[Cell], iter(self.cells))
+
     def full(self, obs: Tensor) -> Tensor:
         """The heads' input with every conv branch open at weight 1 (the critic's view)."""
         x, onehot = self.stem(obs)
-        for cell in self.cells:
+        for cell in self.each_cell():
             x = cell(cell.enter(x), None)
         return self.features(x, onehot)
 
@@ -217,13 +226,12 @@ class Router(nn.Module):
         else:
             self.features = nn.Sequential(nn.Linear(width, width), nn.SiLU())
         extra = BUDGET_FEATURES + (n_tasks if pixels else 0)
-        self.gate = nn.Sequential(
-            nn.Linear(width + extra, config.router_hidden), nn.SiLU(), nn.Linear(config.router_hidden, n)
-        )
+        hidden, out = nn.Linear(width + extra, config.router_hidden), nn.Linear(config.router_hidden, n)
+        self.gate = nn.Sequential(hidden, nn.SiLU(), out)
         self.budget = nn.Linear(BUDGET_FEATURES, n)
         with torch.no_grad():
-            self.gate[-1].weight.mul_(0.1)  # the learned part starts small beside the budget's
-            self.gate[-1].bias.zero_()
+            out.weight.mul_(0.1)  # the learned part starts small beside the budget's
+            out.bias.zero_()
             self.budget.weight.zero_()
             self.budget.weight[:, 0] = config.budget_gain
             self.budget.bias.copy_(-config.budget_gain * (torch.arange(n) + 0.5) / n)
@@ -282,7 +290,7 @@ class DRNetNetwork(nn.Module):
         branches outside ``gates`` are not computed."""
         x, onehot = self.trunk.stem(obs)
         budget = torch.ones(obs.shape[0], BUDGET_FEATURES)
-        for c, (cell, router) in enumerate(zip(self.trunk.cells, self.routers, strict=True)):
+        for c, (cell, router) in enumerate(zip(self.trunk.each_cell(), self.routers, strict=True)):
             x0 = cell.enter(x)
             p = torch.sigmoid(router(x0, budget, onehot))
             open_ = torch.ones(self.n, dtype=torch.bool) if gates is None else gates[c]
@@ -304,7 +312,7 @@ class DRNetNetwork(nn.Module):
         remaining, branch_ms = self.latency.remaining(torch.tensor([constraint_ms]), torch.tensor([device]))
         x, onehot = self.trunk.stem(obs)
         gates, requests = [], []
-        for c, (cell, router) in enumerate(zip(self.trunk.cells, self.routers, strict=True)):
+        for c, (cell, router) in enumerate(zip(self.trunk.each_cell(), self.routers, strict=True)):
             x0 = cell.enter(x)
             routed = clock()
             wall["base"] += routed - start
@@ -347,7 +355,7 @@ class DRNetNetwork(nn.Module):
         request_ms = torch.zeros(obs.shape[0])
         ran = torch.zeros(obs.shape[0])
         x, onehot = self.trunk.stem(obs, hold_trunk)
-        for c, (cell, router) in enumerate(zip(self.trunk.cells, self.routers, strict=True)):
+        for c, (cell, router) in enumerate(zip(self.trunk.each_cell(), self.routers, strict=True)):
             x0 = cell.enter(x, hold_trunk)
             p = torch.sigmoid(router(x0, budget_features(remaining, branch_ms, c, self.n), onehot))
             request = p > 0.5

@@ -30,7 +30,7 @@ from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class DSNetBuilder(PolicyBuilder):
+class DSNetBuilder(PolicyBuilder[DSNetConfig]):
     """The ``dsnet`` policy. Of the run's ``net`` settings it reads only ``image_size`` (the pixel
     input and the twin's size): its topology is its own (``--dsnet.*``)."""
 

@@ -30,7 +30,8 @@ from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.choices import ChoiceFitter
 from modec.policies.dsnet.config import DSNetConfig
-from modec.policies.dsnet.networks import FULL, RATIOS, make_actor
+from modec.policies.dsnet.networks import FULL, RATIOS, SlimmableActor, make_actor
+from modec.policies.dsnet.pixels import SlimmablePixelActor
 from modec.policies.sac import SAC_FIGURES, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
@@ -42,7 +43,7 @@ LATENCY_FIGURES: dict[str, tuple[str, str]] = {
 FIGURES = {"sac": SAC_FIGURES, "adapter": LATENCY_FIGURES}  # maintain's figures plot as "adapter"
 
 
-class DSNetLearner(ScheduledLearner):
+class DSNetLearner(ScheduledLearner[SlimmableActor | SlimmablePixelActor]):
     """All of DS-Net's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, image_size: int, sac: SACConfig, dsnet: DSNetConfig, seed: int) -> None:

@@ -30,6 +30,7 @@ The acting network also carries the per-device latency bound of each width
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -40,6 +41,9 @@ from modec.errors import ConfigError
 from modec.policies.choices import ChoiceLatency
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.networks import LOG_STD_MAX, LOG_STD_MIN
+
+if TYPE_CHECKING:
+    from modec.policies.dsnet.pixels import SlimmablePixelActor
 
 RATIOS = (0.125, 0.25, 0.5, 0.75, 1.0)
 """The seed's width ratios, cheapest first: the options of DS-Net's latency table."""
@@ -63,6 +67,8 @@ def width_masks(width: int) -> Tensor:
 class SlimLinear(nn.Linear):
     """A fc layer whose input is ``fixed`` unslimmed features then ``slimmed`` slimmable ones,
     and whose output is slimmed unless ``slim_out`` is false (the action head)."""
+
+    out_mask: Tensor  # a buffer (register_buffer), declared for the type checker
 
     def __init__(self, fixed: int, slimmed: int, out: int, slim_out: bool = True) -> None:
         super().__init__(fixed + slimmed, out)
@@ -88,6 +94,8 @@ class SwitchableNorm(nn.Module):
 
     ``spatial``: the input is (B, C, H, W) and the statistics run over C x H x W (one group).
     """
+
+    mask: Tensor  # a buffer (register_buffer), declared for the type checker
 
     def __init__(self, width: int, spatial: bool = False) -> None:
         super().__init__()
@@ -177,7 +185,7 @@ class SlimmableActor(nn.Module):
         return head_outputs(run(self.head, x))
 
 
-def make_actor(env, config: DSNetConfig, image_size: int) -> nn.Module:
+def make_actor(env: Any, config: DSNetConfig, image_size: int) -> SlimmableActor | SlimmablePixelActor:
     """DS-Net's actor for ``env`` (a :class:`modec.policies.EnvSpec`): fc layers on the state, the
     conv network on pixels (:mod:`modec.policies.dsnet.pixels`) at ``image_size``."""
     if env.pixels:

@@ -11,6 +11,9 @@ the 3x3 ones keep it. Widths, paths and normalisation as the state actor's
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -34,6 +37,9 @@ from modec.policies.pixels import split
 class SlimConv2d(nn.Conv2d):
     """A convolution that runs its first ``ceil(r * c_out)`` filters on the first ``ceil(r * c_in)``
     input channels (all of them when ``slim_in`` is false: the RGB frame)."""
+
+    out_mask: Tensor  # a buffer (register_buffer), declared for the type checker
+    bias: Tensor  # never None: built with Conv2d's bias=True
 
     def __init__(self, c_in: int, c_out: int, kernel: int, stride: int, padding: int, slim_in: bool = True) -> None:
         super().__init__(c_in, c_out, kernel, stride=stride, padding=padding)
@@ -80,7 +86,7 @@ class SlimmablePixelActor(nn.Module):
         run = runner(option)
         image, onehot = split(obs, self.image_size)
         x = self.act(run(self.encoder, image))
-        for first, second, norm in self.blocks:
+        for first, second, norm in cast(Iterable[nn.ModuleList], self.blocks):  # each block: conv, conv, norm
             x = self.act(run(first, x))
             x = self.act(run(norm, run(second, x)))
             x = F.max_pool2d(x, 2)

@@ -19,7 +19,7 @@ from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class ModecBuilder(PolicyBuilder):
+class ModecBuilder(PolicyBuilder[ModecConfig]):
     name = "modec"
     config_class = ModecConfig
     figures = FIGURES

@@ -19,10 +19,10 @@ import torch
 from modec.emulation.costs import Unit, UnitCatalog, catalog, linear
 from modec.emulation.devices import ExecutionTrace
 from modec.emulation.twins import adapter_unit, modular_base_units, module_unit, selector_unit
-from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
 from modec.policies.inference import SoftModularForward, draw_action
 from modec.policies.modec.config import ModecConfig
-from modec.policies.modec.networks import ModecNetwork, layer_counts
+from modec.policies.modec.networks import DeviceAdapter, ModecNetwork, layer_counts
 from modec.policies.networks import SoftModularActor
 from modec.topology import ModularNetConfig
 
@@ -61,8 +61,8 @@ class ModecPolicy:
         self._adapter = MappingProxyType({"device_adapter": 1})
 
     @property
-    def adapter(self):
-        return self.network.adapters[self.device]
+    def adapter(self) -> DeviceAdapter:
+        return self.network.adapter(self.device)
 
     def smallest_units(self) -> dict[str, dict[str, int]]:
         """Selection, adapter and one module per layer (every layer's modules cost the same)."""
@@ -97,5 +97,5 @@ class ModecPolicy:
             catalog=self.units,
             executed_fraction=float(mask.sum()) / mask.numel(),
         )
-        executed = {"module_mask": mask.numpy().copy(), "module_budget": np.int16(ks[choice])}
+        executed: ExecutedColumns = {"module_mask": mask.numpy().copy(), "module_budget": np.int16(ks[choice])}
         return PolicyOutput(action=action, trace=trace, executed=executed)

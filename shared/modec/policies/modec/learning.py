@@ -85,7 +85,7 @@ class AdapterFitter(DeviceFitter):
         return len(latency), self.learner.fit_adapter(device, counts, latency)
 
 
-class ModecLearner(ScheduledLearner):
+class ModecLearner(ScheduledLearner[ModecNetwork]):
     """All of MoDeC's training, behind the PolicyLearner interface."""
 
     sampling_label = "adapter sampling"
@@ -285,13 +285,14 @@ class ModecLearner(ScheduledLearner):
 
     def fit_adapter(self, device: str, counts: Tensor, latency_ms: Tensor) -> dict[str, float]:
         """Fit ``device``'s adapter on (modules per layer, decision latency) samples."""
-        adapter = self.network.adapters[device]
+        adapter = self.network.adapter(device)
         scale = float(latency_ms.median()) or 1.0
         with torch.no_grad():
             adapter.scale_ms.fill_(scale)
         for layer in adapter.net:
-            if hasattr(layer, "reset_parameters"):
-                layer.reset_parameters()
+            reset = getattr(layer, "reset_parameters", None)
+            if reset is not None:
+                reset()
         optimizer = torch.optim.Adam(adapter.net.parameters(), lr=self.modec.adapter_lr)
         target = latency_ms / scale
         n = len(target)

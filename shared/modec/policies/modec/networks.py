@@ -17,6 +17,8 @@ best module of each layer first, then the best of the rest until k are chosen.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -143,6 +145,10 @@ class IterativeSelector(nn.Module):
 class DeviceAdapter(nn.Module):
     """Predicted decision latency (ms) of a mask on one device, from its modules per layer."""
 
+    fitted: Tensor  # buffers (register_buffer), declared for the type checker
+    scale_ms: Tensor
+    margin: Tensor
+
     def __init__(self, layers: int, hidden: int = 32) -> None:
         super().__init__()
         self.net = nn.Sequential(
@@ -172,6 +178,10 @@ class ModecNetwork(nn.Module):
 
     def forward(self, obs: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         return self.base(obs, mask)
+
+    def adapter(self, device: str) -> DeviceAdapter:
+        """``device``'s adapter (typed: an nn.ModuleDict holds Modules)."""
+        return cast(DeviceAdapter, self.adapters[device])
 
 
 __all__ = ["DeviceAdapter", "IterativeSelector", "ModecNetwork", "ModuleSelector", "budgets", "layer_counts", "project"]

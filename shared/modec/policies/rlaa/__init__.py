@@ -24,7 +24,7 @@ from modec.topology import ModularNetConfig
 from modec.transitions import Column, TransitionSpec
 
 
-class RLAABuilder(PolicyBuilder):
+class RLAABuilder(PolicyBuilder[RLAAConfig]):
     name = "rlaa"
     config_class = RLAAConfig
     figures = FIGURES

@@ -31,7 +31,7 @@ import torch
 from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, conv, linear, pool
 from modec.emulation.devices import ExecutionTrace, device_index
 from modec.errors import ConfigError
-from modec.policies.base import EnvSpec, PolicyOutput
+from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import RLAANetwork, allowed_depths, depth_features
 from modec.sac.learning import sample_action
@@ -157,7 +157,7 @@ class RLAAPolicy:
             catalog=self.units,
             executed_fraction=self.fractions[depth],
         )
-        executed = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
+        executed: ExecutedColumns = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
 
 

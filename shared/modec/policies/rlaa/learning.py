@@ -87,7 +87,7 @@ TABLE_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
-class RLAALearner(ScheduledLearner):
+class RLAALearner(ScheduledLearner[RLAANetwork]):
     """All of RL-AA's training, behind the PolicyLearner interface."""
 
     def __init__(self, env: EnvSpec, net: ModularNetConfig, sac: SACConfig, rlaa: RLAAConfig, seed: int) -> None:
@@ -199,7 +199,7 @@ class RLAALearner(ScheduledLearner):
         alpha_loss.backward()
         self.high_alpha_opt.step()
         with torch.no_grad():
-            online = [*high.extractor.parameters(), *self.high_critic.parameters()]
+            online: list[Tensor] = [*high.extractor.parameters(), *self.high_critic.parameters()]
             torch._foreach_lerp_(list(self.high_target.parameters()), online, self.rlaa.high_tau)
             mean_depth = (pi * torch.arange(1, self.rlaa.depths + 1)).sum(-1).mean()
         return {

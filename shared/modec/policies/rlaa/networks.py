@@ -104,6 +104,7 @@ class _DepthHead(nn.Module):
 
     def forward(self, x: Tensor, task: Tensor | None) -> Tensor:
         if self.pixels:
+            assert task is not None  # on pixels the task one-hot comes split from the frame
             x = torch.cat([x.mean((-2, -1)), task], 1)
         return self.net(x)
 
@@ -114,7 +115,7 @@ class LowLevelNetwork(nn.Module):
     def __init__(self, env, config: RLAAConfig) -> None:
         super().__init__()
         self.pixels, self.image_size = env.pixels, env.image_size
-        self.depths = config.depths
+        self.depths, self.action_dim = config.depths, env.action_dim
         c_in = 3 if env.pixels else env.obs_dim
         layers, heads = [], []
         for width in config.trunk_widths:
@@ -143,7 +144,7 @@ class LowLevelNetwork(nn.Module):
             raise ValueError(f"depth has shape {tuple(depth.shape)}, expected ({x.shape[0]},)")
         if bool((depth < 0).any()) or bool((depth >= self.depths).any()):
             raise ValueError(f"depths must be in 0..{self.depths - 1}")
-        out = x.new_zeros(len(depth), self.heads[0].net[-1].out_features, dtype=torch.float32)
+        out = x.new_zeros(len(depth), 2 * self.action_dim, dtype=torch.float32)  # every head's mean and log-std
         for d in range(int(depth.max()) + 1):
             x = self.trunk[d](x)
             rows = (depth == d).nonzero().squeeze(1)

@@ -53,7 +53,7 @@ class StaticPolicy:
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
 
 
-class StaticBuilder(PolicyBuilder):
+class StaticBuilder(PolicyBuilder[None]):
     """The ``static`` policy: full network, SAC on the core columns (it has no settings of its own)."""
 
     name = "static"
