@@ -251,7 +251,7 @@ class MultiTaskEnv:
 
             name, seed = self.task_names[task_id], task_seed(self.seed, task_id)
             start = time.perf_counter()
-            render = (
+            render: dict[str, Any] = (
                 {
                     "render_mode": "rgb_array",
                     "camera_name": "corner",
@@ -355,7 +355,8 @@ class MultiTaskEnv:
         if expert is None:
             from metaworld.policies import ENV_POLICY_MAP
 
-            expert = self._experts[task_id] = ENV_POLICY_MAP[self.task_names[task_id]]()
+            # every value is a concrete Policy subclass; mypy infers the dict(...) as dict[str, type[Policy]]
+            expert = self._experts[task_id] = ENV_POLICY_MAP[self.task_names[task_id]]()  # type: ignore[abstract]
         state = self._last_state if self.pixels else obs[:STATE_DIM].astype(np.float64)
         with warnings.catch_warnings():
             # the experts warn whenever their gain saturates; harmless, the action is clipped

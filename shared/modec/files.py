@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import IO, Any
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None], fsync: bool = True) -> Path:
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object], fsync: bool = True) -> Path:
     """Call ``write(file)`` on a temp file beside ``path``, fsync it, then rename it onto ``path``.
 
     Readers see either the old file or the whole new one, never a partial one. ``fsync=False``

@@ -166,7 +166,7 @@ def _environment(cls: type[BaseSettings], environ: Mapping[str, str]) -> dict[st
 
 
 def _command_line(cls: type[BaseSettings], argv: Sequence[str], prog: str) -> dict[str, Any]:
-    source = CliSettingsSource(
+    source: CliSettingsSource[Any] = CliSettingsSource(
         cls,
         cli_parse_args=list(argv),
         cli_prog_name=prog,

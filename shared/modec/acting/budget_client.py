@@ -65,9 +65,9 @@ class BudgetClient:
     def next(self, episode_start: bool) -> float:
         """The constraint (ms) for the coming step."""
         if self.resample == "episode" and not episode_start and self._current is not None:
-            value = self._current
+            current = self._current
             self.default_steps += int(self._current_is_default)
-            return value
+            return current
         with self._lock:
             value = self._samples.popleft() if self._samples else None
             low = len(self._samples) < self.chunk // 2

@@ -115,7 +115,7 @@ def _check_kinds(hypernet: str, target: str) -> None:
         raise ValueError(f"unknown target kind {target!r}; expected 'node' or 'snode'")
 
 
-def preset(hypernet: HypernetKind, target: TargetKind, **train: object) -> ClfdConfig:
+def preset(hypernet: HypernetKind, target: TargetKind, **train: Any) -> ClfdConfig:
     """Experiment 1 & 2 configuration of Table A.1; ``train`` overrides fields of :class:`TrainConfig`."""
     _check_kinds(hypernet, target)
     hcfg = HypernetConfig(chunked=hypernet == "chn")
@@ -126,11 +126,11 @@ def preset(hypernet: HypernetKind, target: TargetKind, **train: object) -> ClfdC
         tcfg = SNodeConfig(
             fhat_hidden=(TABLE_A1_FHAT_HIDDEN[hypernet],) * 3, v_hidden=(TABLE_A1_V_HIDDEN[hypernet],) * 3
         )
-    return ClfdConfig(hypernet=hcfg, target=tcfg, train=TrainConfig(**train))  # type: ignore[arg-type]
+    return ClfdConfig(hypernet=hcfg, target=tcfg, train=TrainConfig(**train))
 
 
 def architecture_preset(
-    hypernet: HypernetKind, target: TargetKind, hypernet_layers: int = 3, target_layers: int = 3, **train: object
+    hypernet: HypernetKind, target: TargetKind, hypernet_layers: int = 3, target_layers: int = 3, **train: Any
 ) -> ClfdConfig:
     """Experiment 3 configuration (Table A.2 for NODE, Table A.3 for sNODE); layers in {2, 3, 4, 8}."""
     _check_kinds(hypernet, target)
@@ -146,7 +146,7 @@ def architecture_preset(
         tcfg = SNodeConfig(
             fhat_hidden=(TABLE_A3_FHAT[hypernet][target_layers],) * target_layers, v_hidden=TABLE_A3_V[hypernet]
         )
-    return ClfdConfig(hypernet=hcfg, target=tcfg, train=TrainConfig(**train))  # type: ignore[arg-type]
+    return ClfdConfig(hypernet=hcfg, target=tcfg, train=TrainConfig(**train))
 
 
 # --------------------------------------------------------------------------- run presets (sizes x schedule)
@@ -230,7 +230,7 @@ def run_config(
     hypernet_layers: int | None = None,
     target_layers: int | None = None,
     state_dim: int = 6,
-    **train: object,
+    **train: Any,
 ) -> ClfdConfig:
     """The configuration of one run: Table A.1 (or Tables A.2/A.3 when layers are given) at a :data:`RUN_PRESETS`
     entry's sizes and schedule; ``train`` overrides further :class:`TrainConfig` fields (e.g. ``iterations``)."""

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -431,15 +432,15 @@ class Preprocessing:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, object]) -> Preprocessing:
+    def from_dict(cls, d: dict[str, Any]) -> Preprocessing:
         try:
             gq = d["goal_quaternion"]
             os_ = d["orientation_scale"]
             return cls(
                 goal_position=np.asarray(d["goal_position"], dtype=np.float64),
                 goal_quaternion=None if gq is None else np.asarray(gq, dtype=np.float64),
-                position_scale=float(d["position_scale"]),  # type: ignore[arg-type]
-                orientation_scale=None if os_ is None else float(os_),  # type: ignore[arg-type]
+                position_scale=float(d["position_scale"]),
+                orientation_scale=None if os_ is None else float(os_),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"malformed preprocessing parameters: {e!r}") from e

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from itertools import pairwise
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -27,7 +28,7 @@ from modec.clfd.config import ClfdConfig, NodeConfig
 from modec.clfd.node import NodeField, ParamSpec, StableNodeField, VectorField, linear
 
 INITIALISERS: tuple[str, ...] = ("kaiming", "xavier", "pwi")
-OPTIMISERS: dict[str, type[torch.optim.Optimizer]] = {
+OPTIMISERS: dict[str, type[torch.optim.Adam] | type[torch.optim.RMSprop] | type[torch.optim.SGD]] = {
     "adam": torch.optim.Adam,
     "rmsprop": torch.optim.RMSprop,
     "sgd": torch.optim.SGD,
@@ -69,7 +70,7 @@ class HypernetBase(nn.Module):
         return sum(p.numel() for p in self.phi())
 
     def trunk(self, x: Tensor) -> Tensor:
-        for layer in self.hidden:
+        for layer in cast(Iterable[nn.Linear], self.hidden):
             x = F.relu(linear(x, layer.weight, layer.bias))
         return x
 
@@ -229,9 +230,9 @@ def initialise(
                 )
             if emb_var <= 0:
                 raise ValueError(f"emb_var must be positive, got {emb_var}")
-            for layer in module.hidden:
-                nn.init.kaiming_uniform_(layer.weight, mode="fan_in", nonlinearity="relu")
-                nn.init.zeros_(layer.bias)
+            for fc in cast(Iterable[nn.Linear], module.hidden):
+                nn.init.kaiming_uniform_(fc.weight, mode="fan_in", nonlinearity="relu")
+                nn.init.zeros_(fc.bias)
             out = module.output
             bound = torch.sqrt(3 * module.pwi_row_variance(emb_var)).to(out.weight)
             out.weight.uniform_(-1.0, 1.0).mul_(bound.unsqueeze(-1))

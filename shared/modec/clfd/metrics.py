@@ -253,7 +253,7 @@ def accuracy_matrix(errors: ArrayLike, threshold: ArrayLike) -> NDArray[np.float
     if thr.ndim > 1 or (thr.ndim == 1 and thr.shape[0] != n):
         raise ValueError(f"threshold must be one value or one per task, shape ({n},), got shape {thr.shape}")
     if not np.all(np.isfinite(thr)) or np.any(thr < 0):
-        raise ValueError(f"threshold must be finite and non-negative, got {threshold}")
+        raise ValueError(f"threshold must be finite and non-negative, got {threshold!s}")
     thr = np.broadcast_to(thr, (n,))
     rows, cols = np.tril_indices(n)
     lower = e[rows, cols, :]
@@ -494,7 +494,7 @@ def cl_summary(
         "FS": float(fs),
         "SSS": float(sss),
     }
-    values: Sequence[float] = list(row.values())
-    row["CL_sco"] = cl_score(values)
-    row["CL_stab"] = cl_stability(values)
+    criteria: Sequence[float] = list(row.values())
+    row["CL_sco"] = cl_score(criteria)
+    row["CL_stab"] = cl_stability(criteria)
     return row

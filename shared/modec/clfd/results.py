@@ -124,14 +124,14 @@ class ClfdResult:
         """Per task: :data:`SPREAD_FACTOR` x its demonstration spread."""
         return SPREAD_FACTOR * np.asarray(self.spreads, dtype=np.float64)
 
-    def _thresholds(self, threshold: float | Sequence[float] | None) -> Array:
+    def _thresholds(self, threshold: float | Sequence[float] | Array | None) -> Array:
         thr = self.default_threshold() if threshold is None else np.asarray(threshold, dtype=np.float64)
         thr = np.broadcast_to(thr, (len(self.task_names),)).astype(np.float64)
         if not np.all(np.isfinite(thr)) or np.any(thr < 0):
             raise ValueError(f"thresholds must be finite and non-negative, got {thr}")
         return thr
 
-    def accuracy(self, threshold: float | Sequence[float] | None = None) -> Array:
+    def accuracy(self, threshold: float | Sequence[float] | Array | None = None) -> Array:
         """Accuracy matrix (n, n) of the DTW errors (:func:`~modec.clfd.metrics.accuracy_matrix`), NaN above the
         diagonal. ``threshold``: one value for every task, one per task, or None for :meth:`default_threshold`.
         Diverged (+inf) rollouts count as inaccurate.
@@ -139,7 +139,7 @@ class ClfdResult:
         errors = np.where(np.isposinf(self.dtw_errors), np.finfo(np.float64).max, self.dtw_errors)
         return accuracy_matrix(errors, self._thresholds(threshold))
 
-    def summary(self, threshold: float | Sequence[float] | None = None, fs: float = 0.0) -> dict[str, float]:
+    def summary(self, threshold: float | Sequence[float] | Array | None = None, fs: float = 0.0) -> dict[str, float]:
         """The seed's Appendix B row (ACC, REM, MS, TE, FS, SSS, CL_sco, CL_stab); needs at least 2 tasks.
 
         ``fs``: this run's :func:`~modec.clfd.metrics.final_model_size` among the compared methods (0.0, the value
@@ -149,7 +149,7 @@ class ClfdResult:
             raise ValueError(f"the CL summary needs at least 2 trained tasks, got {len(self.task_names)}")
         return cl_summary(self.accuracy(threshold), self.model_sizes, self.train_seconds, fs=fs)
 
-    def to_dict(self, threshold: float | Sequence[float] | None = None) -> dict[str, Any]:
+    def to_dict(self, threshold: float | Sequence[float] | Array | None = None) -> dict[str, Any]:
         """JSON-safe summary: config, task names, error tensors (NaN -> null), logs, sizes, accuracy, CL summary."""
         thr = self._thresholds(threshold) if self.task_names else np.zeros(0)
         out: dict[str, Any] = {
@@ -174,7 +174,7 @@ class ClfdResult:
         }
         return _json_safe(out)
 
-    def to_json(self, threshold: float | Sequence[float] | None = None, indent: int | None = 2) -> str:
+    def to_json(self, threshold: float | Sequence[float] | Array | None = None, indent: int | None = 2) -> str:
         return json.dumps(self.to_dict(threshold), indent=indent, allow_nan=False)
 
     def save(self, path: str | Path) -> Path:

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Literal
 
 import numpy as np
 import safetensors.torch
@@ -140,7 +140,7 @@ class ContinualGenerator:
     demonstrations after task m (metres summed along the warping path of ``points`` points).
     """
 
-    def __init__(self, config: ClfdConfig, method: str, seed: int, demo: DemoConfig) -> None:
+    def __init__(self, config: ClfdConfig, method: Literal["euler", "rk4"], seed: int, demo: DemoConfig) -> None:
         self.config, self.method, self.demo = config, method, demo
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -204,7 +204,7 @@ class ContinualGenerator:
             learner_started_at=started_at,
             version=len(self.prepared),
             published_at=time.time(),
-            method=self.method,  # type: ignore[arg-type]
+            method=self.method,
             config=json.dumps(config_to_dict(self.config)),
             tasks=tasks,
             tensors=safetensors.torch.save(state),
@@ -221,7 +221,11 @@ class ContinualGenerator:
                 "goal": np.stack([r.goal for r in recs]),
                 "steps": np.array([r.steps for r in recs]),
             }
-            atomic_write(path, lambda f, arrays=arrays: np.savez(f, **arrays), fsync=False)
+
+            def write(f: IO[bytes], arrays: dict[str, np.ndarray] = arrays) -> None:
+                np.savez(f, allow_pickle=True, **arrays)  # allow_pickle given (its default): no array is taken for it
+
+            atomic_write(path, write, fsync=False)
         return save(folder / "generator.safetensors", self.hnet, self.config, self.prepared, method=self.method)
 
     def summary(self) -> dict[str, Any]:

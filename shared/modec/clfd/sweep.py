@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from modec.clfd.config import ARCHITECTURE_LAYERS, RUN_PRESETS, ClfdConfig, run_config
+from modec.clfd.config import ARCHITECTURE_LAYERS, RUN_PRESETS, ClfdConfig, HypernetKind, TargetKind, run_config
 from modec.clfd.data import Task
 from modec.clfd.metrics import (
     cl_score,
@@ -45,7 +45,14 @@ from modec.clfd.metrics import (
 
 Array = NDArray[np.float64]
 
-SYSTEMS: tuple[tuple[str, str], ...] = (("hn", "node"), ("chn", "node"), ("hn", "snode"), ("chn", "snode"))
+HYPERNETS: tuple[HypernetKind, ...] = ("hn", "chn")
+TARGETS: tuple[TargetKind, ...] = ("node", "snode")
+SYSTEMS: tuple[tuple[HypernetKind, TargetKind], ...] = (
+    ("hn", "node"),
+    ("chn", "node"),
+    ("hn", "snode"),
+    ("chn", "snode"),
+)
 OPTIMISERS: tuple[str, ...] = ("adam", "rmsprop", "sgd")  # seed 4.3.1
 INITIALISERS: tuple[str, ...] = ("kaiming", "xavier", "pwi")  # seed 4.3.2
 EXPERIMENTS: tuple[str, ...] = ("optimiser", "initialiser", "architecture")
@@ -58,8 +65,8 @@ TARGET_LABELS = {"node": "NODE", "snode": "sNODE"}
 class RunSpec:
     """One configuration of a sweep; ``hypernet_layers``/``target_layers`` None: Table A.1's 3 layers."""
 
-    hypernet: str
-    target: str
+    hypernet: HypernetKind
+    target: TargetKind
     optimiser: str = "adam"
     initialiser: str = "kaiming"
     hypernet_layers: int | None = None
@@ -128,8 +135,8 @@ def prepare_run(
     tasks = load_tasks(dataset, names or None, stride=stride, demos=demos or None)
     config = run_config(
         preset,
-        spec.hypernet,  # type: ignore[arg-type]
-        spec.target,  # type: ignore[arg-type]
+        spec.hypernet,
+        spec.target,
         optimiser=spec.optimiser,
         initialiser=spec.initialiser,
         hypernet_layers=spec.hypernet_layers,
@@ -270,9 +277,9 @@ def load_runs(folder: Path) -> dict[str, SpecRuns]:
     return runs
 
 
-def table_rows(pair: dict[str, SpecRuns]) -> dict[str, dict[str, float]]:
+def table_rows(pair: Mapping[HypernetKind, SpecRuns]) -> dict[str, dict[str, float]]:
     """Appendix B rows ``{"HN": {...}, "CHN": {...}}`` of one table (one target and one variant)."""
-    kinds = [k for k in ("hn", "chn") if k in pair]
+    kinds = [k for k in HYPERNETS if k in pair]
     fs = final_model_size([pair[k].final_size() for k in kinds]) if len(kinds) > 1 else np.zeros(len(kinds))
     rows = {}
     for k, f in zip(kinds, fs, strict=True):
@@ -315,7 +322,7 @@ def _plt():  # noqa: ANN202
     return plt
 
 
-def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Path) -> Path | None:
+def line_plot(runs: dict[str, SpecRuns], experiment: str, target: TargetKind, path: Path) -> Path | None:
     """Fig. 5.1a / 5.2a / 5.4a / 5.5a: DTW (top) and quaternion (bottom) error against the task, HN and CHN."""
     variants = OPTIMISERS if experiment == "optimiser" else INITIALISERS
     plt = _plt()
@@ -323,7 +330,7 @@ def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Pat
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True, squeeze=False)
     drawn = False
-    for col, h in enumerate(("hn", "chn")):
+    for col, h in enumerate(HYPERNETS):
         for v in variants:
             spec = RunSpec(h, target, optimiser=v) if experiment == "optimiser" else RunSpec(h, target, initialiser=v)
             if spec.id not in runs:
@@ -355,7 +362,7 @@ def line_plot(runs: dict[str, SpecRuns], experiment: str, target: str, path: Pat
     return path
 
 
-def heatmaps(runs: dict[str, SpecRuns], target: str, path: Path) -> Path | None:
+def heatmaps(runs: dict[str, SpecRuns], target: TargetKind, path: Path) -> Path | None:
     """Fig. 5.7 / 5.8: median final DTW error per (hypernetwork layers, target layers); inner square ~ IQR."""
     plt = _plt()
     from matplotlib.colors import LogNorm
@@ -364,7 +371,7 @@ def heatmaps(runs: dict[str, SpecRuns], target: str, path: Path) -> Path | None:
     layers = ARCHITECTURE_LAYERS
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), squeeze=False)
     drawn = False
-    for col, h in enumerate(("hn", "chn")):
+    for col, h in enumerate(HYPERNETS):
         med = np.full((len(layers), len(layers)), np.nan)
         iqr = np.full_like(med, np.nan)
         for i, b in enumerate(layers):  # rows: target layers
@@ -452,15 +459,16 @@ def build_report(folder: Path, experiments: Sequence[str], out: Path) -> dict[st
     for experiment in experiments:
         exp: dict[str, Any] = {}
         lines += [f"## Experiment: {experiment}", ""]
-        for target in ("node", "snode"):
+        for target in TARGETS:
             if experiment in ("optimiser", "initialiser"):
                 variants = OPTIMISERS if experiment == "optimiser" else INITIALISERS
                 for v in variants:
-                    pair = {}
-                    for h in ("hn", "chn"):
-                        spec = RunSpec(
-                            h, target, **({"optimiser": v} if experiment == "optimiser" else {"initialiser": v})
-                        )
+                    pair: dict[HypernetKind, SpecRuns] = {}
+                    for h in HYPERNETS:
+                        if experiment == "optimiser":
+                            spec = RunSpec(h, target, optimiser=v)
+                        else:
+                            spec = RunSpec(h, target, initialiser=v)
                         if spec.id in runs:
                             pair[h] = runs[spec.id]
                     if not pair:
@@ -491,7 +499,7 @@ def build_report(folder: Path, experiments: Sequence[str], out: Path) -> dict[st
                     f"### Architecture: {TARGET_LABELS[target]} (median DTW after task 9 [IQR]; rows target layers)",
                     "",
                 ]
-                for h in ("hn", "chn"):
+                for h in HYPERNETS:
                     header = (
                         "| " + h.upper() + " target \\ hypernet | " + " | ".join(str(a) for a in ARCHITECTURE_LAYERS)
                     )

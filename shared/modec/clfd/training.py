@@ -228,7 +228,7 @@ def train_task(
         theta = generate(template, params, params[emb_names[-1]])  # (S, P)
         y_hat = target.trajectory(theta, y0, t, method=method)  # (S, demos, T, d)
         traj = 0.5 * (y_hat - y).pow(2).sum(dim=(-2, -1)).mean(-1)  # eq. 3.10 per member
-        if earlier is not None and train.beta:
+        if earlier is not None and targets is not None and train.beta:  # targets: set whenever earlier is
             drift = (generate(template, params, earlier) - targets).pow(2).sum(-1)  # (S, m)
             reg = train.beta * drift.sum(-1) / task_id  # eq. 3.2 per member
         else:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -114,7 +114,7 @@ class TraceConstraint:
         return _in_ms(np.asarray(self.values)[positions], False, full_latency_ms)
 
 
-def _absolute(device: str, rows: list[tuple[float, float]]) -> dict[str, ConstraintDistribution]:
+def _absolute(device: str, rows: Sequence[tuple[float, float]]) -> dict[str, ConstraintDistribution]:
     return {f"{device}-{m:g}-{s:g}": ConstraintDistribution(mean=m, std=s) for m, s in rows}
 
 

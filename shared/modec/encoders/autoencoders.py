@@ -98,8 +98,11 @@ class FrameModel(nn.Module):
         parts (``recon`` is the term every model shares), and ``recon_code``: the reconstruction
         of the deterministic code an actor sends."""
         loss, parts = self.objective(x, step)
-        recon = reconstruction(self.reconstruct(x), x)
-        return {"val_loss": float(loss), **{k: float(v) for k, v in parts.items()}, "recon_code": float(recon)}
+        figures = {"val_loss": float(loss), **{k: float(v) for k, v in parts.items()}}
+        x_hat = self.reconstruct(x)
+        if x_hat is not None:  # a model without a decoder has no recon_code
+            figures["recon_code"] = float(reconstruction(x_hat, x))
+        return figures
 
 
 class VAE(FrameModel):
@@ -323,6 +326,7 @@ class AAE(FrameModel):
 
 class JigsawVAE(VAE):
     NAME = "jigsaw-vae"
+    orders: Tensor  # a buffer (register_buffer), declared for the type checker
 
     def __init__(self, config: EncoderConfig) -> None:
         super().__init__(config)

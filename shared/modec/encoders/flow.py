@@ -20,6 +20,8 @@ HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class MaskedLinear(nn.Linear):
+    mask: Tensor  # a buffer (register_buffer), declared for the type checker
+
     def __init__(self, n_in: int, n_out: int, mask: Tensor) -> None:
         super().__init__(n_in, n_out)
         self.register_buffer("mask", mask.float())

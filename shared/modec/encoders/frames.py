@@ -75,7 +75,8 @@ class MiningPlan:
         expert = rng.random(n) < self.expert_share
         counts = [self.per_episode] * n
         counts[-1] = self.frames - self.per_episode * (n - 1)
-        val, held = set(), 0
+        val: set[int] = set()
+        held = 0
         for e in rng.permutation(n):
             if held >= self.val_share * self.frames or len(val) == n - 1:
                 break
@@ -144,7 +145,7 @@ def _mine_job(plan: MiningPlan, episodes: list[dict]) -> dict[str, dict[str, np.
 
 def _write_shard(path: Path, arrays: dict[str, np.ndarray]) -> str:
     buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
+    np.savez(buffer, allow_pickle=True, **arrays)  # allow_pickle given (its default): no array can be taken for it
     data = buffer.getvalue()
     atomic_write(path, lambda f: f.write(data), fsync=False)
     return hashlib.sha256(data).hexdigest()

@@ -14,6 +14,7 @@ frame against 0.33, more than this CPU can train on in the time the issue allows
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -145,7 +146,7 @@ class ResNet(nn.Module):
             nn.ReLU(),
             nn.MaxPool2d(3, stride=2, padding=1),
         )
-        stages: list[nn.Module] = []
+        stages: list[BasicBlock | Bottleneck] = []
         c_in = 64
         for i, (width, count) in enumerate(zip((64, 128, 256, 512), counts, strict=True)):
             for j in range(count):
@@ -157,8 +158,9 @@ class ResNet(nn.Module):
         for module in self.modules():
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
-        for block in stages:  # each residual branch starts at zero: every block begins as the identity
-            nn.init.zeros_(block.body[-1].weight)  # (Goyal et al. 2017, arXiv 1706.02677, 5.1)
+        for stage in stages:  # each residual branch starts at zero: every block begins as the identity
+            last_norm = cast(nn.BatchNorm2d, stage.body[-1])  # a body ends in its BatchNorm2d
+            nn.init.zeros_(last_norm.weight)  # (Goyal et al. 2017, arXiv 1706.02677, 5.1)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.pool(self.stages(self.stem(x)))

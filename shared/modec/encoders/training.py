@@ -149,7 +149,8 @@ def train_encoder(
     log.info("%s: validation before training %s", name, _brief(history[0]["val"]))
     for phase in model.PHASES:
         for _ in range(model.phase_epochs(phase)):
-            epoch_started, sums, count = time.monotonic(), defaultdict(float), 0
+            epoch_started, count = time.monotonic(), 0
+            sums: defaultdict[str, float] = defaultdict(float)
             for batch in minibatches(frames.train, batch_size, rng):
                 stats = model.train_step(as_float(batch), step, phase)
                 step, count = step + 1, count + 1

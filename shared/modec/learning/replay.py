@@ -101,7 +101,8 @@ class ReplayBuffer:
         }
         arrays = {name: storage[: self.size] for name, storage in self.storage.items()}
         header_array = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        atomic_write(path, lambda file: np.savez(file, header=header_array, **arrays))
+        # allow_pickle given (its default), so no column can be taken for it
+        atomic_write(path, lambda file: np.savez(file, header=header_array, allow_pickle=True, **arrays))
 
     def load(self, path: str | os.PathLike[str]) -> None:
         """Replace this buffer's contents with a file written by ``save``.

@@ -26,6 +26,7 @@ from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from modec.errors import ConfigError
 
@@ -82,7 +83,7 @@ class ReplayLog:
                     file.truncate(last.size)
                     self.truncated_bytes = actual - last.size
                     log.warning("%s: cut %d bytes of a torn last record", last.path, self.truncated_bytes)
-        self._file = None
+        self._file: BinaryIO | None = None  # the last segment, open for appending once written to
 
     # ---------------------------------------------------------------- reading
     def _open_segment(self, path: Path, last: bool) -> None:

@@ -68,7 +68,7 @@ class GroupAdam:
             torch._foreach_add_(steps, 1)
             torch._fused_adam_(
                 params,
-                [p.grad for p in params],
+                [p.grad for p in params if p.grad is not None],  # all of them: those without one were left out
                 exp_avgs,
                 exp_avg_sqs,
                 [],

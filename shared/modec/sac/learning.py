@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -74,7 +75,8 @@ class TwinCritic(nn.Module):
     def forward(self, obs: Tensor, action: Tensor, frozen: bool = False) -> Tensor:
         """Both Q-values, shape (2, batch). ``frozen``: through detached parameters (gradients
         reach the inputs, never the critic)."""
-        weights, biases = self.weights, self.biases
+        weights: nn.ParameterList | list[Tensor] = self.weights
+        biases: nn.ParameterList | list[Tensor] = self.biases
         if frozen:
             weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
         x = torch.cat([obs, action], dim=-1).expand(2, -1, -1)
@@ -122,8 +124,8 @@ class SAC:
             {"name": "log_alpha", "params": [self.log_alpha], "lr": config.alpha_lr},
         ]
         self.optimizer = GroupAdam(groups)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.num_updates = 0
 
     @property
@@ -156,7 +158,8 @@ class SAC:
         # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
         with torch.no_grad():
             # the next step's own condition is unknown here: its row's (a mask changes slowly)
-            next_action, next_log_prob = sample_action(*self.actor(next_obs, *extra), self.generator)
+            next_mean, next_log_std = self.actor(next_obs, *extra)
+            next_action, next_log_prob = sample_action(next_mean, next_log_std, self.generator)
             next_q = torch.amin(self.critic_target(next_obs, next_action), dim=0)
             next_value = (next_q - alpha * next_log_prob).masked_fill_(terminated, 0.0)
             q_target = reward + self.config.gamma * next_value
@@ -166,7 +169,8 @@ class SAC:
 
         # Actor: maximise min Q - alpha log pi at a fresh action; the critic's parameters are
         # read detached, so this loss moves the actor only.
-        new_action, log_prob = sample_action(*self.actor(obs, *extra), self.generator)
+        mean, log_std = self.actor(obs, *extra)
+        new_action, log_prob = sample_action(mean, log_std, self.generator)
         q_new = torch.amin(self._frozen_q(obs, new_action), dim=0)
         actor_loss = (alpha * log_prob - q_new).mean()
 
@@ -189,7 +193,7 @@ class SAC:
         names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
         return dict(zip(names, stats, strict=True))
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume exactly: networks, temperature, optimisers, noise RNG."""
         return {
             "actor": self.actor.state_dict(),
@@ -201,7 +205,7 @@ class SAC:
             "num_updates": self.num_updates,
         }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what ``state_dict`` returned (possibly after a checkpoint round trip)."""
         if "optimizer" not in state:
             raise ConfigError(

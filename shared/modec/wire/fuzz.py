@@ -91,7 +91,7 @@ def _not_a_map(wire: dict[str, Any]) -> SearchStrategy[Hostile]:
 
 
 # values no field type accepts: a list holding nil is not a str, number, bytes, bool, map or array map
-UNACCEPTABLE = ([None], {"\x00": [None]}, [[], {}])
+UNACCEPTABLE: tuple[Any, ...] = ([None], {"\x00": [None]}, [[], {}])
 
 
 def _wrong_field(wire: dict[str, Any]) -> SearchStrategy[Hostile]:
@@ -306,11 +306,11 @@ def _non_finite(wire: dict[str, Any], tensors: list[FieldPath]) -> SearchStrateg
             st.tuples(st.sampled_from(arrays), st.integers(0, 2**31), st.sampled_from(NON_FINITE)).map(poisoned)
         )
     for path in tensors:
-        options.append(
-            st.tuples(st.integers(0, 2**31), st.sampled_from(NON_FINITE)).map(
-                lambda t, path=path: poisoned_tensors(wire, path, *t)
-            )
-        )
+
+        def poison(t: tuple[int, float], path: FieldPath = path) -> Hostile:
+            return poisoned_tensors(wire, path, *t)
+
+        options.append(st.tuples(st.integers(0, 2**31), st.sampled_from(NON_FINITE)).map(poison))
     return st.one_of(options)
 
 

@@ -42,7 +42,9 @@ SAFETENSORS_FLOATS = {"F16": np.float16, "F32": np.float32, "F64": np.float64}
 
 
 def poisoned_tensors(wire: dict[str, Any], path: FieldPath, index: int, value: float) -> Hostile:
-    header, body = safetensors(wire[path[0]])  # type: ignore[misc]
+    parsed = safetensors(wire[path[0]])
+    assert parsed is not None, f"{path} is not one of tensor_fields(wire)"
+    header, body = parsed
     floats = sorted(
         name
         for name, entry in header.items()
@@ -62,7 +64,7 @@ def poisoned_tensors(wire: dict[str, Any], path: FieldPath, index: int, value: f
 
 def tensor_fields(wire: dict[str, Any]) -> list[FieldPath]:
     """Top-level bytes fields that hold safetensors with at least one non-empty float tensor."""
-    found = []
+    found: list[FieldPath] = []
     for name, value in wire.items():
         parsed = safetensors(value)
         if parsed is not None and any(
@@ -78,7 +80,9 @@ def tensor_family(wire: dict[str, Any], paths: list[FieldPath]) -> SearchStrateg
 
     def one(path: FieldPath) -> SearchStrategy[Hostile]:
         data = wire[path[0]]
-        header, body = safetensors(data)  # type: ignore[misc]
+        parsed = safetensors(data)
+        assert parsed is not None, f"{path} is not one of tensor_fields(wire)"
+        header, body = parsed
         names = sorted(k for k in header if k != "__metadata__")
         name = pathname(path)
 

@@ -123,11 +123,11 @@ class WeightsApplier:
         self.rejected += candidates.count(None)
         valid = [w for w in candidates if w is not None and not self._from_the_future(w)]
         newest = max(valid, key=order, default=None)
+        if newest is None:  # valid is empty
+            return None
         for older in (w for w in valid if w is not newest):  # a burst: only the newest is worth loading
             self.superseded += 1
             log.info("dropped weights version %d: version %d came with it", older.version, newest.version)
-        if newest is None:
-            return None
         if order(newest) <= self.order:  # a late or replayed message: what runs is as new
             self.superseded += 1
             log.info("dropped weights version %d: not newer than the version %d running", newest.version, self.version)
