@@ -74,7 +74,7 @@ class ExamplePolicy:
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
 
 
-class ExampleLearner(ScheduledLearner):
+class ExampleLearner(ScheduledLearner[ExampleActor]):
     def __init__(self, env: EnvSpec, config: ExampleConfig, sac: SACConfig, seed: int) -> None:
         network = ExampleActor(env.obs_dim, env.action_dim, config.hidden)
         self.sac = SAC(network, env.obs_dim, env.action_dim, sac, seed=seed, critic=make_critic(env, sac))
@@ -90,7 +90,7 @@ class ExampleLearner(ScheduledLearner):
         self.sac.load_state_dict(state["sac"])
 
 
-class ExampleBuilder(PolicyBuilder):
+class ExampleBuilder(PolicyBuilder[ExampleConfig]):
     name = "example"
     config_class = ExampleConfig
     figures = {"sac": SAC_FIGURES}
