@@ -8,7 +8,6 @@ the environment and return the transition. It is pure enough to test without pro
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +15,7 @@ import numpy as np
 from modec.emulation.devices import DeviceProfile, LatencyBreakdown, apply_deadline
 from modec.envs import MultiTaskEnv  # or an EncodedEnv (modec.encoders.frozen), which charges its encoding
 from modec.policies import ActingPolicy
+from modec.policies.base import ExecutedColumns
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class StepRecord:
     deadline_miss: bool
     executed_fraction: float
     policy_version: int
-    executed: Mapping[str, np.ndarray]  # the policy's own columns: what it executed (mask, width, depth)
+    executed: ExecutedColumns  # the policy's own columns: what it executed (mask, width, depth)
     expert_action: np.ndarray | None = None  # the scripted expert's action for obs (None: not asked for)
     expert_acted: bool = False  # the expert's action was executed instead of the policy's
 
@@ -98,7 +98,7 @@ class Rollout:
             latency = self.device.charge(encoding, self.rng) + latency
         expert = np.asarray(self.env.expert_action(self.obs), dtype=np.float32) if self.experts else None
         expert_acted = expert is not None and self.expert_share > 0 and self.expert_rng.random() < self.expert_share
-        proposed = expert if expert_acted else decision.action
+        proposed = expert if expert is not None and expert_acted else decision.action
         action, missed = apply_deadline(proposed, self.previous_action, latency.total_ms, constraint_ms)
         task_id = self.env.task_id
         result = self.env.step(action)

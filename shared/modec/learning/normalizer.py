@@ -26,6 +26,9 @@ EPSILON = 1e-8
 class ObsNormalizer(nn.Module):
     """``(state - mean) / std`` on the first ``state_dim`` entries of an observation; the rest as it is."""
 
+    mean: Tensor
+    std: Tensor
+
     def __init__(self, state_dim: int) -> None:
         super().__init__()
         self.state_dim = state_dim
@@ -36,7 +39,7 @@ class ObsNormalizer(nn.Module):
         state = ((obs[..., : self.state_dim] - self.mean) / self.std).clamp(-CLIP, CLIP)
         return torch.cat([state, obs[..., self.state_dim :]], dim=-1)
 
-    def numpy(self, obs: np.ndarray) -> np.ndarray:
+    def normalise_one(self, obs: np.ndarray) -> np.ndarray:
         """The same for one float32 observation (the actor's batch-1 path)."""
         out = obs.copy()
         mean, std = self.mean.numpy(), self.std.numpy()

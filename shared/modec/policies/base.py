@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, Self
+from typing import Any, ClassVar, Generic, Protocol, Self, TypeVar, cast
 
 import numpy as np
 from torch import Tensor, nn
@@ -94,13 +94,17 @@ class EnvSpec:
         return cls.of_tasks(settings.tasks, settings.obs, settings.net.image_size, latent)
 
 
+ExecutedColumns = Mapping[str, np.ndarray | np.generic]
+"""What a policy executed, per policy column of its spec: an array (a mask) or a scalar (a width, a depth)."""
+
+
 @dataclass(frozen=True)
 class PolicyOutput:
     """An action, what was executed to compute it, and the executed columns of its transition."""
 
     action: np.ndarray  # float32 (action_dim,), in [-1, 1]
     trace: ExecutionTrace
-    executed: Mapping[str, np.ndarray] = field(default_factory=dict)  # the spec's policy columns
+    executed: ExecutedColumns = field(default_factory=dict)  # the spec's policy columns
 
 
 class ActingPolicy(Protocol):
@@ -114,8 +118,11 @@ class ActingPolicy(Protocol):
     """
 
     name: str
-    network: nn.Module
     units: UnitCatalog  # what its traces count, each unit with the shape of its pixel twin
+
+    @property
+    def network(self) -> nn.Module:  # read-only here, so a policy may hold a subclass of Module
+        ...
 
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
@@ -133,8 +140,11 @@ class PolicyLearner(Protocol):
     acting network and when to checkpoint (``--sac.weights-every``, ``--sac.checkpoint-every``).
     """
 
-    network: nn.Module  # the acting network, published to the actors
     schedules: tuple[Schedule, ...]
+
+    @property
+    def network(self) -> nn.Module:  # the acting network, published to the actors (read-only here: any Module)
+        ...
 
     @property
     def updates(self) -> int:
@@ -158,6 +168,10 @@ class PolicyLearner(Protocol):
         """What is being learned now, for the progress line."""
         return "train"
 
+    def normalise_observations(self, state_dim: int) -> None:
+        """Learn on observations whose first ``state_dim`` entries are normalised (``--obs-norm``)."""
+        ...
+
     def observe(self, rows: Mapping[str, Any]) -> None:
         """Rows that arrived, before any is sampled (running statistics of the observations). Default: nothing."""
 
@@ -170,7 +184,10 @@ class PolicyLearner(Protocol):
         return {}
 
 
-class PolicyBuilder:
+C = TypeVar("C", bound=PolicyConfig | None)
+
+
+class PolicyBuilder(Generic[C]):
     """Everything one policy is, behind its name (an Acme agent's builder).
 
     A policy is one folder: a subclass of this class that sets ``name``, ``config_class`` (its
@@ -179,29 +196,38 @@ class PolicyBuilder:
     :meth:`make_learner`, and registers an instance (:func:`modec.policies.register`). The
     settings ``--<name>.*`` and ``--<name>-preset`` are built from the registry, and the services
     call nothing but these methods. The hooks with defaults: :meth:`configure`, :meth:`identity`.
+
+    The builder is generic over its config type (``PolicyBuilder[DSNetConfig]``; ``PolicyBuilder[None]``
+    for a policy without settings), so ``self.config`` is that type; ``config_class`` is its class.
     """
 
     name: ClassVar[str] = ""
     config_class: ClassVar[type[PolicyConfig] | None] = None
     figures: ClassVar[Mapping[str, Mapping[str, tuple[str, str]]]] = {}  # schedule -> figure -> (plot, unit)
 
-    def __init__(
-        self, config: PolicyConfig | None = None, learning: LearningPlan | None = None, obs_norm: bool = False
-    ) -> None:
-        if config is None and self.config_class is not None:
-            config = self.config_class.preset(self.config_class.DEFAULT_PRESET)
-        self.config = config  # this policy's own settings (None: it has none)
+    def __init__(self, config: C | None = None, learning: LearningPlan | None = None, obs_norm: bool = False) -> None:
+        if config is None:
+            config = self._default_config()
+        self.config: C = config  # this policy's own settings (None: it has none)
         self.learning = learning or LearningPlan()  # --learning and --imitation.*: what its learner does
         self.obs_norm = obs_norm  # --obs-norm: the state part normalised by running statistics
+
+    @classmethod
+    def _default_config(cls) -> C:
+        """``config_class``'s default preset; None for a policy without settings of its own."""
+        default = None if cls.config_class is None else cls.config_class.preset(cls.config_class.DEFAULT_PRESET)
+        return cast(C, default)  # config_class is C's class (a ClassVar cannot name C), None when C is None
 
     def configure(self, settings: Any) -> Self:
         """This builder bound to a run's settings: the policy's own (``settings.<name>``) and how the
         run learns (``settings.learning``, ``settings.imitation``)."""
-        own = getattr(settings, self.name, None) if self.config_class is not None else None
-        if own is not None and not isinstance(own, self.config_class):  # type: ignore[arg-type]
-            raise ConfigError(f"{self.name}: settings of type {type(own).__name__}, need {self.config_class.__name__}")
+        config_class = self.config_class
+        own = getattr(settings, self.name, None) if config_class is not None else None
+        if own is not None and config_class is not None and not isinstance(own, config_class):
+            raise ConfigError(f"{self.name}: settings of type {type(own).__name__}, need {config_class.__name__}")
         obs_norm = bool(getattr(settings, "obs_norm", False))
-        return type(self)(own if own is not None else self.config, LearningPlan.of(settings), obs_norm)
+        config = cast(C, own) if own is not None else self.config  # own is a config_class, i.e. a C
+        return type(self)(config, LearningPlan.of(settings), obs_norm)
 
     def build_policy(self, env: EnvSpec, net: ModularNetConfig, device: str = "orin", seed: int = 0) -> ActingPolicy:
         """What the services run: :meth:`make_policy`, seeing its observations through the
@@ -219,7 +245,7 @@ class PolicyBuilder:
         observations when the run normalises them (their ``obs_norm`` joins the acting network)."""
         learner = self.make_learner(env, net, sac, seed)
         if self.obs_norm:
-            learner.normalise_observations(_normalised_dim(env))  # type: ignore[attr-defined]
+            learner.normalise_observations(_normalised_dim(env))
         return learner
 
     def identity(self) -> dict[str, Any]:

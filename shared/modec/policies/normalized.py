@@ -23,7 +23,7 @@ class NormalizedPolicy:
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
-        return self.policy.act(self.normalizer.numpy(obs), constraint_ms, deterministic, mean_action)
+        return self.policy.act(self.normalizer.normalise_one(obs), constraint_ms, deterministic, mean_action)
 
     def smallest_units(self) -> Mapping[str, Mapping[str, int]]:
         return self.policy.smallest_units()

@@ -31,7 +31,7 @@ SAC_FIGURES: dict[str, tuple[str, str]] = {
     "alpha": ("temperature", "alpha"),
     "alpha_loss": ("temperature loss", "-alpha*[log pi + target]"),
     "bc_loss": ("behaviour cloning loss", "squared distance to the expert's action"),
-    "bc_weight": ("behaviour cloning weight", "x (1 + mean |Q|)"),
+    "bc_weight": ("behaviour cloning weight", "times 1 + mean |Q|"),
 }
 """What a SAC schedule reports per update, for telemetry and the dashboard."""
 
@@ -117,7 +117,7 @@ class ActingUpdate:
             self.regression.load_state_dict(state["regression"])
 
 
-class SACLearner(ScheduledLearner):
+class SACLearner(ScheduledLearner[nn.Module]):
     """The acting network alone, by SAC (``sac``, ``sac-bc``) or DAgger's regression, at the
     schedule's rate (``--sac.replay-ratio``, or ``--imitation.ratio`` under DAgger)."""
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -79,8 +80,10 @@ class TwinCritic(nn.Module):
     def forward(self, obs: Tensor, action: Tensor, frozen: bool = False) -> Tensor:
         """Both Q-values, shape (2, batch). ``frozen``: through detached parameters (gradients
         reach the inputs, never the critic)."""
-        weights, biases = self.weights, self.biases
-        gains, shifts = list(self.norm_gains), list(self.norm_shifts)
+        weights: nn.ParameterList | list[Tensor] = self.weights
+        biases: nn.ParameterList | list[Tensor] = self.biases
+        gains: list[Tensor] = list(self.norm_gains)
+        shifts: list[Tensor] = list(self.norm_shifts)
         if frozen:
             weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
             gains, shifts = [g.detach() for g in gains], [s.detach() for s in shifts]
@@ -137,8 +140,8 @@ class SAC:
             {"name": "log_alpha", "params": [self.log_alpha], "lr": config.alpha_lr},
         ]
         self.optimizer = GroupAdam(groups)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.num_updates = 0
 
     @property
@@ -176,7 +179,8 @@ class SAC:
         # Critic: regress both Qs on r + gamma * (min target Q - alpha log pi) at a fresh action.
         with torch.no_grad():
             # the next step's own condition is unknown here: its row's (a mask changes slowly)
-            next_action, next_log_prob = sample_action(*self.actor(next_obs, *extra), self.generator)
+            next_mean, next_log_std = self.actor(next_obs, *extra)
+            next_action, next_log_prob = sample_action(next_mean, next_log_std, self.generator)
             next_q = torch.amin(self.critic_target(next_obs, next_action), dim=0)
             next_value = (next_q - alpha * next_log_prob).masked_fill_(terminated, 0.0)
             q_target = reward + self.config.gamma * next_value
@@ -226,7 +230,7 @@ class SAC:
         names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", "bc_loss")
         return dict(zip(names, stats, strict=False))
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume exactly: networks, temperature, optimisers, noise RNG."""
         return {
             "actor": self.actor.state_dict(),
@@ -238,7 +242,7 @@ class SAC:
             "num_updates": self.num_updates,
         }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what ``state_dict`` returned (possibly after a checkpoint round trip)."""
         if "optimizer" not in state:
             raise ConfigError(

@@ -575,5 +575,5 @@ def test_the_experts_label_travels_with_every_row_into_the_learners_replay() -> 
     assert np.array_equal(replay["expert_action"], columns["expert_action"])
     assert np.array_equal(replay["expert_acted"], columns["expert_acted"])
     assert ingest.received_by_task == {
-        str(k): int(v) for k, v in zip(*np.unique(columns["task_id"], return_counts=True))
+        str(k): int(v) for k, v in zip(*np.unique(columns["task_id"], return_counts=True), strict=True)
     }

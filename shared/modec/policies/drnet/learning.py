@@ -67,7 +67,7 @@ ROUTER_FIGURES: dict[str, tuple[str, str]] = {
 FIGURES = {"drnet": {**SAC_FIGURES, **ROUTER_FIGURES}, "adapter": LATENCY_FIGURES}
 
 
-class DRNetLearner(ScheduledLearner):
+class DRNetLearner(ScheduledLearner[DRNetNetwork]):
     """All of DRNet's training, behind the PolicyLearner interface."""
 
     def __init__(
@@ -93,8 +93,8 @@ class DRNetLearner(ScheduledLearner):
         self.actor_optimizer = torch.optim.Adam(actor, lr=sac.actor_lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=sac.critic_lr, fused=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=sac.alpha_lr, fused=True)
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._critic_params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.fitter = BranchLatencyFitter(
             self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
         )
@@ -158,9 +158,10 @@ class DRNetLearner(ScheduledLearner):
         scale = 1 + q_new.detach().abs().mean()  # in the actor loss's own units, as the values grow
         actor_loss = (alpha * log_prob - q_new).mean() + scale * usage_loss
         weight = self.learning.sac_bc_weight(self.done("drnet") / self.schedules[0].ratio)
-        bc = bc_loss(mean, minibatch["expert_action"]) if weight > 0 else None
-        if bc is not None:
-            actor_loss = actor_loss + weight * scale * bc
+        bc_term: Tensor | None = None
+        if weight > 0:
+            bc_term = bc_loss(mean, minibatch["expert_action"])
+            actor_loss = actor_loss + weight * scale * bc_term
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
@@ -180,8 +181,8 @@ class DRNetLearner(ScheduledLearner):
             ).tolist()
         names = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", *ROUTER_FIGURES)
         figures = dict(zip(names, stats, strict=True))
-        if bc is not None:
-            figures.update(bc_loss=bc.item(), bc_weight=weight)
+        if bc_term is not None:
+            figures.update(bc_loss=bc_term.item(), bc_weight=weight)
         return figures
 
     def _gates(self, executed: Tensor) -> tuple[Tensor, Tensor]:
