@@ -9,6 +9,10 @@ Seeding (measured on metaworld 3.1.1, see the tests): the raw env ignores ``rese
 ``np.random.seed(s)`` (restoring the global state afterwards) and picks one of them, with
 replacement, at every reset from the env's own generator, also seeded with ``s``. So the goal
 sequence over episodes is a pure function of ``s``.
+
+Evaluation chooses its goals instead (:func:`sample_goals`, ``MultiTaskEnv(goals=...)``): for each
+task, distinct indices into those 50 variations, drawn by the run's seed and the evaluation seed,
+on an env whose Meta-World seeds (:func:`eval_env_seed`) no training actor uses.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,14 +32,20 @@ import numpy as np
 from modec.errors import ConfigError, ModecError
 
 __all__ = [
+    "EVAL_SEED_BASE",
     "MT10",
     "MT50",
+    "N_VARIATIONS",
     "SEED_TASKS",
     "STATE_DIM",
+    "TRAINING_EVAL_SEED",
+    "Goal",
     "MultiTaskEnv",
     "StepResult",
     "assign_tasks",
+    "eval_env_seed",
     "resolve_tasks",
+    "sample_goals",
 ]
 
 logger = logging.getLogger(__name__)
@@ -143,6 +153,89 @@ def task_seed(seed: int, task_id: int) -> int:
     return int(np.random.SeedSequence([seed, task_id]).generate_state(1, np.uint32)[0])
 
 
+# --- evaluation goals --------------------------------------------------------------------------
+
+N_VARIATIONS = 50
+"""Task variations (goals) Meta-World's MT1 draws per task (``metaworld._N_GOALS``)."""
+
+EVAL_SEEDS_PER_RUN = 1 << 20
+"""Evaluation seeds of one run: 0 to 2**20 - 1 (``modec eval --seeds N`` uses 0 to N - 1)."""
+
+TRAINING_EVAL_SEED = EVAL_SEEDS_PER_RUN - 1
+"""The evaluation seed of the evaluator during training: the last one, which ``modec eval`` never
+reaches, so the goals the best checkpoint is chosen on are not the ones it is then evaluated on."""
+
+EVAL_SEED_BASE = 1 << 40
+"""Every evaluation env's seed is at least this. A training actor's env seed is ``seed x 1000 +
+actor_index`` (``services.actor.service``), below 2**40 for every run seed under 10**9, so no
+training actor's env (and so none of its Meta-World seeds, :func:`task_seed` of it) is an
+evaluation one's."""
+
+
+def eval_env_seed(run_seed: int, eval_seed: int) -> int:
+    """The ``MultiTaskEnv`` seed of evaluation seed ``eval_seed`` of the run seeded ``run_seed``.
+
+    ``EVAL_SEED_BASE + run_seed x 2**20 + eval_seed``: one per (run seed, evaluation seed), each
+    apart from every training actor's (see :data:`EVAL_SEED_BASE`). Through :func:`task_seed` it
+    fixes each task's 50 variations, among which :func:`sample_goals` picks.
+    """
+    for name, value in (("run_seed", run_seed), ("eval_seed", eval_seed)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+            raise ConfigError(f"{name} must be a non-negative int, got {value!r}")
+    if eval_seed >= EVAL_SEEDS_PER_RUN:
+        raise ConfigError(f"eval_seed must be below {EVAL_SEEDS_PER_RUN}, got {eval_seed}")
+    return EVAL_SEED_BASE + int(run_seed) * EVAL_SEEDS_PER_RUN + int(eval_seed)
+
+
+def sample_goals(run_seed: int, eval_seed: int, task_ids: Sequence[int], n: int) -> dict[int, tuple[int, ...]]:
+    """``n`` distinct variation indices (of ``0 .. 49``) for every task id, the goals an evaluation runs.
+
+    A pure function: each task's indices come from a numpy Generator seeded by ``(run_seed,
+    eval_seed, task_id)``, so one seed gives the same goals every time, and two evaluation seeds,
+    or two runs, give different ones. Raises :class:`ConfigError` unless ``1 <= n <= 50``.
+    """
+    eval_env_seed(run_seed, eval_seed)  # the same checks
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= N_VARIATIONS:
+        raise ConfigError(f"goals per task must be an int in [1, {N_VARIATIONS}], got {n!r}")
+    goals = {}
+    for task_id in task_ids:
+        rng = np.random.default_rng([int(run_seed), int(eval_seed), int(task_id)])
+        goals[int(task_id)] = tuple(int(i) for i in rng.choice(N_VARIATIONS, size=int(n), replace=False))
+    return goals
+
+
+@dataclass(frozen=True, slots=True)
+class Goal:
+    """The current episode's task variation: its index (None when Meta-World chose it at random),
+    its goal position (``env.unwrapped._target_pos``, the state's last three numbers) and the whole
+    variation vector Meta-World set (``_last_rand_vec``: object and goal positions; a few tasks,
+    e.g. hammer-v3, vary only the object)."""
+
+    task_id: int
+    task: str
+    variation: int | None
+    position: tuple[float, ...]
+    rand_vec: tuple[float, ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "variation": self.variation,
+            "goal": [round(v, 6) for v in self.position],
+            "rand_vec": [round(v, 6) for v in self.rand_vec],
+        }
+
+
+def _task_select(env: Any) -> Any:
+    """Meta-World's ``RandomTaskSelectWrapper`` inside ``env`` (the one holding ``tasks``)."""
+    inner = env
+    while not hasattr(inner, "toggle_sample_tasks_on_reset"):
+        if not hasattr(inner, "env"):
+            raise ModecError(f"{env} holds no Meta-World task-select wrapper")
+        inner = inner.env
+    return inner
+
+
 @dataclass(frozen=True, slots=True)
 class StepResult:
     """One environment step. ``next_obs`` is float32 ``(obs_dim,)`` and finite."""
@@ -165,6 +258,13 @@ class MultiTaskEnv:
     0.7 s each) and seeded with :func:`task_seed` ``(seed, task_id)``: two instances with equal
     arguments give identical observations and rewards for identical actions, and each task's
     goal position varies from episode to episode. Not thread-safe.
+
+    ``goals`` (task id -> variation indices, e.g. from :func:`sample_goals`) fixes the goals of
+    those tasks instead: the task's n-th episode runs variation ``goals[task][n % len]`` (Meta-World's
+    random choice is switched off for it; the variation is set with Meta-World's own
+    ``set_task``, from the env's local task list). :attr:`goal` says what the current episode runs.
+    ``end_on_success`` ends an episode (``terminated``) at its first successful step, for
+    evaluation, where success is "at any step".
     """
 
     def __init__(
@@ -175,6 +275,8 @@ class MultiTaskEnv:
         max_episode_steps: int = META_WORLD_MAX_STEPS,
         obs: str = "state",
         image_size: int = 64,
+        goals: Mapping[int, Sequence[int]] | None = None,
+        end_on_success: bool = False,
     ) -> None:
         """Validate the settings (raising :class:`ConfigError`); builds no simulator yet.
 
@@ -182,7 +284,8 @@ class MultiTaskEnv:
         a uint8 vector of the 3 x S x S frame (channel first, the right way up) and the task one-hot.
 
         ``max_episode_steps`` must be in ``[1, 500]``: Meta-World's raw env refuses to step past
-        its own 500-step limit. ``seed`` must be a non-negative int.
+        its own 500-step limit. ``seed`` must be a non-negative int. ``goals`` may name only ids of
+        ``task_ids``, each with a non-empty list of indices in ``[0, 50)``.
         """
         names = tuple(task_names)
         known = _metaworld_lists()["MT50"]
@@ -208,6 +311,17 @@ class MultiTaskEnv:
             raise ConfigError(
                 f"max_episode_steps must be an int in [1, {META_WORLD_MAX_STEPS}], got {max_episode_steps!r}"
             )
+        schedule = {int(t): tuple(int(i) for i in v) for t, v in (goals or {}).items()}
+        for task_id, indices in schedule.items():
+            if task_id not in ids or not indices or any(not 0 <= i < N_VARIATIONS for i in indices):
+                raise ConfigError(
+                    f"goals: task {task_id} must be one of task_ids {ids} with variation indices in "
+                    f"[0, {N_VARIATIONS}), got {indices}"
+                )
+        self.goals: dict[int, tuple[int, ...]] = schedule
+        self._goal_resets = dict.fromkeys(schedule, 0)  # episodes started per scheduled task
+        self._variation: int | None = None
+        self.end_on_success = bool(end_on_success)
         self.task_names: tuple[str, ...] = names
         self.task_ids: tuple[int, ...] = ids
         self.seed = int(seed)
@@ -264,6 +378,8 @@ class MultiTaskEnv:
             env = gym.make("Meta-World/MT1", env_name=name, seed=seed, disable_env_checker=True, **render)
             if self.pixels:
                 self._fast_rendering(env)
+            if task_id in self.goals:
+                _task_select(env).toggle_sample_tasks_on_reset(False)
             self._envs[task_id] = env
             logger.debug(
                 "built %s (task id %d, seed %d) in %.2f s",
@@ -308,17 +424,46 @@ class MultiTaskEnv:
         if self._closed:
             raise ModecError("MultiTaskEnv is closed")
         self._slot = (self._slot + 1) % len(self.task_ids)
-        state, _ = self._env(self.task_id).reset()
+        env = self._env(self.task_id)
+        self._variation = None
+        schedule = self.goals.get(self.task_id)
+        if schedule is not None:
+            self._variation = schedule[self._goal_resets[self.task_id] % len(schedule)]
+            self._goal_resets[self.task_id] += 1
+            env.unwrapped.set_task(_task_select(env).tasks[self._variation])  # local Task objects only
+        state, _ = env.reset()
         self._steps = 0
         self._done = False
         return self._observe(state)
+
+    def rewind(self) -> None:
+        """Start over as a fresh env would: the next :meth:`reset` runs ``task_ids[0]`` again, each
+        task's goal schedule from its first goal. Meta-World's reset is deterministic given the
+        variation (measured on every seed10 task: the same actions give the same observations, bit for
+        bit), so an evaluation can rerun its goals without rebuilding the simulators."""
+        self._slot = -1
+        self._goal_resets = dict.fromkeys(self.goals, 0)
+        self._done = True
+
+    @property
+    def goal(self) -> Goal:
+        """The current episode's variation and goal position; needs a prior :meth:`reset`."""
+        raw = self._envs[self.task_id].unwrapped
+        return Goal(
+            task_id=self.task_id,
+            task=self.task_name,
+            variation=self._variation,
+            position=tuple(float(v) for v in np.asarray(raw._target_pos, dtype=np.float64)),
+            rand_vec=tuple(float(v) for v in np.asarray(raw._last_rand_vec, dtype=np.float64)),
+        )
 
     def step(self, action: np.ndarray) -> StepResult:
         """Apply ``action`` (shape (4,), clipped to [-1, 1]; must be finite) to the current task.
 
         ``truncated`` is True once the episode has ``max_episode_steps`` steps or the env says
-        so; ``terminated`` is Meta-World's (always False: it never ends on success). After either
-        is True the next call must be :meth:`reset`, or :class:`ModecError` is raised.
+        so; ``terminated`` is Meta-World's (always False: it never ends on success), or, with
+        ``end_on_success``, True at the first successful step. After either is True the next call
+        must be :meth:`reset`, or :class:`ModecError` is raised.
         """
         if self._done:
             raise ModecError("no running episode: call reset() first (or after it ended)")
@@ -327,8 +472,9 @@ class MultiTaskEnv:
             raise ModecError(f"action must be finite with shape ({ACTION_DIM},), got {action!r}")
         state, reward, terminated, truncated, info = self._envs[self.task_id].step(np.clip(act, -1.0, 1.0))
         self._steps += 1
+        success = float(info.get("success", 0.0)) == 1.0
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
-        terminated = bool(terminated)
+        terminated = bool(terminated) or (self.end_on_success and success)
         self._done = terminated or truncated
         reward = float(reward)
         if not math.isfinite(reward):
@@ -338,7 +484,7 @@ class MultiTaskEnv:
             reward=reward,
             terminated=terminated,
             truncated=truncated,
-            success=float(info.get("success", 0.0)) == 1.0,
+            success=success,
         )
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray:

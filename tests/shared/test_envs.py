@@ -9,13 +9,19 @@ import numpy as np
 import pytest
 
 from modec.envs import (
+    EVAL_SEED_BASE,
     MT10,
     MT50,
+    N_VARIATIONS,
     SEED_TASKS,
+    TRAINING_EVAL_SEED,
     MultiTaskEnv,
     StepResult,
     assign_tasks,
+    eval_env_seed,
     resolve_tasks,
+    sample_goals,
+    task_seed,
 )
 from modec.errors import ConfigError, ModecError
 
@@ -210,3 +216,86 @@ def test_expert_solves_reach() -> None:
                 break
             obs = step.next_obs
         assert step.success
+
+
+# --- evaluation goals --------------------------------------------------------------------------
+
+
+def test_the_goal_sampler_gives_distinct_goals_by_seed() -> None:
+    ids = list(range(10))
+    goals = sample_goals(run_seed=3, eval_seed=0, task_ids=ids, n=10)
+    assert list(goals) == ids
+    for indices in goals.values():
+        assert len(indices) == len(set(indices)) == 10 and all(0 <= i < N_VARIATIONS for i in indices)
+    assert sample_goals(3, 0, ids, 10) == goals  # one seed: the same goals
+    assert sample_goals(3, 1, ids, 10) != goals  # another evaluation seed: others
+    assert sample_goals(4, 0, ids, 10) != goals  # another run: others
+    assert len({goals[t] for t in ids}) == 10  # tasks are drawn apart too
+    assert sorted(sample_goals(3, 0, [2], 50)[2]) == list(range(50))  # at most all 50, each once
+    for bad in (0, 51):
+        with pytest.raises(ConfigError, match="goals per task"):
+            sample_goals(3, 0, ids, bad)
+    with pytest.raises(ConfigError, match="eval_seed"):
+        sample_goals(3, -1, ids, 3)
+
+
+def test_evaluation_env_seeds_are_apart_from_every_training_actors() -> None:
+    assert eval_env_seed(0, 0) == EVAL_SEED_BASE and eval_env_seed(0, 1) == EVAL_SEED_BASE + 1
+    seeds = {eval_env_seed(run, e) for run in range(3) for e in (0, 1, 2, TRAINING_EVAL_SEED)}
+    assert len(seeds) == 12  # one per (run seed, evaluation seed)
+    # training actors seed their env with seed x 1000 + actor index: below the base for any run seed < 10**9
+    assert (10**9 - 1) * 1000 + 999 < EVAL_SEED_BASE <= min(seeds)
+    with pytest.raises(ConfigError):
+        eval_env_seed(0, TRAINING_EVAL_SEED + 1)
+
+
+def test_the_env_runs_the_chosen_variation_in_order() -> None:
+    """Each episode's goal is the scheduled variation of Meta-World's own 50, read back from the env."""
+    import pickle
+
+    import gymnasium as gym
+
+    seed = eval_env_seed(1, 0)
+    schedule = {REACH: (7, 42, 7)}
+    # the task list of the same Meta-World seed, built apart (Task objects are local: unpickling them is safe)
+    reference = gym.make("Meta-World/MT1", env_name="reach-v3", seed=task_seed(seed, REACH), disable_env_checker=True)
+    inner = reference
+    while not hasattr(inner, "tasks"):
+        inner = inner.env
+    rand_vecs = {i: pickle.loads(inner.tasks[i].data)["rand_vec"] for i in (7, 42)}
+    reference.close()
+    assert not np.allclose(rand_vecs[7], rand_vecs[42])
+    with MultiTaskEnv(SEED_TASKS, (REACH, HANDLE_PRESS), seed=seed, goals=schedule, max_episode_steps=5) as env:
+        seen = []
+        for _ in range(6):
+            obs = env.reset()
+            goal = env.goal
+            np.testing.assert_allclose(goal.position, obs[GOAL], atol=1e-6)  # the state carries the goal
+            if env.task_id == REACH:
+                np.testing.assert_allclose(goal.rand_vec, rand_vecs[goal.variation])
+                np.testing.assert_allclose(goal.position, rand_vecs[goal.variation][3:])  # reach: [hand, goal]
+                seen.append(goal.variation)
+            else:
+                assert goal.variation is None  # not scheduled: Meta-World's own random choice
+        assert seen == [7, 42, 7]  # in order, wrapping
+        first = env.goal.as_dict()
+        assert set(first) == {"task", "variation", "goal", "rand_vec"} and len(first["goal"]) == 3
+        env.rewind()  # as a fresh env: the first task's first goal again
+        env.reset()
+        assert env.task_id == REACH and env.goal.variation == 7
+    with pytest.raises(ConfigError, match="goals"):
+        MultiTaskEnv(SEED_TASKS, (REACH,), seed=0, goals={HANDLE_PRESS: (1,)})
+    with pytest.raises(ConfigError, match="goals"):
+        MultiTaskEnv(SEED_TASKS, (REACH,), seed=0, goals={REACH: (50,)})
+
+
+def test_an_evaluation_episode_can_end_at_its_first_success() -> None:
+    with MultiTaskEnv(SEED_TASKS, (REACH,), seed=eval_env_seed(0, 0), goals={REACH: (3,)}, end_on_success=True) as env:
+        obs, steps = env.reset(), 0
+        while True:
+            step = env.step(env.expert_action(obs))
+            steps += 1
+            if step.terminated or step.truncated:
+                break
+            obs = step.next_obs
+        assert step.success and step.terminated and steps < env.max_episode_steps
