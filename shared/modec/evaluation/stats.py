@@ -1,0 +1,131 @@
+"""The uncertainty of a success figure: a 95% interval and the number of episodes behind it.
+
+- one cell (a proportion of episodes): the Wilson score interval
+  (``statsmodels.stats.proportion.proportion_confint(method="wilson")``), which stays inside [0, 1]
+  and is not empty at 0 or n successes;
+- a mean over cells within a run: a stratified bootstrap, the cells the strata and each cell's
+  episodes the resampled units (``rliable``'s ``StratifiedIndependentBootstrap``, so cells may hold
+  different numbers of episodes);
+- a mean over runs (several training runs of one policy): a stratified bootstrap, the runs the
+  resampled units within each cell (``rliable``'s ``StratifiedBootstrap`` on runs x cells).
+
+Bootstraps take the percentile interval of ``BOOTSTRAP_REPS`` resamples. rliable draws its indices from
+numpy's global generator whatever ``random_state`` it is given, so it runs seeded by
+``BOOTSTRAP_SEED`` with the global state put back afterwards: the same inputs give the same
+interval, and a report is reproducible. When every resample gives the same mean (every episode
+failed or every one succeeded, or one run alone) the interval is that mean alone: the cells' Wilson
+intervals say more then. rliable, arch and statsmodels take seconds to import, so they are imported on first use.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+CONFIDENCE = 0.95
+BOOTSTRAP_REPS = 2000
+BOOTSTRAP_SEED = 0
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A success figure: its point value, its 95% interval and what it rests on (``n``: episodes,
+    or runs for a mean over runs)."""
+
+    value: float
+    lo: float
+    hi: float
+    n: int
+
+    def as_dict(self, prefix: str = "success", count: str = "episodes") -> dict[str, Any]:
+        return {
+            prefix: round(self.value, 4),
+            f"{prefix}_lo": round(self.lo, 4),
+            f"{prefix}_hi": round(self.hi, 4),
+            count: self.n,
+        }
+
+    def text(self) -> str:
+        """``"70.0% [39.7, 89.2] (10)"``: percent, interval, n."""
+        return f"{100 * self.value:.1f}% [{100 * self.lo:.1f}, {100 * self.hi:.1f}] ({self.n})"
+
+
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """The 95% Wilson score interval of ``successes`` of ``n``; (0, 1) for no episode at all."""
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n], got {successes} of {n}")
+    if n == 0:
+        return 0.0, 1.0
+    from statsmodels.stats.proportion import proportion_confint
+
+    lo, hi = proportion_confint(successes, n, alpha=1 - CONFIDENCE, method="wilson")
+    return float(max(lo, 0.0)), float(min(hi, 1.0))
+
+
+def proportion(outcomes: Sequence[bool | int | float]) -> Estimate:
+    """The share of successful episodes of one cell, with its Wilson interval."""
+    n, k = len(outcomes), int(sum(bool(o) for o in outcomes))
+    lo, hi = wilson(k, n)
+    return Estimate(k / n if n else 0.0, lo, hi, n)
+
+
+def _bootstrap(scores: Any, func: Any, reps: int, seed: int) -> tuple[float, float, float]:
+    from rliable import library as rly
+
+    state = np.random.get_state()
+    np.random.seed(seed)  # rliable's resampling indices come from the global generator
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch's notice about random_state, not passed here
+            points, intervals = rly.get_interval_estimates(
+                {"x": scores}, func, reps=reps, confidence_interval_size=CONFIDENCE
+            )
+    finally:
+        np.random.set_state(state)
+    lo, hi = np.asarray(intervals["x"], dtype=np.float64).reshape(2)
+    return float(np.asarray(points["x"]).reshape(-1)[0]), float(lo), float(hi)
+
+
+def mean_over_cells(
+    cells: Sequence[Sequence[bool | int | float]], reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
+) -> Estimate:
+    """The mean over cells of each cell's success, with a bootstrap interval that resamples each
+    cell's episodes within that cell. ``n`` is the episodes in all."""
+    arrays = [np.asarray(c, dtype=np.float64).reshape(-1, 1) for c in cells]
+    if not arrays or any(len(a) == 0 for a in arrays):
+        raise ValueError("every cell needs at least one episode")
+
+    def mean_of_means(*resampled: np.ndarray) -> np.ndarray:
+        return np.array([np.mean([r.mean() for r in resampled])])
+
+    if len(arrays) == 1:  # rliable's independent bootstrap wants two or more; one cell is one stratum
+        value, lo, hi = _bootstrap(arrays[0], lambda x: np.array([x.mean()]), reps, seed)
+    else:
+        value, lo, hi = _bootstrap(arrays, mean_of_means, reps, seed)
+    return Estimate(value, min(lo, value), max(hi, value), sum(len(a) for a in arrays))
+
+
+def mean_over_runs(scores: Any, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> Estimate:
+    """The mean over runs and cells of ``scores`` (runs x cells: each run's success in each cell),
+    with a bootstrap interval that resamples runs within each cell. ``n`` is the runs."""
+    matrix = np.asarray(scores, dtype=np.float64)
+    if matrix.ndim != 2 or matrix.shape[0] == 0 or matrix.shape[1] == 0:
+        raise ValueError(f"scores must be runs x cells with at least one of each, got shape {matrix.shape}")
+    value, lo, hi = _bootstrap(matrix, lambda x: np.array([x.mean()]), reps, seed)
+    return Estimate(value, min(lo, value), max(hi, value), matrix.shape[0])
+
+
+__all__ = [
+    "BOOTSTRAP_REPS",
+    "BOOTSTRAP_SEED",
+    "CONFIDENCE",
+    "Estimate",
+    "mean_over_cells",
+    "mean_over_runs",
+    "proportion",
+    "wilson",
+]
