@@ -2,7 +2,8 @@
 
 Every ``every`` env steps received the learner snapshots its acting weights and asks the
 evaluator to run them (the weights travel with the request, so what is evaluated is exactly
-what was snapshotted); a report keeps the curve and says whether that version is the best so far
+what was snapshotted); a report keeps the curve (each point: success rate with its number of
+episodes and 95% Wilson interval, return, misses) and says whether that version is the best so far
 (success rate first, mean return to break ties). The best version's snapshot is what the learner
 writes to ``learner/best/``.
 
@@ -78,6 +79,8 @@ class TrainingEvaluation:
             "env_steps": report.env_steps,
             "episodes": report.episodes,
             "success_rate": round(report.success_rate, 4),
+            "success_lo": round(report.success_lo, 4),  # its 95% Wilson interval over the episodes
+            "success_hi": round(report.success_hi, 4),
             "mean_return": round(report.mean_return, 3),
             "miss_rate": round(report.miss_rate, 4),
         }

@@ -250,8 +250,18 @@ class EvalReport(Message):
     env_steps: int = Field(ge=0, le=MAX_COUNT)
     episodes: int = Field(ge=1)
     success_rate: float = Field(ge=0, le=1)
+    success_lo: float = Field(default=0.0, ge=0, le=1, description="95% Wilson interval of success_rate, low end")
+    success_hi: float = Field(default=1.0, ge=0, le=1, description="its high end (0 to 1: not known)")
     mean_return: float = Field(allow_inf_nan=False)
     miss_rate: float = Field(ge=0, le=1)
+
+    @model_validator(mode="after")
+    def _interval_holds_the_rate(self) -> EvalReport:
+        if not self.success_lo <= self.success_rate <= self.success_hi:
+            raise ValueError(
+                f"success interval [{self.success_lo}, {self.success_hi}] must hold success_rate {self.success_rate}"
+            )
+        return self
 
 
 # ---------------------------------------------------------------------- continual learning from demonstration

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from modec.learning.eval_requests import TrainingEvaluation
 from modec.wire.models import EvalReport
 
@@ -9,8 +11,22 @@ from modec.wire.models import EvalReport
 def report(version: int, success: float, ret: float, started_at: float = 1.0) -> EvalReport:
     return EvalReport(
         learner_started_at=started_at, version=version, env_steps=version * 100, episodes=5,
-        success_rate=success, mean_return=ret, miss_rate=0.01,
+        success_rate=success, success_lo=max(0.0, success - 0.2), success_hi=min(1.0, success + 0.3),
+        mean_return=ret, miss_rate=0.01,
     )  # fmt: skip
+
+
+def test_each_point_of_the_curve_carries_its_episodes_and_interval() -> None:
+    evaluation = TrainingEvaluation(every=100, learner_started_at=1.0)
+    evaluation.request(1, 100, b"w1" * 4)
+    evaluation.take(report(1, 0.4, 3.0))
+    (point,) = evaluation.curve
+    assert point == {
+        "version": 1, "env_steps": 100, "episodes": 5, "success_rate": 0.4, "success_lo": 0.2, "success_hi": 0.7,
+        "mean_return": 3.0, "miss_rate": 0.01,
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="must hold success_rate"):  # an interval that misses its own rate
+        EvalReport(**{**report(1, 0.4, 3.0).model_dump(), "success_lo": 0.5})
 
 
 def test_requests_come_every_n_steps_and_carry_the_snapshot() -> None:
