@@ -1,14 +1,24 @@
-"""An evaluation actor: one emulated device running deterministic episodes over grid cells.
+"""Evaluation actors: ``modec eval``'s, one emulated device over grid cells, and the evaluator of
+a training run. Both run deterministic episodes (the mean action, no learning) on chosen goals.
 
-It fetches a run's weights over Zenoh as a training actor does (``modec eval`` serves them),
-then for every cell (a constraint spec and a seed) takes constraints from the budget service
-under the cell's own stream id, runs ``episodes`` episodes with the mean action and no learning,
-and reports what each cell recorded in its summary part.
+Goals: for evaluation seed ``e`` of a run seeded ``s``, every task runs the variations
+``modec.envs.sample_goals(s, e, tasks, goals)`` of the env seeded ``modec.envs.eval_env_seed(s, e)``
+(apart from every training actor's), visiting the tasks round-robin (each task's first goal, then
+each one's second, ...); an episode stops at its first success. ``modec eval``'s cells use
+evaluation seeds 0, 1, ...; the evaluator during training uses ``TRAINING_EVAL_SEED``, so the
+goals the best checkpoint is picked on are not those ``modec eval`` scores it on.
+
+The evaluation actor fetches a run's weights over Zenoh as a training actor does (``modec eval``
+serves them), then for every cell (a constraint spec and an evaluation seed) takes constraints
+from the budget service under the cell's own stream id, runs goals x tasks episodes and reports
+what each cell recorded (every episode's task, variation, goal position, success and steps) in its
+summary part.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 
@@ -20,8 +30,9 @@ from modec.acting.budget_client import BudgetClient
 from modec.acting.rollout import Rollout, full_latency_ms
 from modec.emulation.devices import COMPONENTS, get_profile
 from modec.encoders.frozen import encoding_ms, observation_env
-from modec.envs import MultiTaskEnv, resolve_tasks
+from modec.envs import N_VARIATIONS, TRAINING_EVAL_SEED, MultiTaskEnv, eval_env_seed, resolve_tasks, sample_goals
 from modec.errors import ConfigError, TransportError
+from modec.evaluation.stats import wilson
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import Telemetry
 from modec.settings import TrainingEvalGroup
@@ -34,27 +45,20 @@ from services.actor.settings import ActorSettings
 
 log = logging.getLogger(__name__)
 
-EVAL_SEED_OFFSET = 10_000
-"""Evaluation environments are seeded apart from every training actor's (seed x 1000 + index)."""
 
-
-def visit_order(task_ids: list[int], seed: int, episodes: int) -> list[int]:
-    """The task ids one seed's episodes visit, round-robin from a start that moves with the seed:
-    seed s starts ``s x episodes`` tasks on, so seeds with fewer episodes than tasks cover
-    different tasks instead of the first few each time."""
-    start = (seed * episodes) % len(task_ids)
-    return [*task_ids[start:], *task_ids[:start]]
-
-
-def evaluation_env(settings: ActorSettings, task_ids: list[int], seed: int) -> MultiTaskEnv:
-    """An env of the run's tasks (their one-hot) visiting ``task_ids``, every simulator built now."""
+def evaluation_env(settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int) -> MultiTaskEnv:
+    """The env of evaluation seed ``eval_seed`` of the run (``settings.seed``): the run's tasks
+    (their one-hot) visiting ``task_ids``, each on its ``goals`` sampled variations in order, an
+    episode ending at its first success; every simulator built now."""
     env = MultiTaskEnv(
         resolve_tasks(settings.tasks),
         task_ids,
-        seed=seed,
+        seed=eval_env_seed(settings.seed, eval_seed),
         max_episode_steps=settings.max_episode_steps,
         obs=settings.obs,
         image_size=settings.net.image_size,
+        goals=sample_goals(settings.seed, eval_seed, task_ids, goals),
+        end_on_success=True,
     )
     env.build_all()
     return observation_env(env, settings.encoder)
@@ -71,10 +75,10 @@ class EvalCell(BaseModel):
 class EvalActorSettings(ActorSettings):
     """An evaluation actor (``modec eval`` starts these): deterministic episodes over grid cells."""
 
-    cells: list[EvalCell] = Field(default=[], description="the grid cells this actor runs, in order")
+    cells: list[EvalCell] = Field(default=[], description="the grid cells this actor runs")
     visit: list[str] = Field(default=[], description="tasks (of --tasks) its episodes visit; empty means all")
-    episodes: int | None = Field(
-        default=None, ge=1, description="episodes per cell and seed; none: one per task visited"
+    goals: int = Field(
+        default=10, ge=1, le=N_VARIATIONS, description="goals per task in each cell and seed (goals x tasks episodes)"
     )
 
 
@@ -90,7 +94,8 @@ class EvalActorService:
         if missing:
             raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
         self.task_ids = [self.task_names.index(t) for t in visit]
-        self.episodes = settings.episodes or len(self.task_ids)  # per cell and seed: as set, or one per task
+        self.episodes = settings.goals * len(self.task_ids)  # per cell and seed
+        self.rejected = 0
         self.env_spec = EnvSpec.of_settings(settings)
         self.builder = get_builder(settings.policy).configure(settings)
         self.policy = self.builder.make_policy(self.env_spec, settings.net, settings.device, settings.seed)
@@ -108,9 +113,9 @@ class EvalActorService:
             if self.weights.version < 0 and time.monotonic() > deadline:
                 raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
 
-    def _cell(self, cell: EvalCell, stop: threading.Event) -> dict:
-        env = evaluation_env(self.s, visit_order(self.task_ids, cell.seed, self.episodes), EVAL_SEED_OFFSET + cell.seed)
-        rollout = Rollout(env, self.policy, self.device, seed=EVAL_SEED_OFFSET + cell.seed, deterministic=True)
+    def _cell(self, cell: EvalCell, env: MultiTaskEnv, stop: threading.Event) -> dict:
+        env.rewind()  # every cell of one seed runs its goals from the first, as on a fresh env
+        rollout = Rollout(env, self.policy, self.device, seed=eval_env_seed(self.s.seed, cell.seed), deterministic=True)
         full = full_latency_ms(self.policy, self.device, rollout.obs, np.random.default_rng(0))
         full += encoding_ms(env, self.device)
         smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units) + encoding_ms(
@@ -123,9 +128,7 @@ class EvalActorService:
             "device": self.s.device,
             "constraint": cell.constraint,
             "seed": cell.seed,
-            "successes": [],
-            "returns": [],
-            "tasks": [],
+            "episodes": [],
             "steps": 0,
             "misses": 0,
             "feasible_steps": 0,
@@ -135,45 +138,65 @@ class EvalActorService:
             "latency_ms": [],
             "smallest_network_ms": round(smallest, 4),
             "full_network_ms": round(full, 4),
+            "max_episode_steps": self.s.max_episode_steps,
             "budget_default_steps": 0,
         }
-        try:
-            while rollout.stats.episodes < self.episodes and not stop.is_set():
-                constraint = budget.next(rollout.episode_started)
-                r = rollout.step(constraint, self.weights.version)
-                feasible = constraint >= smallest
-                record["steps"] += 1
-                record["misses"] += int(r.deadline_miss)
-                record["feasible_steps"] += int(feasible)
-                record["feasible_misses"] += int(r.deadline_miss and feasible)
-                record["executed_fraction_sum"] += r.executed_fraction
-                for c, v in r.latency.as_dict().items():
-                    if c in record["components_ms_sum"]:
-                        record["components_ms_sum"][c] += v
-                record["latency_ms"].append(round(r.latency.total_ms, 4))
-                if r.terminated or r.truncated:
-                    record["successes"].append(bool(rollout.stats.last_success))
-                    record["returns"].append(round(rollout.stats.last_return, 3))
-                    record["tasks"].append(self.task_names[r.task_id])
-        finally:
-            env.close()
+        goal, steps = env.goal, 0
+        while rollout.stats.episodes < self.episodes and not stop.is_set():
+            constraint = budget.next(rollout.episode_started)
+            r = rollout.step(constraint, self.weights.version)
+            steps += 1
+            feasible = constraint >= smallest
+            record["steps"] += 1
+            record["misses"] += int(r.deadline_miss)
+            record["feasible_steps"] += int(feasible)
+            record["feasible_misses"] += int(r.deadline_miss and feasible)
+            record["executed_fraction_sum"] += r.executed_fraction
+            for c, v in r.latency.as_dict().items():
+                if c in record["components_ms_sum"]:
+                    record["components_ms_sum"][c] += v
+            record["latency_ms"].append(round(r.latency.total_ms, 4))
+            if r.terminated or r.truncated:
+                record["episodes"].append(
+                    {
+                        **goal.as_dict(),
+                        "success": bool(rollout.stats.last_success),
+                        "steps": steps,  # an episode stops at its first success: its steps to success
+                        "return": round(rollout.stats.last_return, 3),
+                    }
+                )
+                goal, steps = env.goal, 0  # the env has started the next episode
         record["budget_default_steps"] = budget.default_steps
         return record
 
     def run(self, stop: threading.Event) -> dict:
         token = self.transport.announce(self.keys.alive("actor", self.s.actor_id))
+        env: MultiTaskEnv | None = None
         try:
             self._fetch_weights(stop)
-            log.info("eval actor %s: %d cells x %d episodes", self.s.actor_id, len(self.s.cells), self.episodes)
+            log.info(
+                "eval actor %s: %d cells x %d goals x %d tasks",
+                self.s.actor_id,
+                len(self.s.cells),
+                self.s.goals,
+                len(self.task_ids),
+            )
             cells = []
-            for cell in self.s.cells:
+            # cells of one evaluation seed share its goals: one env per seed, rewound for each cell
+            for cell in sorted(self.s.cells, key=lambda c: c.seed):
                 if stop.is_set():
                     break
+                if env is None or cells[-1]["seed"] != cell.seed:
+                    if env is not None:
+                        env.close()
+                    env = evaluation_env(self.s, self.task_ids, cell.seed, self.s.goals)
                 started = time.monotonic()
-                cells.append(self._cell(cell, stop))
+                cells.append(self._cell(cell, env, stop))
                 log.info("cell %s (%s): %.1f s", cell.stream, cell.constraint, time.monotonic() - started)
         finally:
             token.close()
+            if env is not None:
+                env.close()
         return {
             "actor_id": self.s.actor_id,
             "device": self.s.device,
@@ -188,8 +211,10 @@ class EvaluatorSettings(ActorSettings, TrainingEvalGroup):
 
 
 class EvaluatorService:
-    """Evaluates each version the learner asks for (the newest, when several wait), on goals no
-    training actor sees (environments seeded apart), with the mean action; reports the result."""
+    """Evaluates each version the learner asks for (the newest, when several wait) with the mean
+    action, on the run's own held-out goals (``--eval.goals`` per task, drawn by the run's seed and
+    ``TRAINING_EVAL_SEED``, the same at every evaluation so that versions compare), each episode
+    ending at its first success; reports success with its Wilson interval."""
 
     def __init__(self, settings: EvaluatorSettings, transport: Transport, telemetry: Telemetry) -> None:
         self.s, self.transport = settings, transport
@@ -197,7 +222,11 @@ class EvaluatorService:
         torch.set_num_threads(settings.torch_threads)
         self.device = get_profile(settings.device)
         self.task_names = resolve_tasks(settings.tasks)
-        self.env = self._fresh_env()
+        n_tasks = len(self.task_names)
+        # --eval.episodes: the first N of the goals x tasks episodes (more goals per task if N needs them)
+        self.episodes = settings.eval.episodes or settings.eval.goals * n_tasks
+        self.goals = min(N_VARIATIONS, max(settings.eval.goals, math.ceil(self.episodes / n_tasks)))
+        self.env = evaluation_env(settings, list(range(n_tasks)), TRAINING_EVAL_SEED, self.goals)
         builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec.of_settings(settings)
         self.policy = builder.make_policy(env_spec, settings.net, settings.device, settings.seed)
@@ -206,44 +235,37 @@ class EvaluatorService:
         full = full_latency_ms(self.policy, self.device, blank, np.random.default_rng(0))
         full += encoding_ms(self.env, self.device)
         self.budget = BudgetClient(transport, self.keys, settings.actor_id, settings.device, full, default_ms=full)
-        self._env_used = False
         self.reports = 0
         self.rejected = 0
         self.superseded = 0  # requests left for a newer one that waited with them
-
-    def _fresh_env(self) -> MultiTaskEnv:
-        """Every task once per evaluation, on the same held-out goals each time (built anew: about
-        0.7 s a task)."""
-        return evaluation_env(self.s, list(range(len(self.task_names))), EVAL_SEED_OFFSET * 2)
-
-    def _renew_env(self) -> None:
-        self.env.close()
-        self.env = self._fresh_env()
-        self._env_used = False
+        self.last_steps = 0  # env steps of the last evaluation
 
     def _evaluate(self, request: EvalRequest) -> EvalReport:
         from modec.wire.weights import load_policy_state
 
         load_policy_state(self.policy.network, request.tensors)
         # the same episodes every time (tasks and goals), so that evaluations compare versions
-        if self._env_used:
-            self._renew_env()
-        self._env_used = True
-        rollout = Rollout(self.env, self.policy, self.device, seed=EVAL_SEED_OFFSET * 2, deterministic=True)
-        wanted = self.s.eval.episodes or len(self.task_names)
+        self.env.rewind()
+        seed = eval_env_seed(self.s.seed, TRAINING_EVAL_SEED)
+        rollout = Rollout(self.env, self.policy, self.device, seed=seed, deterministic=True)
         returns, steps, misses = [], 0, 0
-        while rollout.stats.episodes < wanted:
+        while rollout.stats.episodes < self.episodes:
             r = rollout.step(self.budget.next(rollout.episode_started), request.version)
             steps, misses = steps + 1, misses + int(r.deadline_miss)
             if r.terminated or r.truncated:
                 returns.append(rollout.stats.last_return)
-        episodes = rollout.stats.episodes
+        episodes, successes = rollout.stats.episodes, rollout.stats.successes
+        self.last_steps = steps
+        rate = successes / episodes
+        lo, hi = wilson(successes, episodes)
         return EvalReport(
             learner_started_at=request.learner_started_at,
             version=request.version,
             env_steps=request.env_steps,
             episodes=episodes,
-            success_rate=rollout.stats.successes / episodes,
+            success_rate=rate,
+            success_lo=min(lo, rate),
+            success_hi=max(hi, rate),
             mean_return=float(np.mean(returns)),
             miss_rate=misses / max(steps, 1),
         )
@@ -274,13 +296,17 @@ class EvaluatorService:
                     log.warning("dropped the eval request of version %d: %s", request.version, exc)
                     continue
                 self.transport.put(self.keys.eval_report(), encode(report))
-                self._renew_env()  # the next evaluation's env, built while none waits
                 self.reports += 1
                 log.info(
-                    "version %d at %d steps: success %.2f, return %.1f, misses %.3f (%.1f s)",
+                    "version %d at %d steps: success %.2f [%.2f, %.2f] of %d episodes (%d steps), return %.1f, "
+                    "misses %.3f (%.1f s)",
                     report.version,
                     report.env_steps,
                     report.success_rate,
+                    report.success_lo,
+                    report.success_hi,
+                    report.episodes,
+                    self.last_steps,
                     report.mean_return,
                     report.miss_rate,
                     time.monotonic() - started,

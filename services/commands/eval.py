@@ -1,9 +1,11 @@
 """``modec eval RUN...``: every run's checkpoint on a grid of devices x constraints x seeds.
 
-This process loads each run's checkpoint (its learner's own settings say which policy, tasks and
-network), serves the acting weights and the cells' constraint streams over Zenoh, and starts one
-evaluation actor process per run and device, as training does (``services.actor.evaluator``);
-then it writes eval.json, eval.md and the plots (``modec.evaluation.grid``).
+This process loads each run's checkpoint (its learner's own settings say which policy, tasks,
+network and seed; its actors' say the episode length), serves the acting weights and the cells'
+constraint streams over Zenoh, and starts one evaluation actor process per run and device, as
+training does (``services.actor.evaluator``): each cell runs ``--goals`` goals of every task,
+drawn by the run's seed and the cell's evaluation seed. Then it writes eval.json, eval.md and the
+plots (``modec.evaluation.report``).
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ import safetensors.torch
 from pydantic import Field
 from pydantic_settings import CliPositionalArg, SettingsConfigDict
 
-from modec.envs import resolve_tasks
+from modec.envs import META_WORLD_MAX_STEPS, N_VARIATIONS, resolve_tasks
 from modec.errors import ConfigError, ModecError
 from modec.evaluation import grid as evaluation
+from modec.evaluation import report
 from modec.learning.checkpoint import load_checkpoint, unflatten_state
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import RecordingTelemetry
@@ -58,16 +61,29 @@ class EvalSettings(CommandSettings):
     tasks: TaskSet | None = Field(
         default=None, description="tasks to evaluate on (some of each run's); none means all of the run's"
     )
-    seeds: int = Field(default=3, ge=1, description="evaluation seeds per cell")
-    episodes: int | None = Field(
-        default=None,
+    goals: int = Field(
+        default=10,
         ge=1,
+        le=N_VARIATIONS,
         description=(
-            "episodes per cell and seed; none: one per task evaluated, so every seed visits every task "
-            "(with fewer, each seed starts at another task)"
+            "goals per task in every cell and seed: distinct ones of Meta-World's 50 variations, drawn by the "
+            "run's seed and the evaluation seed (goals x tasks episodes; an episode stops at its first success)"
         ),
     )
-    max_episode_steps: int = Field(default=500, ge=1, le=500, description="episode length (Meta-World: 500)")
+    seeds: int = Field(
+        default=1,
+        ge=1,
+        description=(
+            "evaluation seeds per cell, each with its own goals; 1 by default, since --goals 10 already gives "
+            "every task 10 goals in every cell (more seeds: more goals, in separate draws)"
+        ),
+    )
+    episodes: int | None = Field(
+        default=None, description="removed: a cell runs --goals N goals of every task (N x tasks episodes)"
+    )
+    max_episode_steps: int | None = Field(
+        default=None, ge=1, le=META_WORLD_MAX_STEPS, description="episode length; none: the run's own (its actors')"
+    )
     checkpoint: Literal["last", "best"] = Field(default="last", description="which checkpoint of each run")
     out: Path = Field(default=Path("runs/eval"), description="folder for eval.json, eval.md and the plots")
     parallel: int = Field(default=2, ge=1, description="evaluation actor processes at a time")
@@ -76,6 +92,11 @@ class EvalSettings(CommandSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(default="INFO", description="stdlib logging level")
 
     def model_post_init(self, _context: object) -> None:
+        if self.episodes is not None:
+            raise ConfigError(
+                "--episodes is gone: every cell runs --goals N goals of every task (N x tasks episodes per seed; "
+                "10 by default); give --goals instead"
+            )
         for entry in self.constraints:
             device, spec = evaluation.split_constraint(entry)
             try:
@@ -100,6 +121,21 @@ def learner_settings(run: Path) -> LearnerSettings:
     return LearnerSettings(**{k: v for k, v in recorded.items() if k in keep})
 
 
+def episode_steps(run: Path) -> int:
+    """The episode length the run's actors had (``settings/actor-*.json``); ConfigError if they differ or
+    the run recorded none."""
+    lengths = {}
+    for path in sorted((run / "settings").glob("actor-*.json")):
+        lengths[path.name] = json.loads(path.read_text())["settings"].get("max_episode_steps", META_WORLD_MAX_STEPS)
+    if not lengths:
+        raise ConfigError(
+            f"{run} has no settings/actor-*.json to read its episode length from: give --max-episode-steps"
+        )
+    if len(set(lengths.values())) > 1:
+        raise ConfigError(f"{run}'s actors had different episode lengths {lengths}: give --max-episode-steps")
+    return int(next(iter(lengths.values())))
+
+
 def acting_weights(run: Path, which: str) -> tuple[LearnerSettings, bytes, int]:
     """The run's learner settings, the acting network's weights from its checkpoint, and their version."""
     settings = learner_settings(run)
@@ -121,6 +157,7 @@ def run_eval(s: EvalSettings) -> int:
     configure_logging(s.log_level)
     runs = [Path(r) for r in s.runs]
     loaded = [acting_weights(run, s.checkpoint) for run in runs]  # fail fast, before any process starts
+    lengths = [s.max_episode_steps or episode_steps(run) for run in runs]
     names = [run.name or str(run) for run in runs]
     if len(set(names)) != len(names):
         raise ConfigError(f"runs {names} share a folder name: give runs with distinct names")
@@ -175,9 +212,9 @@ def run_eval(s: EvalSettings) -> int:
                     **settings.policy_settings(),
                     actor_id=device,
                     device=device,
-                    seed=s.seed,
-                    episodes=s.episodes,
-                    max_episode_steps=s.max_episode_steps,
+                    seed=settings.seed,  # the run's: its goals are drawn by it
+                    goals=s.goals,
+                    max_episode_steps=lengths[index],
                     cells=[
                         EvalCell(stream=k, constraint=c.constraint, seed=c.seed)
                         for k, c in streams.items()
@@ -197,16 +234,18 @@ def run_eval(s: EvalSettings) -> int:
         records = []
         for part in sorted((s.out / "runs" / f"{index}-{names[index]}" / "parts").glob("actor-*.json")):
             records += json.loads(part.read_text())["cells"]
-        rows += evaluation.aggregate(names[index], settings.policy, records)
+        rows += report.aggregate(names[index], settings.policy, records)
     meta = {
         "runs": [str(r) for r in runs],
+        "run_seeds": {names[i]: settings.seed for i, (settings, _, _) in enumerate(loaded)},
         "checkpoint": s.checkpoint,
         "seeds": s.seeds,
-        "episodes": s.episodes if s.episodes is not None else "one per task",
+        "goals": s.goals,
+        "max_episode_steps": dict(zip(names, lengths, strict=True)),
         "wall_s": round(time.time() - started, 1),
     }
-    written = evaluation.write(s.out, rows, meta)
-    print(evaluation.markdown(rows))
+    written = report.write(s.out, rows, meta)
+    print((s.out / "eval.md").read_text())
     print("written: " + ", ".join(str(p) for p in written))
     return 0
 

@@ -344,16 +344,26 @@ class RunLengthSettings(BaseModel):
 
 class TrainingEvalSettings(BaseModel):
     """Evaluation during training, as SB3's EvalCallback: the learner's current weights, every
-    ``every`` env steps, deterministic episodes on goals no training actor sees; the best weights
-    are kept beside the last checkpoint (``learner/best/``)."""
+    ``every`` env steps, deterministic episodes on goals no training actor sees (``goals`` per task,
+    drawn by the run's seed, the same at every evaluation; an episode stops at its first success);
+    the best weights are kept beside the last checkpoint (``learner/best/``)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     every: int = Field(default=10_000, ge=0, description="env steps (all actors) between evaluations; 0 = none")
+    goals: int = Field(
+        default=3,
+        ge=1,
+        le=50,
+        description="goals per task in each evaluation (goals x tasks episodes), the same goals every time",
+    )
     episodes: int | None = Field(
         default=None,
         ge=1,
-        description="episodes per evaluation, round-robin over the tasks from the first; none: one per task",
+        description=(
+            "episodes per evaluation instead: the first N of the goals x tasks episodes (each task's first "
+            "goal, then each one's second, ...); none: all of them"
+        ),
     )
     device: DeviceName = Field(default="orin", description="the device the evaluator emulates")
     constraint: BudgetSpec = Field(default="orin-12-2", description="the evaluator's budget spec")
