@@ -239,6 +239,7 @@ class EvaluatorService:
         self.rejected = 0
         self.superseded = 0  # requests left for a newer one that waited with them
         self.last_steps = 0  # env steps of the last evaluation
+        wilson(0, 1)  # imports statsmodels (about 2 s) now rather than in the first evaluation
 
     def _evaluate(self, request: EvalRequest) -> EvalReport:
         from modec.wire.weights import load_policy_state

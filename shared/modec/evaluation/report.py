@@ -168,15 +168,20 @@ def markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any] | Non
     lines = [
         "# Evaluation",
         "",
-        "Success is Meta-World's info['success'] at any step of an episode (an episode stops at its first "
-        "success); every figure reads 'success [95% interval] (episodes)'. A cell's interval is Wilson's; a mean "
-        f"over a run's cells is bootstrapped ({BOOTSTRAP_REPS} stratified resamples of each cell's episodes, seed "
-        f"{BOOTSTRAP_SEED}), a mean over runs likewise with runs resampled within cells. Every cell of a run runs "
-        "the same goals (see 'Goals'), so its cells compare on equal terms, and its episodes of one goal in "
-        "different cells are not independent draws. A bootstrap of a figure whose every episode failed (or "
-        "succeeded) is that figure alone: read the cells' Wilson intervals then. Misses: share of all steps; "
-        "'feasible' counts only steps whose constraint leaves room for the policy's smallest executable "
-        "network (infeasible: share of steps that no network could meet).",
+        " ".join(
+            (
+                "Success is Meta-World's info['success'] at any step of an episode (an episode stops at its first",
+                "success); every figure reads 'success [95% interval] (episodes)'. A cell's interval is Wilson's; a",
+                f"mean over a run's cells is bootstrapped ({BOOTSTRAP_REPS} stratified resamples of each cell's",
+                f"episodes, seed {BOOTSTRAP_SEED}; over one cell, Wilson's), a mean over runs likewise with runs",
+                "resampled within cells. Every cell of a run runs the same goals (see 'Goals'), so its cells compare",
+                "on equal terms, and its episodes of one goal in different cells are not independent draws. A",
+                "bootstrap of a figure whose every episode failed (or succeeded) is that figure alone: read the",
+                "cells' Wilson intervals then. Misses: share of all steps; 'feasible' counts only steps whose",
+                "constraint leaves room for the policy's smallest executable network (infeasible: share of steps",
+                "that no network could meet).",
+            )
+        ),
         "",
         "## Success, misses and latency per device and constraint (Table A.13's shape)",
         "",

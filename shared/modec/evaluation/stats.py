@@ -5,7 +5,7 @@
   and is not empty at 0 or n successes;
 - a mean over cells within a run: a stratified bootstrap, the cells the strata and each cell's
   episodes the resampled units (``rliable``'s ``StratifiedIndependentBootstrap``, so cells may hold
-  different numbers of episodes);
+  different numbers of episodes); over one cell, that cell's Wilson interval;
 - a mean over runs (several training runs of one policy): a stratified bootstrap, the runs the
   resampled units within each cell (``rliable``'s ``StratifiedBootstrap`` on runs x cells).
 
@@ -19,6 +19,7 @@ intervals say more then. rliable, arch and statsmodels take seconds to import, s
 
 from __future__ import annotations
 
+import logging
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -78,6 +79,9 @@ def _bootstrap(scores: Any, func: Any, reps: int, seed: int) -> tuple[float, flo
 
     state = np.random.get_state()
     np.random.seed(seed)  # rliable's resampling indices come from the global generator
+    absl = logging.getLogger("absl")  # rliable logs "Calculating estimates for ..." at INFO every call
+    level = absl.level
+    absl.setLevel(logging.WARNING)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # arch's notice about random_state, not passed here
@@ -86,6 +90,7 @@ def _bootstrap(scores: Any, func: Any, reps: int, seed: int) -> tuple[float, flo
             )
     finally:
         np.random.set_state(state)
+        absl.setLevel(level)
     lo, hi = np.asarray(intervals["x"], dtype=np.float64).reshape(2)
     return float(np.asarray(points["x"]).reshape(-1)[0]), float(lo), float(hi)
 
@@ -94,7 +99,7 @@ def mean_over_cells(
     cells: Sequence[Sequence[bool | int | float]], reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
 ) -> Estimate:
     """The mean over cells of each cell's success, with a bootstrap interval that resamples each
-    cell's episodes within that cell. ``n`` is the episodes in all."""
+    cell's episodes within that cell (one cell: its Wilson interval). ``n`` is the episodes in all."""
     arrays = [np.asarray(c, dtype=np.float64).reshape(-1, 1) for c in cells]
     if not arrays or any(len(a) == 0 for a in arrays):
         raise ValueError("every cell needs at least one episode")
@@ -102,10 +107,9 @@ def mean_over_cells(
     def mean_of_means(*resampled: np.ndarray) -> np.ndarray:
         return np.array([np.mean([r.mean() for r in resampled])])
 
-    if len(arrays) == 1:  # rliable's independent bootstrap wants two or more; one cell is one stratum
-        value, lo, hi = _bootstrap(arrays[0], lambda x: np.array([x.mean()]), reps, seed)
-    else:
-        value, lo, hi = _bootstrap(arrays, mean_of_means, reps, seed)
+    if len(arrays) == 1:  # one cell is a proportion
+        return proportion(list(arrays[0].reshape(-1)))
+    value, lo, hi = _bootstrap(arrays, mean_of_means, reps, seed)
     return Estimate(value, min(lo, value), max(hi, value), sum(len(a) for a in arrays))
 
 

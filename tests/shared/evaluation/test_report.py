@@ -84,7 +84,8 @@ def test_means_over_cells_and_over_runs_have_bootstrap_intervals() -> None:
     assert a["cells"] == 2 and a["episodes"] == 12 and a["success"] == 0.5
     assert a["success_lo"] < 0.5 < a["success_hi"]
     assert set(a["success_by_task"]) == set(TASKS) and a["success_by_task"]["reach-v3"]["episodes"] == 6
-    assert by_run["d"]["success"] == 0.0 and by_run["d"]["success_hi"] == 0.0  # every episode failed: no spread
+    # a run of one cell: that cell's Wilson interval (0 of 6 is not "0% for sure")
+    assert by_run["d"]["success"] == 0.0 and by_run["d"]["success_hi"] == pytest.approx(0.3903, abs=1e-4)
     (modec,) = summary["policies"]  # static has one run: no mean over runs
     assert modec["policy"] == "modec" and modec["runs"] == 3 and modec["cells"] == 2
     assert modec["success"] == pytest.approx((4 + 2 + 3 + 1 + 5 + 3) / 36, abs=1e-4)

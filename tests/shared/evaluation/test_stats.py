@@ -34,7 +34,7 @@ def test_a_mean_over_cells_contains_its_estimate_and_shrinks_with_more_episodes(
     # cells may hold different numbers of episodes; a single cell works too
     ragged = mean_over_cells([[1, 1, 0], [0] * 7])
     assert ragged.value == pytest.approx(1 / 3) and ragged.n == 10 and ragged.lo < ragged.value < ragged.hi
-    assert mean_over_cells([[1, 0, 1, 0]]).value == 0.5
+    assert mean_over_cells([[1, 0, 1, 0, 0]]) == proportion([1, 0, 1, 0, 0])  # one cell: its Wilson interval
     # numpy's global generator is left as it was
     np.random.seed(5)
     before = np.random.get_state()[1].copy()
