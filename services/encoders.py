@@ -63,6 +63,9 @@ class EncoderTrainSettings(CommandSettings):
     max_minutes: float | None = Field(
         default=None, gt=0, description="stop training after this long (saved as it stands)"
     )
+    max_steps: int | None = Field(
+        default=None, ge=1, description="stop training after this many minibatch steps (saved as it stands)"
+    )
     rerun: bool = Field(default=True, description="write the Rerun recording NAME.rrd beside the checkpoint")
     rerun_url: str | None = Field(default=None, description="stream to a Rerun viewer at this URL instead")
     log_level: str = Field(default="INFO", description="logging level")
@@ -190,6 +193,7 @@ def run_train(s: EncoderTrainSettings) -> int:
             seed=s.seed,
             telemetry=telemetry,
             max_seconds=None if s.max_minutes is None else 60.0 * s.max_minutes,
+            max_steps=s.max_steps,
             progress=progress,
         )
     finally:

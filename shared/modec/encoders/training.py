@@ -99,14 +99,19 @@ def train_encoder(
     max_seconds: float | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     stop: Callable[[list[dict[str, Any]]], bool] | None = None,
+    max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Train ``name`` on ``frames``; write ``out/<name>.safetensors`` and ``out/<name>.json``.
 
-        ``max_seconds`` stops training early (at the next minibatch; the epoch is then validated and
-        saved as it stands); so does ``stop(history)`` returning True after an epoch (``history[0]`` is
-    the validation before training, ``history[-1]`` the epoch just ended).
-        Returns the summary written to the JSON.
+    ``max_steps`` stops training early after that many minibatch steps (counted over every phase),
+    ``max_seconds`` after that much wall time (at the next minibatch); the epoch is then validated
+    and saved as it stands. So does ``stop(history)`` returning True after an epoch (``history[0]``
+    is the validation before training, ``history[-1]`` the epoch just ended). A step budget stops
+    at the same point on any machine; a time budget does not.
+    Returns the summary written to the JSON.
     """
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"max_steps must be at least 1, got {max_steps}")
     if frames.image_size != config.image_size:
         raise ConfigError(
             f"the frames are {frames.image_size} px but encoder.image_size is {config.image_size}: mine frames at "
@@ -160,7 +165,9 @@ def train_encoder(
                         telemetry.scalar(f"{root}/train/{key}", value, {"encoder_step": step})
                 if progress is not None:
                     progress(step, total, f"{phase} epoch {epoch + 1} {_brief(stats)}")
-                if max_seconds is not None and time.monotonic() - started > max_seconds:
+                if (max_steps is not None and step >= max_steps) or (
+                    max_seconds is not None and time.monotonic() - started > max_seconds
+                ):
                     stopped_early = True
                     break
             if not all(math.isfinite(v) for v in sums.values()):
