@@ -52,11 +52,15 @@ def test_mine_train_and_report_from_the_command_line(tmp_path: Path) -> None:
         "16",
         "--encoder.epochs",
         "3",
+        "--max-steps",
+        "10",  # stops within the second epoch, which is validated and saved as it stands
     )
-    assert "vae: 3 epochs" in trained.stdout
+    assert "vae: 2 epochs" in trained.stdout
     for suffix in (".safetensors", ".json", ".rrd"):
         assert (encoders / f"vae{suffix}").stat().st_size > 0
-    settings = json.loads((encoders / "vae.json").read_text())["config"]
+    written = json.loads((encoders / "vae.json").read_text())
+    assert written["stopped_early"] and written["history"][-1]["step"] == 10
+    settings = written["config"]
     assert settings["image_size"] == 16 and settings["epochs"] == 3 and settings["latent_size"] == 64
     report = modec("encoders", "report", "--encoders", str(encoders), "--frames", str(frames))
     assert "| vae |" in report.stdout

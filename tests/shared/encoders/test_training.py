@@ -1,5 +1,6 @@
-"""Every encoder learns on real frames: its validation loss falls by at least 20% within 30 s
-(simclr-resnet50 excepted, see its test); checkpoints round-trip; the report is written."""
+"""Every encoder learns on real frames: its validation loss falls by at least 20% within a budget of
+minibatch steps (simclr-resnet50 excepted, see its test); checkpoints round-trip; the report is
+written. Budgets are steps, not seconds: a step is the same work on any machine, a second is not."""
 
 from __future__ import annotations
 
@@ -17,15 +18,20 @@ from modec.encoders.training import as_float, train_encoder
 from modec.errors import ConfigError
 from modec.telemetry import RecordingTelemetry
 
-BUDGET_S = 30.0
-# the tiny preset these tests train: 16 px frames, small batches; epochs enough that the
-# autoencoders' later phases (VCAE's flow) run within the budget too
+# the tiny preset these tests train: 16 px frames, batches of 32 (10 steps an epoch on the test's
+# 320 training frames); epochs enough that no budget below runs out of them, VCAE's flow included
 TINY = {"image_size": 16, "latent_size": 16, "batch_size": 32, "epochs": 1000, "flow_epochs": 3, "crop_scale_min": 0.9}
 EPOCHS = {"vcae-maf": 12}
+# steps each encoder may take to lower its held-out loss by a fifth (it stops at the first epoch that
+# has): 2.5 to 8 times what it took here (beta-vae 10, vae and jigsaw-vae 20, aae and wae-mmd 30,
+# simclr-resnet18 60 steps); vcae-maf its whole schedule, 12 autoencoder epochs and its flow's 3
+STEPS = {"vcae-maf": 150, "simclr-resnet18": 150}
+DEFAULT_STEPS = 80
+RESNET50_STEPS = 30  # 3 epochs, about 22 s here
 
 
-def trained(name: str, frame_set: FrameSet, out: Path) -> tuple[dict, RecordingTelemetry]:
-    """Trained until its validation loss is a fifth down (once its last phase has begun), or 30 s."""
+def trained(name: str, frame_set: FrameSet, out: Path, max_steps: int) -> tuple[dict, RecordingTelemetry]:
+    """Trained until its validation loss is a fifth down (once its last phase has begun), or ``max_steps``."""
     torch.set_num_threads(2)
     config = EncoderConfig(**{**TINY, "epochs": EPOCHS.get(name, TINY["epochs"])})
     telemetry = RecordingTelemetry()
@@ -36,16 +42,15 @@ def trained(name: str, frame_set: FrameSet, out: Path) -> tuple[dict, RecordingT
             history[-1]["phase"] == last_phase and history[-1]["val"]["val_loss"] <= 0.8 * history[0]["val"]["val_loss"]
         )
 
-    summary = train_encoder(
-        name, config, frame_set, out, seed=0, telemetry=telemetry, max_seconds=BUDGET_S, stop=fallen
-    )
+    summary = train_encoder(name, config, frame_set, out, seed=0, telemetry=telemetry, max_steps=max_steps, stop=fallen)
     return summary, telemetry
 
 
 @pytest.mark.parametrize("name", ["vae", "beta-vae", "aae", "wae-mmd", "vcae-maf", "jigsaw-vae", "simclr-resnet18"])
-def test_validation_loss_falls_by_a_fifth_within_30_s(name: str, frame_set: FrameSet, tmp_path: Path) -> None:
-    summary, telemetry = trained(name, frame_set, tmp_path)
-    assert summary["wall_s"] < BUDGET_S + 15  # the last epoch's validation comes after the budget
+def test_validation_loss_falls_by_a_fifth_within_a_step_budget(name: str, frame_set: FrameSet, tmp_path: Path) -> None:
+    budget = STEPS.get(name, DEFAULT_STEPS)
+    summary, telemetry = trained(name, frame_set, tmp_path, budget)
+    assert summary["history"][-1]["step"] <= budget
     assert summary["val_loss"] <= 0.8 * summary["val_loss_start"], summary["history"][-1]
     # what the user sees: losses and reconstructions in the recording, history and checkpoint on disk
     assert telemetry.series[f"encoders/{name}/val/val_loss"]
@@ -58,11 +63,23 @@ def test_validation_loss_falls_by_a_fifth_within_30_s(name: str, frame_set: Fram
         assert flow and flow[-1]["val"]["flow_nll"] < summary["history"][0]["val"]["flow_nll"]
 
 
-def test_simclr_resnet50_learns_but_slower_than_30_s_allow_here(frame_set: FrameSet, tmp_path: Path) -> None:
-    """ResNet-50 from scratch takes about 330 ms a step here (16 px, 64 views): in 30 s its held-out
-    NT-Xent falls 2 to 9% (measured), not the 20% of the others. Held to falling at all."""
-    summary, _ = trained("simclr-resnet50", frame_set, tmp_path)
+def test_simclr_resnet50_learns_but_slower_than_the_others(frame_set: FrameSet, tmp_path: Path) -> None:
+    """ResNet-50 from scratch (16 px, 64 views) learns slowly: in RESNET50_STEPS steps its held-out
+    NT-Xent falls 4% here (measured: 1% after 10 steps, 19% after 80), not the 20% of the others.
+    Held to falling at all."""
+    summary, _ = trained("simclr-resnet50", frame_set, tmp_path, RESNET50_STEPS)
+    assert summary["history"][-1]["step"] <= RESNET50_STEPS
     assert summary["val_loss"] < summary["val_loss_start"]
+
+
+def test_a_step_budget_stops_training_at_that_step_and_keeps_the_epoch(frame_set: FrameSet, tmp_path: Path) -> None:
+    config = EncoderConfig(**{**TINY, "epochs": 3})
+    summary = train_encoder("wae-mmd", config, frame_set, tmp_path, seed=0, max_steps=13)  # mid second epoch
+    assert summary["stopped_early"] and summary["epochs"] == 2
+    assert [h["step"] for h in summary["history"]] == [0, 10, 13]
+    assert read_metadata(tmp_path / "wae-mmd.safetensors")["info"]["step"] == 13
+    with pytest.raises(ConfigError, match="max_steps"):
+        train_encoder("wae-mmd", config, frame_set, tmp_path, max_steps=0)
 
 
 def test_a_checkpoint_holds_what_the_actor_needs_and_encodes_as_trained(frame_set: FrameSet, tmp_path: Path) -> None:
