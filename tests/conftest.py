@@ -6,6 +6,13 @@ import os
 import threading
 from collections.abc import Callable, Iterator
 
+# OpenMP threads that wait for work sleep instead of spinning (read once, when torch loads: before its
+# import). The suite must pass on 2 cores with one of them busy with another process; there a
+# spinning thread of a 2-thread torch op fights that process for its core and the op waits for it:
+# SimCLR's ResNet-18 took 67 s for 20 steps instead of 13 (measured here; modec.sac.bench says the
+# same of SAC's updates). The services' processes (and modec up's children) inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import pytest
 import torch
 from torch import nn
