@@ -92,6 +92,12 @@ def file_instance(settings: ServiceSettings, instance: str) -> str:
     return f"{instance}.r{settings.restart}" if settings.restart else instance
 
 
+def part_path(settings: ServiceSettings, service: str, instance: str) -> Path:
+    """Where a process writes its summary part: each incarnation of an actor its own, the others one."""
+    named = file_instance(settings, instance) if service == "actor" else instance
+    return settings.folder / "parts" / f"{service}-{named}.json"
+
+
 class Service(Protocol):
     def run(self, stop: threading.Event) -> dict: ...
 
@@ -116,15 +122,15 @@ def run_process(
     stop = threading.Event()
     stop_on_signals(stop)
     telemetry = open_telemetry(settings, service, named)
-    part_path = settings.folder / "parts" / f"{service}-{named if service == 'actor' else instance}.json"
+    part = part_path(settings, service, instance)
     try:
         with open_transport(settings) as transport:
             process = build(settings, transport, telemetry)
             if hasattr(process, "part"):  # the services that rewrite their part as they run
-                process.part = PartFile(part_path)
+                process.part = PartFile(part)
             summary = process.run(stop)
             log.info("%s %s done; closing Zenoh and Rerun", service, instance)
     finally:
         telemetry.close()
-    write_json_atomic(part_path, summary)
+    write_json_atomic(part, summary)
     return 0

@@ -23,19 +23,8 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
         "budget": budget,
     }
     if learner is not None:
-        # per actor process: what it sent less what the learner holds from that stream, less what
-        # it dropped itself while the learner was down (counted apart); a killed actor's last part
-        # is at most 2 s old, so what it sent after that is not counted anywhere
-        by_stream = learner.get("transitions_received_by_stream", {})
-        summary["transitions_lost"] = sum(
-            max(
-                0,
-                a["transitions_sent"]
-                - a.get("offline_dropped", 0)
-                - by_stream.get(f"{a['actor_id']}/{a['incarnation']}", 0),
-            )
-            for a in actors
-        )
+        summary["streams"] = streams(actors, learner.get("transitions_received_by_stream", {}))
+        summary["transitions_lost"] = sum(s["lost"] for s in summary["streams"])
         audit = learner.get("replay_log", {})
         summary["duplicates"] = audit.get("duplicates_stored")  # rows stored twice, read back from the log
         summary["duplicates_dropped"] = learner.get("duplicates_dropped", 0)  # resends the learner already had
@@ -45,6 +34,32 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     summary["transitions_unacked"] = sum(a.get("transitions_unacked", 0) for a in actors if not a.get("running"))
     summary.update(extra or {})
     return summary
+
+
+def streams(actors: list[dict[str, Any]], by_stream: dict[str, int]) -> list[dict[str, Any]]:
+    """Per actor process (one stream of batches to the learner): what it sent and had acknowledged,
+    what the learner holds of its stream, what it dropped itself while the learner was down, and
+    what is lost: sent, less dropped, less held.
+
+    A process killed before its first batch (it writes its part when it starts) sent and had
+    acknowledged nothing, and the learner has no stream of it: it holds 0 and lost nothing. A
+    killed process's last part is at most 2 s old, so what it sent after that is counted nowhere.
+    """
+    accounts = []
+    for a in actors:
+        stream = f"{a['actor_id']}/{a['incarnation']}"
+        sent, dropped, held = a["transitions_sent"], a.get("offline_dropped", 0), by_stream.get(stream, 0)
+        accounts.append(
+            {
+                "stream": stream,
+                "sent": sent,
+                "acked": a.get("transitions_acked", 0),
+                "held": held,
+                "offline_dropped": dropped,
+                "lost": max(0, sent - dropped - held),
+            }
+        )
+    return accounts
 
 
 def markdown(summary: dict[str, Any]) -> str:

@@ -3,6 +3,7 @@ pacing, and a learner that resumes from its checkpoint while an actor restarts."
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -307,3 +308,47 @@ def test_a_trace_is_replayed_per_episode_and_a_fixed_spec_every_step(tmp_path: P
     totals = [v for _, v in xavier_telemetry.series["actor/xavier-1/latency/total_ms"]]
     assert xavier_summary["deadline_misses"] == sum(t > 0.95 * xavier_full for t in totals) >= 12
     assert budget_summary["presets"] == {"orin-0": f"trace:{trace}", "xavier-1": "fixed:0.95x"}
+
+
+def test_an_actor_killed_before_its_first_batch_lost_nothing(tmp_path: Path) -> None:
+    """The chaos run's case, without processes: an actor's first process writes its part when it
+    starts and is killed before its first batch (here: it waits for weights no learner sends, and
+    its part is left as a SIGKILL leaves it); its restart sends everything. The learner has no stream
+    of the first: the accounting holds 0 of it, and nothing is lost."""
+    from modec import summary as run_summary
+    from modec.files import write_json_atomic
+    from modec.runtime import PartFile, part_path
+    from services.up import SummarizeSettings, run_summarize
+
+    first, _ = actor(tmp_path, MemoryBus(), steps=40)  # a network without a learner: no weights come
+    first.part = PartFile(part_path(first.s, "actor", first.s.actor_id))
+    running_first = Running(first)
+    assert wait_until(lambda: first.part.path.exists(), timeout=60)
+    killed = json.loads(first.part.path.read_text())  # the part a SIGKILL leaves: the first one's, running
+    running_first.finish()
+    write_json_atomic(first.part.path, killed)
+
+    bus = MemoryBus()
+    running_learner = Running(learner(tmp_path, bus))
+    second, _ = actor(tmp_path, bus, steps=40, restart=1)
+    second_summary = run_actor(second)
+    write_json_atomic(part_path(second.s, "actor", second.s.actor_id), second_summary)
+    learner_summary = running_learner.finish()
+    write_json_atomic(tmp_path / "parts" / "learner-main.json", learner_summary)
+
+    assert killed["running"] and killed["transitions_sent"] == killed["transitions_acked"] == 0
+    by_stream = learner_summary["transitions_received_by_stream"]
+    assert by_stream == {f"orin-0/{second.incarnation}": 40}  # no stream of the first process
+    summary = run_summary.collect(tmp_path, "mem")
+    assert [a["incarnation"] for a in summary["actors"]] == [first.incarnation, second.incarnation]
+    assert summary["transitions_lost"] == 0 and summary["transitions_unacked"] == 0
+    assert summary["streams"] == [
+        {"stream": f"orin-0/{first.incarnation}", "sent": 0, "acked": 0, "held": 0, "offline_dropped": 0, "lost": 0},
+        {"stream": f"orin-0/{second.incarnation}", "sent": 40, "acked": 40, "held": 40, "offline_dropped": 0,
+         "lost": 0},
+    ]  # fmt: skip
+    # modec summarize, the same accounting from the same parts
+    assert run_summarize(SummarizeSettings(out=tmp_path, run_id="mem")) == 0
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["streams"] == summary["streams"] and written["transitions_lost"] == 0
+    assert "| orin-0 (killed) | orin | 0 | 0 |" in (tmp_path / "summary.md").read_text()
