@@ -127,7 +127,8 @@ class UpSettings(
     )
     chaos: str = Field(
         default="",
-        description="faults to inject: kill:<process>@<seconds>,... (SIGKILL learner, budget, evaluator or an actor)",
+        description="faults to inject: kill:<process>@<seconds> or kill:<process>@<N>steps (an actor's own env "
+        "steps, every actor's together for another process),... (SIGKILL learner, budget, evaluator or an actor)",
     )
     max_restarts: int = Field(
         default=5,
@@ -467,9 +468,17 @@ class Recovery:
         self.events: list[dict] = []
         self._checked_at = 0.0
 
-    def killed(self, event: ChaosEvent, pid: int | None, at_s: float) -> None:
+    def killed(self, event: ChaosEvent, pid: int | None, at_s: float, env_steps: int) -> None:
+        """``event`` fired ``at_s`` into the run, the actors having taken ``env_steps`` together."""
         self.events.append(
-            {"event": str(event), "target": event.target, "at_s": round(at_s, 2), "pid": pid, "killed": pid is not None}
+            {
+                "event": str(event),
+                "target": event.target,
+                "at_s": round(at_s, 2),
+                "env_steps": env_steps,
+                "pid": pid,
+                "killed": pid is not None,
+            }
         )
         self.events[-1]["_at"] = time.monotonic()
 
@@ -501,6 +510,13 @@ class Progress:
         self.learner_at = 0.0  # monotonic time the latest learner stats came
         self.rejected = 0  # stats messages dropped
         self.actor_ids = actor_ids
+        self._steps: dict[tuple[str, str], int] = {}  # (actor id, incarnation) -> env steps it reported last
+
+    def steps(self, actor_id: str | None = None) -> int:
+        """Env steps taken by ``actor_id``'s processes together (None: by every actor of the run), as
+        their stats said: a restarted actor's earlier processes count with what they reported last."""
+        wanted = self.actor_ids if actor_id is None else [actor_id]
+        return sum(n for (actor, _), n in self._steps.items() if actor in wanted)
 
     def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
         for sample in samples_actor:
@@ -512,6 +528,8 @@ class Progress:
                 self.rejected += 1
             else:
                 self.actors[st.actor_id] = st
+                stream = (st.actor_id, st.incarnation)
+                self._steps[stream] = max(self._steps.get(stream, 0), st.env_step)
         for sample in samples_learner:
             if (ln := decode_or_none(sample.payload, LearnerStats, sample.key)) is not None:
                 self.learner, self.learner_at = ln, time.monotonic()
@@ -547,6 +565,12 @@ def archive_session(folder: Path) -> Path:
         if (folder / name).exists():
             (folder / name).rename(target / name)
     return target
+
+
+def chaos_due(event: ChaosEvent, elapsed_s: float, progress: Progress) -> bool:
+    """Whether ``event`` is due: its seconds passed, or its steps taken (an actor's own for an
+    actor, every actor's together for another process)."""
+    return event.due(elapsed_s, progress.steps(event.target if event.target in progress.actor_ids else None))
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
@@ -620,10 +644,10 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
                         flush=True,
                     )
                     last_print = now
-                while chaos and now - started >= chaos[0].at_s:
-                    event = chaos.pop(0)
+                for event in [e for e in chaos if chaos_due(e, now - started, progress)]:
+                    chaos.remove(event)
                     pid = fleet.kill(event.target)
-                    recovery.killed(event, pid, now - started)
+                    recovery.killed(event, pid, now - started, progress.steps())
                     print(f"\nmodec up: chaos: {event} (pid {pid})", file=sys.stderr, flush=True)
                 failed = fleet.watch(now)
                 if failed is not None:
