@@ -71,9 +71,11 @@ class TransitionBatcher:
             c[name][i] = value
         self._rows += 1
 
-    def due(self) -> bool:
-        """True when the batch is full or its oldest step has waited ``max_delay_s``."""
-        return bool(self._rows) and (self._rows >= self.size or time.monotonic() - self._first_at >= self.max_delay_s)
+    def due(self, now: float | None = None) -> bool:
+        """True when the batch is full or its oldest step has waited ``max_delay_s`` (until ``now``,
+        monotonic; default: the time of the call)."""
+        now = time.monotonic() if now is None else now
+        return bool(self._rows) and (self._rows >= self.size or now - self._first_at >= self.max_delay_s)
 
     def take(self, resend_from: int = 0) -> TransitionBatch | None:
         """The pending steps as one message (None if there are none); the batcher empties.

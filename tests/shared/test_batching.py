@@ -82,8 +82,12 @@ def test_delay_counts_from_the_oldest_pending_step() -> None:
     # 0.05 s after the first step, only ~0.02 s after the second: due if the clock is the oldest's
     assert batcher.due()
     assert batcher.take().size == 2
+    before = time.monotonic()
     batcher.add(record(2))  # after a take the clock restarts with the next step
-    assert not batcher.due()
+    after = time.monotonic()
+    # asked for times around the delay after it (not the time of the call: a busy machine may stall
+    # longer than the delay in between); on the first step's clock it would be due already
+    assert not batcher.due(now=before + 0.04) and batcher.due(now=after + 0.05)
 
 
 def test_take_on_empty_returns_none_and_keeps_seq() -> None:

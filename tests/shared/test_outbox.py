@@ -23,13 +23,17 @@ def test_a_resend_sends_everything_held_oldest_first() -> None:
     outbox = Outbox(capacity_rows=100, resend_after_s=0.05)
     for seq in range(3):
         outbox.add(seq, 1, bytes([seq]))
+    acked = time.monotonic()
     outbox.ack(1)
-    assert not outbox.due()
+    # "not yet" asked for 0.04 s after the acknowledgement, not at the time of the call: a busy
+    # machine may stall longer than resend_after_s in between
+    assert not outbox.due(now=acked + 0.04)
     time.sleep(0.06)
     assert outbox.due()
     sent: list[bytes] = []
+    resent = time.monotonic()
     assert outbox.resend(sent.append) == 2 and sent == [b"\x01", b"\x02"]
-    assert not outbox.due() and outbox.resends == 2
+    assert not outbox.due(now=resent + 0.04) and outbox.resends == 2  # a resend restarts the wait
 
 
 def test_past_its_capacity_the_oldest_are_dropped_and_counted() -> None:
