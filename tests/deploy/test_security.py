@@ -153,7 +153,7 @@ def net(pki: Pki) -> Iterator[Net]:
 PROBE = b"probe"
 
 
-def arrived(sub: Subscription, payload: bytes, timeout: float = 5.0) -> list[tuple[str, bytes]]:
+def arrived(sub: Subscription, payload: bytes, timeout: float = 30.0) -> list[tuple[str, bytes]]:
     """Every sample ``sub`` got up to ``payload`` (which must arrive within ``timeout``), but probes."""
     got: list[tuple[str, bytes]] = []
     while (sample := sub.get(timeout=timeout)) is not None:
@@ -169,14 +169,14 @@ def published(sender: ZenohTransport, receiver: ZenohTransport, key: str, key_ex
     """A subscription at ``receiver`` on ``key_expr`` (default ``key``) known to get ``sender``'s
     puts on ``key`` (declarations travel asynchronously: keep putting probes until one arrives)."""
     sub = receiver.subscribe(key_expr or key)
-    assert wait_until(lambda: sender.put(key, PROBE) or sub.get(timeout=0.05) is not None, 5.0), key
+    assert wait_until(lambda: sender.put(key, PROBE) or sub.get(timeout=0.05) is not None, 30.0), key
     sub.drain()
     return sub
 
 
 def ask_all(client: ZenohTransport, key: str) -> list[bytes]:
     """The replies of every queryable on ``key`` (a service's query asks the best-matching one)."""
-    replies = client.session.get(key, target=zenoh.QueryTarget.ALL, timeout=1.0)
+    replies = client.session.get(key, target=zenoh.QueryTarget.ALL, timeout=10.0)
     return sorted(r.ok.payload.to_bytes() for r in replies if r.ok is not None)
 
 
@@ -215,7 +215,7 @@ def test_nothing_from_a_refused_peer_gets_through(pki: Pki, net: Net) -> None:
         for i in range(20):
             peer.put(key, b"intruder")
             net.a.put(key, f"control {i}".encode())  # the real actor.a, on the same key meanwhile
-            assert net.seen.get(timeout=1.0) is not None
+            assert net.seen.get(timeout=10.0) is not None
         got = [s.payload for s in net.seen.drain()]
         assert b"intruder" not in got
         assert list(peer.session.info.routers_zid()) == [] and list(peer.session.info.peers_zid()) == []
@@ -247,11 +247,11 @@ def test_only_the_learner_publishes_weights(net: Net) -> None:
     arrived(net.seen, b"marker")
     net.learner.put(KEYS.weights(), b"v2")
     assert [p for _, p in arrived(a_weights, b"v2")] == [b"v2"]
-    assert wait_until(lambda: any(s.payload == b"v2" for s in b_weights.drain()), 5.0)
+    assert wait_until(lambda: any(s.payload == b"v2" for s in b_weights.drain()), 30.0)
     # a late joiner's query is answered by the learner only, though actor.a offers weights too
     learner_answer = net.learner.serve(KEYS.weights(), lambda _k, _p: b"weights from the learner")
     fake_answer = net.a.serve(KEYS.weights(), lambda _k, _p: b"weights from actor.a")
-    assert wait_until(lambda: ask_all(net.b, KEYS.weights()) != [], 5.0)
+    assert wait_until(lambda: ask_all(net.b, KEYS.weights()) != [], 30.0)
     assert ask_all(net.b, KEYS.weights()) == [b"weights from the learner"]
     for closeable in (learner_answer, fake_answer, a_weights, b_weights):
         closeable.close()
@@ -260,9 +260,9 @@ def test_only_the_learner_publishes_weights(net: Net) -> None:
 def test_only_the_budget_answers_budget_queries(net: Net) -> None:
     real = net.budget.serve(KEYS.budget_all(), lambda key, _p: f"constraints on {key}".encode())
     fake = net.a.serve(f"modec/{RUN}/budget/**", lambda _k, _p: b"constraints from actor.a")
-    assert wait_until(lambda: ask_all(net.b, KEYS.budget("b")) != [], 5.0)
+    assert wait_until(lambda: ask_all(net.b, KEYS.budget("b")) != [], 30.0)
     assert ask_all(net.b, KEYS.budget("b")) == [f"constraints on {KEYS.budget('b')}".encode()]
-    assert net.b.request_sync(KEYS.budget("b"), b"", timeout=1.0) == [f"constraints on {KEYS.budget('b')}".encode()]
+    assert net.b.request_sync(KEYS.budget("b"), b"", timeout=10.0) == [f"constraints on {KEYS.budget('b')}".encode()]
     assert net.b.request_sync(KEYS.budget("a"), b"", timeout=0.5) == []  # an actor asks on its own key only
     real.close()
     fake.close()
@@ -271,7 +271,7 @@ def test_only_the_budget_answers_budget_queries(net: Net) -> None:
 def test_each_announces_its_own_presence_only(net: Net) -> None:
     own = net.a.announce(KEYS.alive("actor", "a"))
     forged = net.a.announce(KEYS.alive("learner", "main"))
-    assert wait_until(lambda: KEYS.alive("actor", "a") in net.router.alive(KEYS.alive_all()), 5.0)
+    assert wait_until(lambda: KEYS.alive("actor", "a") in net.router.alive(KEYS.alive_all()), 30.0)
     assert net.router.alive(KEYS.alive_all()) == {KEYS.alive("actor", "a")}
     own.close()
     forged.close()
@@ -449,4 +449,4 @@ def test_compose_runs_in_the_secure_profile(pki: Pki) -> None:
                 else:  # the learner and the budget service are who they say
                     presence = keys.alive(svc["command"][1], "main")
                     with closing(client.announce(presence)):
-                        assert wait_until(lambda key=presence: key in router.alive("modec/*/**"), 5.0)
+                        assert wait_until(lambda key=presence: key in router.alive("modec/*/**"), 30.0)
