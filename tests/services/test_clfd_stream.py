@@ -45,6 +45,7 @@ NET = ClfdNetSettings(
 )
 DEMO = DemoSettings(points=20)
 KEEP_FACTOR = 2.0  # the first task's DTW after the second may grow at most this much (measured here: 1.35)
+WAIT_S = 300.0  # for what must come (it does within seconds here): generous for a slow, busy machine
 
 
 def test_learner_learns_streamed_tasks_in_order_keeps_the_first_and_publishes_versions(
@@ -60,7 +61,7 @@ def test_learner_learns_streamed_tasks_in_order_keeps_the_first_and_publishes_ve
         RecordingTelemetry(),
     )
     running_learner = Running(learner)
-    assert wait_until(lambda: watcher.alive(keys.alive(LEARNER, "main"), timeout=0.2), timeout=20)
+    assert wait_until(lambda: watcher.alive(keys.alive(LEARNER, "main"), timeout=0.2), timeout=WAIT_S)
     watcher.put(keys.demonstrations("demo-0"), b"\xc1 not msgpack")  # a bad message: counted, dropped
     demonstrator = ClfdDemonstratorService(
         ClfdDemonstratorSettings(run_id=RUN, out=tmp_path, rerun=False, tasks=TASKS, demos_per_task=3, demo=DEMO),
@@ -68,12 +69,12 @@ def test_learner_learns_streamed_tasks_in_order_keeps_the_first_and_publishes_ve
         RecordingTelemetry(),
     )
     running_demonstrator = Running(demonstrator)
-    first = demos_seen.get(timeout=30)  # the watcher's own bad message comes back to it first
+    first = demos_seen.get(timeout=WAIT_S)  # the watcher's own bad message comes back to it first
     while first is not None and first.payload.startswith(b"\xc1"):
-        first = demos_seen.get(timeout=30)
+        first = demos_seen.get(timeout=WAIT_S)
     assert first is not None
     watcher.put(first.key, first.payload)  # the same demonstration again: a duplicate
-    assert wait_until(lambda: len(learner.generator.prepared) == 2, timeout=45)
+    assert wait_until(lambda: len(learner.generator.prepared) == 2, timeout=WAIT_S)
     versions = [decode(s.payload, GeneratorWeights) for s in _wait_for(published, 2)]
     running_demonstrator.finish()
     summary = running_learner.finish()
@@ -96,7 +97,7 @@ def test_learner_learns_streamed_tasks_in_order_keeps_the_first_and_publishes_ve
     assert load_generator(versions[-1]).tasks.keys() == {"reach-v3", "reach-wall-v3"}
 
 
-def _wait_for(subscription, n: int, timeout: float = 10.0) -> list:
+def _wait_for(subscription, n: int, timeout: float = WAIT_S) -> list:
     samples: list = []
     wait_until(lambda: bool(samples.extend(subscription.drain())) or len(samples) >= n, timeout)
     return samples

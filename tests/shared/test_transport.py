@@ -21,7 +21,7 @@ from modec.transport import (
 )
 
 T = TypeVar("T")
-TIMEOUT_S = 10.0
+TIMEOUT_S = 30.0  # what must arrive does well before; generous for a slow, busy machine
 
 
 def wait_for(probe: Callable[[], T], timeout: float = TIMEOUT_S, what: str = "condition") -> T:
@@ -279,9 +279,9 @@ def test_zenoh_queryable_replies(zenoh_pair) -> None:
         assert client.request_sync("test/query/weights", b"silent", timeout=0.5) == []
         # a handler that raises gives no reply and the queryable keeps serving
         assert client.request_sync("test/query/weights", b"boom", timeout=0.5) == []
-        assert client.request_sync("test/query/weights", b"again", timeout=1.0) == [b"v7:again"]
+        assert client.request_sync("test/query/weights", b"again", timeout=TIMEOUT_S) == [b"v7:again"]
         replies_q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        client.request("test/query/weights", b"async", replies_q.put, timeout=1.0)
+        client.request("test/query/weights", b"async", replies_q.put, timeout=TIMEOUT_S)
         assert replies_q.get(timeout=TIMEOUT_S) == b"v7:async"
         assert ("test/query/weights", b"latest") in seen
     finally:

@@ -381,7 +381,7 @@ def test_evaluator_drops_hostile_eval_requests(folder: Path, budget: BudgetServi
         rejected = evaluator.rejected
         caplog.clear()
         transport.put(KEYS.eval_request(), case.payload)
-        assert wait_until(lambda: evaluator.rejected == rejected + 1, timeout=5), case
+        assert wait_until(lambda: evaluator.rejected == rejected + 1, timeout=60), case  # polled: within ms here
         assert running.thread.is_alive() and evaluator.reports == 0, case
         assert warned(caplog), case
 
@@ -453,7 +453,7 @@ def test_evaluator_survives_tensors_that_do_not_load(folder: Path, budget: Budge
     running = Running(evaluator)
     bad = EvalRequest(learner_started_at=1.0, version=1, env_steps=0, tensors=b"\x00" * 64)
     transport.put(KEYS.eval_request(), encode(bad))
-    wait_until(lambda: not running.thread.is_alive() or evaluator.rejected > 0, timeout=10)
+    wait_until(lambda: not running.thread.is_alive() or evaluator.rejected > 0, timeout=60)
     alive = running.thread.is_alive()
     running.stop.set()
     running.thread.join(30)
