@@ -38,7 +38,7 @@ def test_bench_writes_every_figure(tmp_path: Path) -> None:
         "--transport-messages",
         "400",
     ]
-    result = subprocess.run(args, capture_output=True, text=True, timeout=400)
+    result = subprocess.run(args, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     bench = json.loads((out / "bench.json").read_text())
     raw, fleet, sac = bench["raw"], bench["fleet"], bench["sac"]

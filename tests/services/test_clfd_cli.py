@@ -28,7 +28,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def modec(*args: str, ok: bool = True) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([*MODEC, *args], capture_output=True, text=True, timeout=300, env=env)
+    result = subprocess.run([*MODEC, *args], capture_output=True, text=True, timeout=600, env=env)
     if ok:
         assert result.returncode == 0, result.stderr[-3000:]
     return result

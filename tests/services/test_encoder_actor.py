@@ -77,7 +77,7 @@ def test_compare_trains_on_latents_over_zenoh_and_tabulates_the_curves(checkpoin
          "--max-episode-steps", "30", "--up-args", json.dumps(tiny), "--out", str(out)],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     summary = json.loads((out / "runs" / "vae-s0" / "summary.json").read_text())

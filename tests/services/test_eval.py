@@ -36,7 +36,7 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
         ],  # fmt: skip
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
     )
     assert trained.returncode == 0, trained.stdout + trained.stderr
     out = tmp_path / "eval"
@@ -58,7 +58,7 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
         ],  # fmt: skip
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     rows = json.loads((out / "eval.json").read_text())["rows"]

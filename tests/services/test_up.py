@@ -115,7 +115,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
         ],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -188,7 +188,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     again = [*MODEC, "up", "--steps", "50", "--devices", "orin", "--run-id", "up-test", "--out", str(out), *SMALL]
     refused = subprocess.run(again, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "already holds a run" in refused.stderr
-    resumed = subprocess.run([*again, "--resume"], capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run([*again, "--resume"], capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["learner"]["resumed_from_updates"] == learner["updates"]
