@@ -117,22 +117,28 @@ class WeightsApplier:
         return self.order[1]
 
     def offer(self, received: Iterable[Weights | None]) -> Weights | None:
-        """Apply the newest of ``received`` if it is newer than ours (None entries: undecodable,
-        counted as rejected). Returns the weights applied, if any."""
+        """Apply the newest of ``received`` that is newer than ours and loads (None entries:
+        undecodable, counted as rejected); a burst's older ones are superseded. Weights that do not
+        load (NaN, another network) are counted and the next newest is tried: a broken message
+        does not hide a valid version that came with it. Returns the weights applied, if any."""
         candidates = list(received)
         self.rejected += candidates.count(None)
         valid = [w for w in candidates if w is not None and not self._from_the_future(w)]
-        newest = max(valid, key=order, default=None)
-        for older in (w for w in valid if w is not newest):  # a burst: only the newest is worth loading
-            self.superseded += 1
-            log.info("dropped weights version %d: version %d came with it", older.version, newest.version)
-        if newest is None:
-            return None
-        if order(newest) <= self.order:  # a late or replayed message: what runs is as new
-            self.superseded += 1
-            log.info("dropped weights version %d: not newer than the version %d running", newest.version, self.version)
-            return None
-        return newest if self.load(newest) else None
+        valid.sort(key=order, reverse=True)  # newest first (stable: of equal ones, the first that came)
+        for i, weights in enumerate(valid):
+            if order(weights) <= self.order:  # late or replayed messages: what runs is as new
+                for late in valid[i:]:
+                    self.superseded += 1
+                    log.info(
+                        "dropped weights version %d: not newer than the version %d running", late.version, self.version
+                    )
+                return None
+            if self.load(weights):
+                for older in valid[i + 1 :]:  # a burst: only the newest is worth loading
+                    self.superseded += 1
+                    log.info("dropped weights version %d: version %d came with it", older.version, weights.version)
+                return weights
+        return None
 
     def _from_the_future(self, weights: Weights) -> bool:
         """A learner cannot have started later than now: such weights would outrank every real

@@ -87,6 +87,25 @@ def test_applier_takes_the_newest_newer_version_only() -> None:
     assert applier.order == (500.0, 0)
 
 
+def test_weights_that_do_not_load_do_not_hide_a_valid_version_that_came_with_them() -> None:
+    """Found by modec fuzz: a burst's newest message holding NaN left the valid one beside it
+    superseded, and the actor on its old version."""
+    torch.manual_seed(0)
+    actor = TinyActor(OBS_DIM, ACTION_DIM)
+    applier = WeightsApplier(actor)
+    broken = TinyActor(OBS_DIM, ACTION_DIM)
+    with torch.no_grad():
+        broken.mean.bias[0] = float("nan")
+    valid, older = TinyActor(OBS_DIM, ACTION_DIM), TinyActor(OBS_DIM, ACTION_DIM)
+    burst = [weights(older, 1), weights(broken, 0, started_at=150.0), weights(valid, 3), None]
+    applied = applier.offer(burst)
+    assert applied is not None and applied.version == 3 and applier.order == (100.0, 3)
+    assert torch.equal(actor.mean.weight, valid.mean.weight)
+    # each counted once: the undecodable and the NaN one rejected, the older one superseded
+    assert (applier.rejected, applier.superseded, applier.applied) == (2, 1, 1)
+    assert applier.offer([weights(broken, 4)]) is None and applier.version == 3  # alone, it changes nothing
+
+
 def test_applier_counts_weights_that_do_not_fit_and_stops_on_a_first_mismatch() -> None:
     applier = WeightsApplier(TinyActor(OBS_DIM, ACTION_DIM))
     other = weights(TinyActor(OBS_DIM, ACTION_DIM, hidden=16), 1)
