@@ -31,9 +31,9 @@ RECEIVERS = [  # (service, key, via): every one counts, logs and drops every hos
 def fuzz(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path_factory.mktemp("fuzz")
     # --quiet-s: how long a receiver may take nothing before its remaining payloads count as dropped
-    # uncounted; a healthy one takes them all and is never waited for that long, a busy machine may
-    # stall one for a second
-    args = [sys.executable, "-m", "services.cli", "fuzz", "--cases", str(CASES), "--out", str(out), "--quiet-s", "10"]
+    # uncounted (and the last evaluation as not run): a healthy receiver takes them all and is never
+    # waited for that long; a busy machine stalls one for a second, and took 12 s for that evaluation
+    args = [sys.executable, "-m", "services.cli", "fuzz", "--cases", str(CASES), "--out", str(out), "--quiet-s", "60"]
     result = subprocess.run(args, capture_output=True, text=True, timeout=900)
     assert (out / "fuzz.json").exists(), result.stdout[-3000:] + result.stderr[-3000:]
     return result, json.loads((out / "fuzz.json").read_text())
