@@ -26,8 +26,9 @@ SMALL = [
 ]
 
 
-def processes_of(run_id: str) -> list[int]:
-    """Live processes whose command line names ``run_id``."""
+def processes_of(run: Path) -> list[int]:
+    """Live processes whose command line names the run folder ``run`` (modec up's and each child's
+    ``--out``): this test's own, not another run with the same id elsewhere on the machine."""
     pids = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -35,7 +36,7 @@ def processes_of(run_id: str) -> list[int]:
                 cmdline = (entry / "cmdline").read_bytes()
             except OSError:
                 continue
-            if run_id.encode() in cmdline and int(entry.name) != os.getpid():
+            if str(run).encode() in cmdline and int(entry.name) != os.getpid():
                 pids.append(int(entry.name))
     return pids
 
@@ -173,7 +174,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     )
     assert verify.returncode == 0, verify.stderr
     check_dashboard(out / "rerun", ["host-0", "orin-0"])
-    assert processes_of("up-test") == []  # every child reaped
+    assert processes_of(out) == []  # every child reaped
 
     # `modec summarize` rebuilds the same summary from the parts (for runs started service by service)
     (out / "summary.json").unlink()
@@ -225,7 +226,7 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     try:
         # wait until the learner has received transitions, i.e. the whole system is running
         log = out / "logs" / "learner.log"
-        assert wait_until(lambda: processes_of("up-sigterm") and log.exists(), timeout=60)
+        assert wait_until(lambda: processes_of(out) and log.exists(), timeout=60)
         # the actor is stepping once it has sent transitions
         actor_log = out / "logs" / "orin-0.log"
         assert wait_until(lambda: actor_log.exists() and "sent its first" in actor_log.read_text(), timeout=120)
@@ -243,4 +244,4 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     # what the actor sent before stopping reached the learner
     assert summary["learner"]["transitions_received"] == actor["transitions_sent"]
     time.sleep(0)  # nothing left running
-    assert processes_of("up-sigterm") == []
+    assert processes_of(out) == []
