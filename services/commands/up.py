@@ -77,6 +77,7 @@ WIRED = {
     "zenoh": "every process gets its own loopback endpoint",
     "run_id": "set --run-id once at the top",
     "run_actors": "the actor ids of --devices",
+    "run_learning": "set by --learning",
     "out": "set --out once at the top",
     "resume": "set --resume once at the top",
     "config": "give --config to modec up itself",
@@ -123,7 +124,8 @@ class UpSettings(
     )
     chaos: str = Field(
         default="",
-        description="faults to inject: kill:<process>@<seconds>,... (SIGKILL learner, budget, evaluator or an actor)",
+        description="faults to inject: kill:<process>@<seconds> or kill:<process>@<N>steps (an actor's own env "
+        "steps, every actor's together for another process),... (SIGKILL learner, budget, evaluator or an actor)",
     )
     max_restarts: int = Field(
         default=5,
@@ -244,7 +246,13 @@ class Fleet:
             for name in cls.model_fields
             if name in type(s).model_fields and name not in WIRED and name not in SERVICE_GROUPS
         }
-        wired = {"run_id": self.run_id, "out": self.folder, "run_actors": self.actor_ids, **wired}
+        wired = {
+            "run_id": self.run_id,
+            "out": self.folder,
+            "run_actors": self.actor_ids,
+            "run_learning": s.learning,
+            **wired,
+        }
         return cls(**{**shared, **getattr(s, group).model_dump(), **wired})  # what up wires wins
 
     def _spawn(self, name: str, role: str, settings: BaseSettings, restart: int = 0) -> None:
@@ -386,9 +394,17 @@ class Recovery:
         self.events: list[dict] = []
         self._checked_at = 0.0
 
-    def killed(self, event: ChaosEvent, pid: int | None, at_s: float) -> None:
+    def killed(self, event: ChaosEvent, pid: int | None, at_s: float, env_steps: int) -> None:
+        """``event`` fired ``at_s`` into the run, the actors having taken ``env_steps`` together."""
         self.events.append(
-            {"event": str(event), "target": event.target, "at_s": round(at_s, 2), "pid": pid, "killed": pid is not None}
+            {
+                "event": str(event),
+                "target": event.target,
+                "at_s": round(at_s, 2),
+                "env_steps": env_steps,
+                "pid": pid,
+                "killed": pid is not None,
+            }
         )
         self.events[-1]["_at"] = time.monotonic()
 
@@ -425,6 +441,12 @@ def archive_session(folder: Path) -> Path:
     return target
 
 
+def chaos_due(event: ChaosEvent, elapsed_s: float, progress: FleetProgress) -> bool:
+    """Whether ``event`` is due: its seconds passed, or its steps taken (an actor's own for an
+    actor, every actor's together for another process)."""
+    return event.due(elapsed_s, progress.steps(event.target if event.target in progress.actor_ids else None))
+
+
 def _drained(progress: FleetProgress, actor_sub: Subscription, learner_sub: Subscription, since: float) -> bool:
     """True once the learner, in stats sent after ``since`` (when the actors had finished: each
     waits until the learner has persisted all it sent), has done its due updates."""
@@ -455,7 +477,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
     keys = Keys(fleet.run_id)
     # up's own file carries the same blueprint as every child's
     settings_for_telemetry = s.model_copy(
-        update={"run_id": fleet.run_id, "out": fleet.folder, "run_actors": fleet.actor_ids}
+        update={"run_id": fleet.run_id, "out": fleet.folder, "run_actors": fleet.actor_ids, "run_learning": s.learning}
     )
     telemetry = open_telemetry(settings_for_telemetry, "up", "main")
     print(
@@ -487,10 +509,10 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
                         flush=True,
                     )
                     last_print = now
-                while chaos and now - started >= chaos[0].at_s:
-                    event = chaos.pop(0)
+                for event in [e for e in chaos if chaos_due(e, now - started, progress)]:
+                    chaos.remove(event)
                     pid = fleet.kill(event.target)
-                    recovery.killed(event, pid, now - started)
+                    recovery.killed(event, pid, now - started, progress.steps())
                     print(f"\nmodec up: chaos: {event} (pid {pid})", file=sys.stderr, flush=True)
                 failed = fleet.watch(now)
                 if failed is not None:

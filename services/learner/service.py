@@ -58,7 +58,7 @@ class LearnerService:
         self.config = settings.sac  # the preset with any --sac.* overrides laid over it
         self.env = EnvSpec.of_settings(settings)
         self.builder = builder = get_builder(settings.policy).configure(settings)
-        self.figures = run_figures(settings.policy)
+        self.figures = run_figures(settings.policy, settings.learning)
         telemetry.style(learner_styles(self.figures))
         self.spec = builder.spec(self.env, settings.net)
         # the learner owns its copy of the acting network (what gets trained and published)

@@ -26,17 +26,20 @@ def open_transport(settings: ServiceSettings) -> ZenohTransport:
     return ZenohTransport(zenoh_config(z.mode, z.listen, z.connect, z.secure_profile()))
 
 
-def run_figures(policy: str) -> dict:
-    """What the learner of ``policy`` reports, per schedule, and the evaluation during training."""
+def run_figures(policy: str, learning: str = "sac") -> dict:
+    """What the learner of ``policy`` reports, per schedule, in the ``learning`` mode, and the
+    evaluation during training."""
     from modec.learning.eval_requests import EVAL_FIGURES
+    from modec.policies.sac import learning_figures
 
-    return {**get_builder(policy).figures, "eval": EVAL_FIGURES}
+    return {**learning_figures(get_builder(policy).figures, learning), "eval": EVAL_FIGURES}
 
 
 def run_layout(settings: RunSettings, service: str, instance: str) -> list[Tab]:
     """The run's dashboard, the same in every process of the run: tabs for ``run_actors``."""
     actors = settings.run_actors or ([instance] if service == "actor" else [])
-    return layout(actors, run_figures(settings.policy))
+    learning = settings.run_learning or getattr(settings, "learning", "sac")  # up's children: the run's
+    return layout(actors, run_figures(settings.policy, learning))
 
 
 def open_telemetry(settings: RunSettings, service: str, instance: str) -> Telemetry:
@@ -92,6 +95,12 @@ def file_instance(settings: ServiceSettings, instance: str) -> str:
     return f"{instance}.r{settings.restart}" if settings.restart else instance
 
 
+def part_path(settings: ServiceSettings, service: str, instance: str) -> Path:
+    """Where a process writes its summary part: each incarnation of an actor its own, the others one."""
+    named = file_instance(settings, instance) if service == "actor" else instance
+    return settings.folder / "parts" / f"{service}-{named}.json"
+
+
 class Service(Protocol):
     def run(self, stop: threading.Event) -> dict: ...
 
@@ -116,15 +125,15 @@ def run_process(
     stop = threading.Event()
     stop_on_signals(stop)
     telemetry = open_telemetry(settings, service, named)
-    part_path = settings.folder / "parts" / f"{service}-{named if service == 'actor' else instance}.json"
+    part = part_path(settings, service, instance)
     try:
         with open_transport(settings) as transport:
             process = build(settings, transport, telemetry)
             if hasattr(process, "part"):  # the services that rewrite their part as they run
-                process.part = PartFile(part_path)
+                process.part = PartFile(part)
             summary = process.run(stop)
             log.info("%s %s done; closing Zenoh and Rerun", service, instance)
     finally:
         telemetry.close()
-    write_json_atomic(part_path, summary)
+    write_json_atomic(part, summary)
     return 0

@@ -194,6 +194,10 @@ class RunSettings(CommandSettings):
         default=[],
         description="actor ids of the whole run, for the dashboard's tabs; empty means this process's own",
     )
+    run_learning: Learning | None = Field(
+        default=None,
+        description="the run's learning mode, for the dashboard's plots; none means this process's own (or sac)",
+    )
     out: Path | None = Field(default=None, description="run folder; none means runs/<run_id>")
     seed: int = Field(default=0, ge=0, description="master seed")
     rerun_url: str | None = Field(

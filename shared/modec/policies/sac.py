@@ -9,7 +9,7 @@ the twin critic every one of them uses, :data:`SAC_FIGURES` what a SAC update re
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from torch import Tensor, nn
@@ -34,6 +34,22 @@ SAC_FIGURES: dict[str, tuple[str, str]] = {
     "bc_weight": ("behaviour cloning weight", "times 1 + mean |Q|"),
 }
 """What a SAC schedule reports per update, for telemetry and the dashboard."""
+
+REPORTED: dict[str, frozenset[str]] = {
+    "sac": frozenset(SAC_FIGURES) - {"bc_loss", "bc_weight"},
+    "sac-bc": frozenset(SAC_FIGURES),  # bc_loss while the BC weight is above 0
+    "dagger": frozenset({"bc_loss"}),  # the regression alone: no critic, no temperature
+}
+"""Which of :data:`SAC_FIGURES` an acting schedule reports in each learning mode."""
+
+
+def learning_figures(
+    figures: Mapping[str, Mapping[str, tuple[str, str]]], learning: str
+) -> dict[str, dict[str, tuple[str, str]]]:
+    """``figures`` (schedule -> figure -> (plot, unit)) less SAC's that ``learning`` never reports,
+    so the dashboard has no plot that stays empty."""
+    dropped = frozenset(SAC_FIGURES) - REPORTED[learning]
+    return {schedule: {k: v for k, v in plots.items() if k not in dropped} for schedule, plots in figures.items()}
 
 
 def make_critic(env: EnvSpec, config: SACConfig) -> nn.Module | None:

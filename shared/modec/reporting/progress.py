@@ -59,6 +59,13 @@ class FleetProgress:
         self.learner_at = 0.0  # monotonic time the latest learner stats came
         self.rejected = 0  # stats messages dropped
         self.actor_ids = actor_ids
+        self._steps: dict[tuple[str, str], int] = {}  # (actor id, incarnation) -> env steps it reported last
+
+    def steps(self, actor_id: str | None = None) -> int:
+        """Env steps taken by ``actor_id``'s processes together (None: by every actor of the run), as
+        their stats said: a restarted actor's earlier processes count with what they reported last."""
+        wanted = self.actor_ids if actor_id is None else [actor_id]
+        return sum(n for (actor, _), n in self._steps.items() if actor in wanted)
 
     def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
         for sample in samples_actor:
@@ -70,6 +77,8 @@ class FleetProgress:
                 self.rejected += 1
             else:
                 self.actors[st.actor_id] = st
+                stream = (st.actor_id, st.incarnation)
+                self._steps[stream] = max(self._steps.get(stream, 0), st.env_step)
         for sample in samples_learner:
             if (ln := decode_or_none(sample.payload, LearnerStats, sample.key)) is not None:
                 self.learner, self.learner_at = ln, time.monotonic()

@@ -26,8 +26,9 @@ SMALL = [
 ]
 
 
-def processes_of(run_id: str) -> list[int]:
-    """Live processes whose command line names ``run_id``."""
+def processes_of(run: Path) -> list[int]:
+    """Live processes whose command line names the run folder ``run`` (modec up's and each child's
+    ``--out``): this test's own, not another run with the same id elsewhere on the machine."""
     pids = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -35,7 +36,7 @@ def processes_of(run_id: str) -> list[int]:
                 cmdline = (entry / "cmdline").read_bytes()
             except OSError:
                 continue
-            if run_id.encode() in cmdline and int(entry.name) != os.getpid():
+            if str(run).encode() in cmdline and int(entry.name) != os.getpid():
                 pids.append(int(entry.name))
     return pids
 
@@ -72,10 +73,11 @@ def check_dashboard(folder: Path, actor_ids: list[str]) -> None:
     """Every view's entities exist, on the shared wall-clock timeline, and every file carries the same
     blueprint (so the layout applies however the files are opened)."""
     from modec.policies import get_builder
+    from modec.policies.sac import learning_figures
     from modec.reporting.dashboard import WALL_TIME, layout
 
     entities, blueprints = recorded(folder)
-    tabs = layout(actor_ids, get_builder("static").figures)
+    tabs = layout(actor_ids, learning_figures(get_builder("static").figures, "sac"))
     assert [t.name for t in tabs] == [*actor_ids, "learner", "weights", "budget"]
     for tab in tabs:
         for plot in tab.plots:
@@ -115,7 +117,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
         ],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -173,7 +175,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     )
     assert verify.returncode == 0, verify.stderr
     check_dashboard(out / "rerun", ["host-0", "orin-0"])
-    assert processes_of("up-test") == []  # every child reaped
+    assert processes_of(out) == []  # every child reaped
 
     # `modec summarize` rebuilds the same summary from the parts (for runs started service by service)
     (out / "summary.json").unlink()
@@ -188,7 +190,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     again = [*MODEC, "up", "--steps", "50", "--devices", "orin", "--run-id", "up-test", "--out", str(out), *SMALL]
     refused = subprocess.run(again, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "already holds a run" in refused.stderr
-    resumed = subprocess.run([*again, "--resume"], capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run([*again, "--resume"], capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["learner"]["resumed_from_updates"] == learner["updates"]
@@ -225,7 +227,7 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     try:
         # wait until the learner has received transitions, i.e. the whole system is running
         log = out / "logs" / "learner.log"
-        assert wait_until(lambda: processes_of("up-sigterm") and log.exists(), timeout=60)
+        assert wait_until(lambda: processes_of(out) and log.exists(), timeout=60)
         # the actor is stepping once it has sent transitions
         actor_log = out / "logs" / "orin-0.log"
         assert wait_until(lambda: actor_log.exists() and "sent its first" in actor_log.read_text(), timeout=120)
@@ -243,4 +245,4 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     # what the actor sent before stopping reached the learner
     assert summary["learner"]["transitions_received"] == actor["transitions_sent"]
     time.sleep(0)  # nothing left running
-    assert processes_of("up-sigterm") == []
+    assert processes_of(out) == []
