@@ -49,6 +49,7 @@ class ActorService:
             task_ids,
             seed=seed,
             max_episode_steps=settings.max_episode_steps,
+            cut_after_success=settings.cut_after_success,
             obs=settings.obs,
             image_size=settings.net.image_size,
         )

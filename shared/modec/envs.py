@@ -272,7 +272,9 @@ class MultiTaskEnv:
     random choice is switched off for it; the variation is set with Meta-World's own
     ``set_task``, from the env's local task list). :attr:`goal` says what the current episode runs.
     ``end_on_success`` ends an episode (``terminated``) at its first successful step, for
-    evaluation, where success is "at any step".
+    evaluation, where success is "at any step". ``cut_after_success`` N cuts a training episode
+    (``truncated``: the value still bootstraps) N steps after its first success, so collection
+    visits more goals per env step; none runs every episode to ``max_episode_steps``.
     """
 
     def __init__(
@@ -285,6 +287,7 @@ class MultiTaskEnv:
         image_size: int = 64,
         goals: Mapping[int, Sequence[int]] | None = None,
         end_on_success: bool = False,
+        cut_after_success: int | None = None,
     ) -> None:
         """Validate the settings (raising :class:`ConfigError`); builds no simulator yet.
 
@@ -330,6 +333,10 @@ class MultiTaskEnv:
         self._goal_resets = dict.fromkeys(schedule, 0)  # episodes started per scheduled task
         self._variation: int | None = None
         self.end_on_success = bool(end_on_success)
+        if cut_after_success is not None and (isinstance(cut_after_success, bool) or cut_after_success < 0):
+            raise ConfigError(f"cut_after_success must be none or an int >= 0, got {cut_after_success!r}")
+        self.cut_after_success = None if cut_after_success is None else int(cut_after_success)
+        self._first_success: int | None = None  # step of the running episode's first success
         self.task_names: tuple[str, ...] = names
         self.task_ids: tuple[int, ...] = ids
         self.seed = int(seed)
@@ -441,6 +448,7 @@ class MultiTaskEnv:
             env.unwrapped.set_task(_task_select(env).tasks[self._variation])  # local Task objects only
         state, _ = env.reset()
         self._steps = 0
+        self._first_success = None
         self._done = False
         return self._observe(state)
 
@@ -481,7 +489,11 @@ class MultiTaskEnv:
         state, reward, terminated, truncated, info = self._envs[self.task_id].step(np.clip(act, -1.0, 1.0))
         self._steps += 1
         success = float(info.get("success", 0.0)) == 1.0
+        if success and self._first_success is None:
+            self._first_success = self._steps
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
+        if self.cut_after_success is not None and self._first_success is not None:
+            truncated = truncated or self._steps >= self._first_success + self.cut_after_success
         terminated = bool(terminated) or (self.end_on_success and success)
         self._done = terminated or truncated
         reward = float(reward)
