@@ -131,6 +131,7 @@ def test_module_import_does_not_load_metaworld() -> None:
         {"task_ids": (1, 1)},
         {"task_names": ("reach-v3", "reach-v3")},
         {"task_names": ("reach",)},
+        {"cut_after_success": -1},
     ],
 )
 def test_bad_settings_raise_config_error(kwargs: dict) -> None:
@@ -308,3 +309,23 @@ def test_an_evaluation_episode_can_end_at_its_first_success() -> None:
                 break
             obs = step.next_obs
         assert step.success and step.terminated and steps < env.max_episode_steps
+
+
+def test_a_training_episode_is_cut_n_steps_after_its_first_success_as_a_truncation() -> None:
+    def lengths(cut: int | None) -> tuple[int, int | None, bool, bool]:
+        with MultiTaskEnv(
+            SEED_TASKS, (REACH,), seed=eval_env_seed(0, 0), goals={REACH: (3,)}, cut_after_success=cut
+        ) as env:
+            obs, steps, first = env.reset(), 0, None
+            while True:
+                step = env.step(env.expert_action(obs))
+                steps += 1
+                first = steps if first is None and step.success else first
+                if step.terminated or step.truncated:
+                    return steps, first, step.terminated, step.truncated
+                obs = step.next_obs
+
+    steps, first, terminated, truncated = lengths(7)
+    assert first is not None and steps == first + 7 and truncated and not terminated
+    assert lengths(None)[0] == 500  # the seed's protocol: the whole episode
+    assert lengths(0)[0] == first  # cut at the first success itself
