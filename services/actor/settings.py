@@ -23,14 +23,6 @@ class ActorTuning(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     max_episode_steps: int = Field(default=500, ge=1, description="episode length (Meta-World: 500)")
-    cut_after_success: int | None = Field(
-        default=None,
-        ge=0,
-        description=(
-            "cut a training episode (truncated: values bootstrap) this many steps after its first success, "
-            "to collect more goals per step; none: every episode runs max_episode_steps"
-        ),
-    )
     transition_batch: int = Field(default=64, ge=1, description="transitions per message")
     transition_max_delay_ms: float = Field(default=50.0, gt=0, description="longest a transition waits to be sent")
     default_constraint_ms: float | None = Field(

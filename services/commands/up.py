@@ -25,6 +25,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from modec.emulation.chaos import ChaosEvent, backoff_s, parse_chaos
 from modec.errors import ConfigError
 from modec.files import read_json, write_json_atomic
+from modec.imitation.config import Learning
 from modec.reporting import summary as run_summary
 from modec.reporting.progress import FleetProgress
 from modec.runtime import configure_logging, open_telemetry
@@ -109,6 +110,19 @@ class UpSettings(
     model_config = SettingsConfigDict(env_prefix="MODEC_UP_")
 
     run_id: str = Field(default="", description="run id; empty means <date>-<time>-<random>")
+    # The main job's defaults, chosen by measurement (README, "Learning modes"): DAgger from the
+    # scripted experts on normalised inputs, training episodes cut 20 steps after their first
+    # success, 8,000 steps per actor. The services' own defaults stay the seed's protocol (SAC).
+    learning: Learning = Field(
+        default="dagger", description="dagger (the experts label every step; the default), sac (the seed's) or sac-bc"
+    )
+    obs_norm: bool = Field(
+        default=True, description="normalise the state part of observations by running mean and std (--no-obs-norm)"
+    )
+    cut_after_success: int | None = Field(
+        default=20, ge=0, description="cut a training episode this many steps after its first success (none: never)"
+    )
+    steps: int = Field(default=8000, ge=1, description="environment steps per actor, then stop")
     devices: list[DeviceName] = Field(
         default=["nano", "xavier", "orin"],
         description=f"one actor per entry: {DEVICE_CHOICES}",

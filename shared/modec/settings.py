@@ -338,6 +338,14 @@ class LearningModeSettings(BaseModel):
     imitation: ImitationConfig = Field(
         default_factory=ImitationConfig, description="learning from the expert: BC weight, DAgger beta, regression"
     )
+    cut_after_success: int | None = Field(
+        default=None,
+        ge=0,
+        description=(
+            "cut a training episode (truncated: values bootstrap) this many steps after its first success, "
+            "to collect more goals per step; none: every episode runs --actor.max-episode-steps"
+        ),
+    )
 
 
 class ConstraintSettings(BaseModel):

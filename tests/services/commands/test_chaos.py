@@ -16,6 +16,8 @@ import pytest
 
 MODEC = [sys.executable, "-m", "services.cli"]
 TINY = [
+    "--learning",
+    "sac",  # the fleet's mechanics under the seed's protocol (modec up's default is dagger)
     "--tasks",
     "reach-v3,button-press-v3",
     "--sac-preset",

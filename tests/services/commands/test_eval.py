@@ -32,6 +32,8 @@ def test_eval_runs_a_trained_checkpoint_on_a_tiny_grid(tmp_path: Path) -> None:
             "40",
             "--sac-preset",
             "tiny",
+            "--learning",
+            "sac",
             "--out",
             str(run),
             "--no-rerun",

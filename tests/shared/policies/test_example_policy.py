@@ -64,6 +64,8 @@ def test_modec_up_runs_the_registered_policy_in_its_actor_and_learner(tmp_path: 
         str(steps),
         "--sac-preset",
         "tiny",
+        "--learning",
+        "sac",
         "--actor.max-episode-steps",
         "50",
         "--eval.every",
