@@ -3,11 +3,14 @@ steps on the same tasks, each trained with several seeds and evaluated on the sa
 intervals over the training runs.
 
     python -m services.bench.learning --out runs/sac-vs-sb3 --steps 60000 --seeds 3 \\
-        --sb3-python /tmp/sb3-venv/bin/python --variant sac='--learning sac'
+        --sb3-python /tmp/sb3-venv/bin/python \\
+        --variant sac='--learning sac --no-obs-norm --cut-after-success null'
 
 A variant is ``NAME=OPTIONS``: the options ``modec up`` gets beside the fixed ones (``--steps`` /
 actors each, ``--seed``, the constraint ``fixed:1000`` on every device so that no step misses its
-deadline and what is compared is learning alone, no evaluation during training). Every trained run
+deadline and what is compared is learning alone, no evaluation during training). ``modec up``'s
+other defaults are the main job's, DAgger among them: the seed's SAC protocol is ``--learning sac
+--no-obs-norm --cut-after-success null``. Every trained run
 is evaluated by ``modec eval RUN --devices orin --constraints fixed:1000 --goals G --seeds 1``; the
 Stable-Baselines3 side (``services/bench/sb3_learning.py``, run by ``--sb3-python``) trains on one
 env visiting the tasks round-robin (SB3's SAC, MLP [256, 256], replay ratio 1 / ``--sb3-train-freq``,

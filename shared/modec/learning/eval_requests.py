@@ -17,6 +17,7 @@ env steps.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +45,7 @@ class TrainingEvaluation:
     pending: dict[tuple[int, int], bytes] = field(default_factory=dict)  # (version, env steps) -> snapshot
     rejected: int = 0
     newest: tuple[int, int] | None = None  # the last request asked; still pending until its report comes
+    asked_s: dict[tuple[int, int], float] = field(default_factory=dict)  # request -> learner seconds when asked
 
     def __post_init__(self) -> None:
         if not self.next_at:
@@ -62,8 +64,11 @@ class TrainingEvaluation:
             self.next_at += self.every
         self.newest = (version, received)
         self.pending[self.newest] = tensors
+        self.asked_s[self.newest] = max(0.0, time.time() - self.learner_started_at)
         while len(self.pending) > KEEP:  # a few in flight at most (never the newest: it went in last)
-            del self.pending[next(iter(self.pending))]
+            dropped = next(iter(self.pending))
+            del self.pending[dropped]
+            self.asked_s.pop(dropped, None)
         return EvalRequest(
             learner_started_at=self.learner_started_at, version=version, env_steps=received, tensors=tensors
         )
@@ -83,6 +88,8 @@ class TrainingEvaluation:
             "success_hi": round(report.success_hi, 4),
             "mean_return": round(report.mean_return, 3),
             "miss_rate": round(report.miss_rate, 4),
+            # wall seconds this learner process had run when these weights were taken (time to a success level)
+            "learner_s": round(self.asked_s.pop(asked, 0.0), 1),
         }
         self.curve.append(point)
         snapshot = self.pending.pop(asked)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from modec.learning.eval_requests import TrainingEvaluation
@@ -16,11 +18,13 @@ def report(version: int, success: float, ret: float, started_at: float = 1.0) ->
     )  # fmt: skip
 
 
-def test_each_point_of_the_curve_carries_its_episodes_and_interval() -> None:
-    evaluation = TrainingEvaluation(every=100, learner_started_at=1.0)
+def test_each_point_of_the_curve_carries_its_episodes_interval_and_learner_time() -> None:
+    started = time.time() - 30.0  # a learner that has run 30 s when it asks
+    evaluation = TrainingEvaluation(every=100, learner_started_at=started)
     evaluation.request(1, 100, b"w1" * 4)
-    evaluation.take(report(1, 0.4, 3.0))
+    evaluation.take(report(1, 0.4, 3.0, started_at=started))
     (point,) = evaluation.curve
+    assert 30.0 <= point.pop("learner_s") < 3600.0  # the seconds it had run when the weights were taken
     assert point == {
         "version": 1, "env_steps": 100, "episodes": 5, "success_rate": 0.4, "success_lo": 0.2, "success_hi": 0.7,
         "mean_return": 3.0, "miss_rate": 0.01,
