@@ -455,12 +455,6 @@ def archive_session(folder: Path) -> Path:
     return target
 
 
-def chaos_due(event: ChaosEvent, elapsed_s: float, progress: FleetProgress) -> bool:
-    """Whether ``event`` is due: its seconds passed, or its steps taken (an actor's own for an
-    actor, every actor's together for another process)."""
-    return event.due(elapsed_s, progress.steps(event.target if event.target in progress.actor_ids else None))
-
-
 def _drained(progress: FleetProgress, actor_sub: Subscription, learner_sub: Subscription, since: float) -> bool:
     """True once the learner, in stats sent after ``since`` (when the actors had finished: each
     waits until the learner has persisted all it sent), has done its due updates."""
@@ -523,7 +517,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
                         flush=True,
                     )
                     last_print = now
-                for event in [e for e in chaos if chaos_due(e, now - started, progress)]:
+                for event in [e for e in chaos if progress.due(e, now - started)]:
                     chaos.remove(event)
                     pid = fleet.kill(event.target)
                     recovery.killed(event, pid, now - started, progress.steps())

@@ -12,6 +12,7 @@ import sys
 import time
 from typing import TextIO
 
+from modec.emulation.chaos import ChaosEvent
 from modec.wire.codec import decode_or_none
 from modec.wire.keys import actor_id_of
 from modec.wire.models import ActorStats, LearnerStats
@@ -66,6 +67,11 @@ class FleetProgress:
         their stats said: a restarted actor's earlier processes count with what they reported last."""
         wanted = self.actor_ids if actor_id is None else [actor_id]
         return sum(n for (actor, _), n in self._steps.items() if actor in wanted)
+
+    def due(self, event: ChaosEvent, elapsed_s: float) -> bool:
+        """Whether a fault is due: its seconds passed, or its steps taken (an actor's own for an
+        actor, every actor's together for another process)."""
+        return event.due(elapsed_s, self.steps(event.target if event.target in self.actor_ids else None))
 
     def take(self, samples_actor: list[Sample], samples_learner: list[Sample]) -> None:
         for sample in samples_actor:

@@ -11,7 +11,6 @@ from modec.reporting.progress import FleetProgress
 from modec.wire.codec import encode
 from modec.wire.models import ActorStats
 from modec.wire.transport import Sample
-from services.commands.up import chaos_due
 
 PROCESSES = ["budget", "learner", "orin-0", "xavier-0"]
 
@@ -79,15 +78,15 @@ def test_up_counts_an_actors_steps_over_its_processes_and_the_runs_over_its_acto
     events = parse_chaos("kill:xavier-0@600steps,kill:learner@1500steps", PROCESSES)
     progress.take([stats("orin-0", "a", 400), stats("xavier-0", "b", 500), stats("xavier-0", "b", 450)], [])
     assert (progress.steps("xavier-0"), progress.steps()) == (500, 900)  # a late, older report counts nothing
-    assert not any(chaos_due(e, 1000.0, progress) for e in events)
+    assert not any(progress.due(e, 1000.0) for e in events)
     # xavier-0 killed at 500 and restarted: its new process counts from 0, its first one's 500 stay
     progress.take([stats("xavier-0", "c", 100), stats("orin-0", "a", 700)], [])
     assert (progress.steps("xavier-0"), progress.steps()) == (600, 1300)
-    assert [chaos_due(e, 0.0, progress) for e in events] == [True, False]
+    assert [progress.due(e, 0.0) for e in events] == [True, False]
     progress.take([stats("orin-0", "a", 800), stats("fuzz-0", "d", 10**6)], [])  # not an actor of the run
-    assert progress.steps() == 1400 and not chaos_due(events[1], 0.0, progress)
+    assert progress.steps() == 1400 and not progress.due(events[1], 0.0)
     progress.take([stats("xavier-0", "c", 200)], [])
-    assert chaos_due(events[1], 0.0, progress)
+    assert progress.due(events[1], 0.0)
 
 
 def test_backoff_doubles_up_to_its_cap() -> None:
