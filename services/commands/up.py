@@ -111,8 +111,8 @@ class UpSettings(
 
     run_id: str = Field(default="", description="run id; empty means <date>-<time>-<random>")
     # The main job's defaults, chosen by measurement (README, "Learning modes"): DAgger from the
-    # scripted experts on normalised inputs, training episodes cut 20 steps after their first
-    # success, 8,000 steps per actor. The services' own defaults stay the seed's protocol (SAC).
+    # scripted experts on normalised inputs, training episodes cut at their first success,
+    # 8,000 steps per actor. The services' own defaults stay the seed's protocol (SAC).
     learning: Learning = Field(
         default="dagger", description="dagger (the experts label every step; the default), sac (the seed's) or sac-bc"
     )
@@ -120,7 +120,7 @@ class UpSettings(
         default=True, description="normalise the state part of observations by running mean and std (--no-obs-norm)"
     )
     cut_after_success: int | None = Field(
-        default=20, ge=0, description="cut a training episode this many steps after its first success (none: never)"
+        default=0, ge=0, description="cut a training episode this many steps after its first success (null: never)"
     )
     steps: int = Field(default=8000, ge=1, description="environment steps per actor, then stop")
     devices: list[DeviceName] = Field(

@@ -48,7 +48,7 @@ class ImitationConfig(BaseModel):
     bc_decay_steps: int = Field(default=30_000, ge=0, description="sac-bc: env steps of the run to decay over")
     beta_start: float = Field(default=1.0, ge=0, le=1, description="dagger: share of steps the expert acts at first")
     beta_final: float = Field(default=0.0, ge=0, le=1, description="dagger: the share once decayed")
-    beta_decay_steps: int = Field(default=2_000, ge=0, description="dagger: an actor's env steps to decay beta over")
+    beta_decay_steps: int = Field(default=1_000, ge=0, description="dagger: an actor's env steps to decay beta over")
     ratio: float = Field(default=0.25, gt=0, description="dagger: regression updates per env step received")
     batch_size: int = Field(default=256, ge=1, description="dagger: minibatch of each regression update")
     lr: float = Field(default=1e-3, gt=0, description="dagger: Adam learning rate of the acting network")

@@ -251,9 +251,9 @@ def test_up_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
 
 
 def test_the_default_run_learns_from_the_experts_on_normalised_inputs(tmp_path: Path) -> None:
-    """modec up's defaults are DAgger with normalised inputs and training episodes cut 20 steps after
-    their first success: the expert acts on a decaying share of steps, every row is labelled, the
-    acting network regresses on the labels, and episodes end soon after success."""
+    """modec up's defaults are DAgger with normalised inputs and training episodes cut at their first
+    success: the expert acts on a decaying share of steps, every row is labelled, the acting network
+    regresses on the labels, and episodes end at success."""
     out = tmp_path / "run"
     steps = 400
     result = subprocess.run(
@@ -283,16 +283,16 @@ def test_the_default_run_learns_from_the_experts_on_normalised_inputs(tmp_path: 
     assert result.returncode == 0, result.stdout + result.stderr
     settings = json.loads((out / "settings.json").read_text())
     assert settings["sources"]["learning"] == "default" and settings["settings"]["learning"] == "dagger"
-    assert settings["settings"]["obs_norm"] is True and settings["settings"]["cut_after_success"] == 20
-    assert settings["processes"]["orin-0"]["cut_after_success"] == 20
+    assert settings["settings"]["obs_norm"] is True and settings["settings"]["cut_after_success"] == 0
+    assert settings["processes"]["orin-0"]["cut_after_success"] == 0
     assert settings["processes"]["learner"]["learning"] == "dagger"
     summary = json.loads((out / "summary.json").read_text())
     (actor,) = summary["actors"]
     assert actor["learning"] == "dagger"
     # beta falls from 1 to 0 over the first 200 steps: the expert executed about half of those, none after
     assert 50 < actor["expert_steps"] < 200
-    # the expert reaches its goals within 26 to 79 steps: cut 20 steps later, episodes end long
-    # before their 500 steps (uncut, a 400-step run would end none)
+    # the expert reaches its goals within 26 to 79 steps: cut there, episodes end long before their
+    # 500 steps (uncut, a 400-step run would end none)
     assert actor["episodes"] >= 2
     learner = summary["learner"]
     assert learner["schedules"]["sac"]["batch_size"] == 256  # --imitation.batch-size: the regression's
