@@ -224,7 +224,8 @@ def sac_figures(s: BenchSettings, policy_runs: dict[str, list[float]]) -> dict:
 
 
 def fleet(s: BenchSettings) -> dict:
-    """``modec up``'s default shape for ``fleet_steps`` steps per actor; its summary's figures."""
+    """``modec up``'s default shape for ``fleet_steps`` steps per actor, learning by SAC (the seed's
+    protocol: the bound it is held to is SAC's serial update rate); its summary's figures."""
     from services.commands.up import UpSettings, run_up
 
     folder = s.out / "fleet"
@@ -238,6 +239,9 @@ def fleet(s: BenchSettings) -> dict:
         policy=s.policy,
         sac_preset=s.sac_preset,
         seed=s.seed,
+        learning="sac",
+        obs_norm=False,
+        cut_after_success=None,
     )
     code = run_up(up)
     summary = json.loads((folder / "summary.json").read_text())

@@ -70,7 +70,7 @@ def test_compare_trains_on_latents_over_zenoh_and_tabulates_the_curves(checkpoin
     the actor, two seeds at once (``--jobs 2``), then reads the runs' evaluation curves into the
     table and the plot."""
     out = tmp_path / "compare"
-    tiny = ["--sac-preset", "tiny", "--actor.transition-batch", "20"]
+    tiny = ["--sac-preset", "tiny", "--actor.transition-batch", "20", "--imitation.learning-starts", "20"]
     result = subprocess.run(
         [*MODEC, "encoders", "compare", "--encoders", str(checkpoint.parent), "--no-raw", "--seeds", "2", "--jobs", "2",
          "--constraint", "fixed:100", "--steps", "120", "--eval-every", "60", "--eval-episodes", "1",
