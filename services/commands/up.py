@@ -114,7 +114,7 @@ class UpSettings(
     # scripted experts on normalised inputs, training episodes cut at their first success,
     # 8,000 steps per actor. The services' own defaults stay the seed's protocol (SAC).
     learning: Learning = Field(
-        default="dagger", description="dagger (the experts label every step; the default), sac (the seed's) or sac-bc"
+        default="dagger", description="dagger (the scripted experts label every step), sac (the seed's) or sac-bc"
     )
     obs_norm: bool = Field(
         default=True, description="normalise the state part of observations by running mean and std (--no-obs-norm)"
