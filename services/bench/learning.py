@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -41,6 +42,7 @@ from services.process import child_environment
 
 DEVICES = ("orin", "xavier", "nano")
 NO_DEADLINE = "fixed:1000"
+SEED_PROTOCOL = "--learning sac --no-obs-norm --cut-after-success null"  # modec up's options for the seed's SAC
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -68,7 +70,7 @@ def modec_run(out: Path, name: str, options: str, seed: int, args: argparse.Name
     up += ["--steps", str(args.steps // len(DEVICES)), "--seed", str(seed), "--budget-presets", budgets]
     up += ["--eval.every", "0", "--no-rerun", *shlex.split(options)]
     if run.exists():  # an interrupted run: start it again
-        subprocess.call(["rm", "-rf", str(run)])
+        shutil.rmtree(run)
     train_s = _run(up, folder / "up.log")
     evaluation = folder / "eval"
     ev = [*modec, "eval", str(run), "--devices", "orin", "--constraints", NO_DEADLINE]
@@ -146,7 +148,7 @@ def main() -> None:
     parser.add_argument("--sb3-train-freq", type=int, default=4)
     parser.add_argument("--sb3-batch", type=int, default=128)
     args = parser.parse_args()
-    variants = [v.split("=", 1) if "=" in v else (v, "") for v in args.variant] or [("sac", "--learning sac")]
+    variants = [v.split("=", 1) if "=" in v else (v, "") for v in args.variant] or [("sac", SEED_PROTOCOL)]
     tasks = resolve_tasks(args.tasks)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
