@@ -11,8 +11,10 @@
   executed instead (beta decays linearly from ``beta_start`` to ``beta_final`` over
   ``beta_decay_steps`` of that actor's steps); the acting network regresses on the expert's
   labels of every row (no critic), at ``ratio`` updates per env step of minibatch
-  ``batch_size``, Adam at ``lr``. The policy acts with its mean action (no exploration noise:
-  what explores is the expert's mixing and the goals).
+  ``batch_size``, Adam at ``lr`` (decaying linearly to ``lr_final`` over ``lr_decay_steps`` env
+  steps of the run, when ``lr_final`` is set), on the squared or the absolute distance (``loss``).
+  The policy acts with its mean action (no exploration noise: what explores is the expert's
+  mixing and the goals).
 
 Whatever decides how much of a network runs (MoDeC's selector, D2NN's control nodes, DRNet's
 routers, RL-AA's depth policy) keeps its own objective in every mode.
@@ -51,8 +53,16 @@ class ImitationConfig(BaseModel):
     beta_decay_steps: int = Field(default=1_000, ge=0, description="dagger: an actor's env steps to decay beta over")
     ratio: float = Field(default=0.25, gt=0, description="dagger: regression updates per env step received")
     batch_size: int = Field(default=256, ge=1, description="dagger: minibatch of each regression update")
-    lr: float = Field(default=1e-3, gt=0, description="dagger: Adam learning rate of the acting network")
+    lr: float = Field(default=1e-3, gt=0, description="dagger: Adam learning rate of the acting network at first")
+    lr_final: float | None = Field(
+        default=None, gt=0, description="dagger: the learning rate once decayed (null: lr, no decay)"
+    )
+    lr_decay_steps: int = Field(default=24_000, ge=0, description="dagger: env steps of the run to decay lr over")
     learning_starts: int = Field(default=500, ge=1, description="dagger: rows in the replay before regression starts")
+    loss: Literal["l2", "l1"] = Field(
+        default="l2",
+        description="dagger: the regression's distance to the expert's action, squared (l2) or absolute (l1)",
+    )
 
     @model_validator(mode="after")
     def _decay_goes_down(self) -> ImitationConfig:
@@ -62,7 +72,13 @@ class ImitationConfig(BaseModel):
             )
         if self.beta_final > self.beta_start:
             raise ConfigError(f"imitation.beta_final {self.beta_final} > beta_start {self.beta_start}: beta decays")
+        if self.lr_final is not None and self.lr_final > self.lr:
+            raise ConfigError(f"imitation.lr_final {self.lr_final} > lr {self.lr}: the learning rate decays")
         return self
+
+    def lr_at(self, env_steps: float) -> float:
+        """DAgger's learning rate at ``env_steps`` of the run: ``lr`` decaying linearly to ``lr_final``."""
+        return linear(self.lr, self.lr if self.lr_final is None else self.lr_final, self.lr_decay_steps, env_steps)
 
     def bc_weight_at(self, env_steps: float) -> float:
         return linear(self.bc_weight, self.bc_final_weight, self.bc_decay_steps, env_steps)

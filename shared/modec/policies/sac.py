@@ -32,13 +32,14 @@ SAC_FIGURES: dict[str, tuple[str, str]] = {
     "alpha_loss": ("temperature loss", "-alpha*[log pi + target]"),
     "bc_loss": ("behaviour cloning loss", "squared distance to the expert's action"),
     "bc_weight": ("behaviour cloning weight", "times 1 + mean |Q|"),
+    "lr": ("regression learning rate", "Adam lr"),
 }
 """What a SAC schedule reports per update, for telemetry and the dashboard."""
 
 REPORTED: dict[str, frozenset[str]] = {
-    "sac": frozenset(SAC_FIGURES) - {"bc_loss", "bc_weight"},
-    "sac-bc": frozenset(SAC_FIGURES),  # bc_loss while the BC weight is above 0
-    "dagger": frozenset({"bc_loss"}),  # the regression alone: no critic, no temperature
+    "sac": frozenset(SAC_FIGURES) - {"bc_loss", "bc_weight", "lr"},
+    "sac-bc": frozenset(SAC_FIGURES) - {"lr"},  # bc_loss while the BC weight is above 0
+    "dagger": frozenset({"bc_loss", "lr"}),  # the regression alone: no critic, no temperature
 }
 """Which of :data:`SAC_FIGURES` an acting schedule reports in each learning mode."""
 
@@ -109,7 +110,11 @@ class ActingUpdate:
         self.sac, self.learning, self.schedule, self.done = sac, learning, schedule, done
         self.transform = transform or (lambda minibatch: minibatch)
         self.means = means or self._own_means
-        self.regression = Regression(sac.actor.parameters(), learning.imitation.lr) if learning.dagger else None
+        self.regression = (
+            Regression(sac.actor.parameters(), learning.imitation.lr, learning.imitation.loss)
+            if learning.dagger
+            else None
+        )
 
     def _own_means(self, minibatch: Minibatch) -> Tensor:
         condition = () if self.sac.condition is None else (minibatch[self.sac.condition],)
@@ -118,7 +123,8 @@ class ActingUpdate:
     def __call__(self, minibatch: Minibatch) -> dict[str, float]:
         minibatch = self.transform(minibatch)
         if self.regression is not None:
-            return self.regression.update(minibatch, self.means)
+            lr = self.learning.imitation.lr_at(self.done() / self.schedule.ratio)
+            return {**self.regression.update(minibatch, self.means, lr), "lr": lr}
         weight = self.learning.sac_bc_weight(self.done() / self.schedule.ratio)
         figures = self.sac.update(minibatch, bc_weight=weight)
         if self.learning.bc:

@@ -85,3 +85,30 @@ def test_schedules_decay_linearly_and_refuse_to_grow() -> None:
     with pytest.raises(ConfigError, match="the weight decays"):
         ImitationConfig(bc_weight=0.1, bc_final_weight=0.5)
     assert math.isclose(LearningPlan().imitation.beta_start, 1.0)
+
+
+def test_the_l1_distance_is_absolute_and_its_gradient_does_not_fade_near_the_label() -> None:
+    action = torch.tensor([[0.5, -0.25, 0.0, 0.9]])
+    expert = torch.tensor([[0.5, 0.25, 0.01, 1.0]])
+    assert bc_loss(torch.atanh(action), expert, "l1").item() == pytest.approx(0.5 + 0.01 + 0.1, abs=1e-5)
+    with pytest.raises(ValueError, match="l1 or l2"):
+        bc_loss(action, expert, "huber")
+    mean = torch.atanh(action).requires_grad_(True)  # the third dim is 0.01 off: l2's pull on it is 50x smaller
+    bc_loss(mean, expert, "l2").backward()
+    l2 = mean.grad[0, 2].abs().item()
+    mean.grad = None
+    bc_loss(mean, expert, "l1").backward()
+    assert mean.grad[0, 2].abs().item() == pytest.approx(1.0) and l2 == pytest.approx(0.02)
+
+
+def test_the_regression_follows_its_learning_rate_schedule() -> None:
+    config = ImitationConfig(lr=1e-3, lr_final=1e-4, lr_decay_steps=1000)
+    assert [config.lr_at(t) for t in (0, 500, 1000, 5000)] == pytest.approx([1e-3, 5.5e-4, 1e-4, 1e-4])
+    assert ImitationConfig(lr=1e-3).lr_at(10**6) == 1e-3  # no lr_final: no decay
+    with pytest.raises(ConfigError, match="lr_final"):
+        ImitationConfig(lr=1e-3, lr_final=1e-2)
+    net = nn.Linear(3, 2)
+    regression = Regression(net.parameters(), lr=1e-3, distance="l1")
+    minibatch = {"obs": torch.randn(8, 3), "expert_action": torch.zeros(8, 2)}
+    regression.update(minibatch, lambda mb: net(mb["obs"]), lr=2.5e-4)
+    assert regression.optimizer.param_groups[0]["lr"] == 2.5e-4
