@@ -58,6 +58,19 @@ STATE_DIM = 39
 ACTION_DIM = 4
 """Size of Meta-World's action (xyz hand delta + gripper effort), each in [-1, 1]."""
 META_WORLD_MAX_STEPS = 500
+
+TCP_AIMED_TASKS = frozenset({"reach-v3", "reach-wall-v3"})
+"""Tasks whose success is the fingertips' centre (``tcp_center``) within 5 cm of the goal while
+Meta-World's scripted policy moves the hand (the state's first three numbers) onto the goal. The
+fingertips sit :data:`TCP_BELOW_HAND` below the hand, so the expert's hand ends 4.5 cm from
+success's centre, 0.5 cm inside the radius, and a policy that imitates it to within a centimetre
+hovers just outside (measured: reach-v3 episodes that ended with the hand 0.9 to 3 cm from the
+goal and the fingertips 5.2 to 7.2 cm from it). Their expert is asked with the goal raised by that
+offset, so that the fingertips, not the hand, go to the goal and success has its whole radius."""
+
+TCP_BELOW_HAND = 0.045
+"""How far the fingertips' centre is below the hand (m), the same open or closed (measured on
+reach-v3: ``tcp_center - hand`` = (0.000 +- 0.006, 0.000 +- 0.006, -0.045))."""
 """Meta-World's own episode length; its raw env refuses to step past it."""
 
 SEED_TASKS: tuple[str, ...] = (
@@ -288,6 +301,7 @@ class MultiTaskEnv:
         goals: Mapping[int, Sequence[int]] | None = None,
         end_on_success: bool = False,
         cut_after_success: int | None = None,
+        aim_fingertips: bool = True,
     ) -> None:
         """Validate the settings (raising :class:`ConfigError`); builds no simulator yet.
 
@@ -350,6 +364,7 @@ class MultiTaskEnv:
         self.action_dim = ACTION_DIM
         self._envs: dict[int, Any] = {}
         self._experts: dict[int, Any] = {}
+        self.aim_fingertips = aim_fingertips  # False: Meta-World's experts as they are (the hand to the goal)
         self._slot = -1  # index into task_ids of the current episode; -1 before the first reset
         self._steps = 0
         self._done = True
@@ -510,8 +525,9 @@ class MultiTaskEnv:
     def expert_action(self, obs: np.ndarray) -> np.ndarray:
         """Meta-World's scripted expert for the current task, given one of our observations.
 
-        The one-hot is stripped and the 39-dim state handed to ``metaworld.policies``; the
-        result is float32 ``(4,)`` clipped to [-1, 1].
+        The one-hot is stripped and the 39-dim state handed to ``metaworld.policies`` (for
+        :data:`TCP_AIMED_TASKS` with the goal raised so that the fingertips reach it); the result
+        is float32 ``(4,)`` clipped to [-1, 1].
         """
         obs = np.asarray(obs)
         if obs.shape != (self.obs_dim,):
@@ -524,6 +540,9 @@ class MultiTaskEnv:
             # every value is a concrete Policy subclass; mypy infers the dict(...) as dict[str, type[Policy]]
             expert = self._experts[task_id] = ENV_POLICY_MAP[self.task_names[task_id]]()  # type: ignore[abstract]
         state = self._last_state if self.pixels else obs[:STATE_DIM].astype(np.float64)
+        if self.aim_fingertips and self.task_names[task_id] in TCP_AIMED_TASKS:  # see TCP_AIMED_TASKS
+            state = state.copy()
+            state[-1] += TCP_BELOW_HAND
         with warnings.catch_warnings():
             # the experts warn whenever their gain saturates; harmless, the action is clipped
             warnings.simplefilter("ignore", UserWarning)

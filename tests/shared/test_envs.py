@@ -14,6 +14,8 @@ from modec.envs import (
     MT50,
     N_VARIATIONS,
     SEED_TASKS,
+    STATE_DIM,
+    TCP_BELOW_HAND,
     TRAINING_EVAL_SEED,
     MultiTaskEnv,
     StepResult,
@@ -226,6 +228,27 @@ def test_expert_solves_reach() -> None:
                 break
             obs = step.next_obs
         assert step.success
+
+
+@pytest.mark.parametrize("task", ["reach-v3", "reach-wall-v3"])
+def test_the_reach_experts_bring_the_fingertips_to_the_goal_not_the_hand(task: str) -> None:
+    """Success is the fingertips within 5 cm of the goal; Meta-World's policy puts the hand there,
+    4.5 cm above the fingertips. Ours (TCP_AIMED_TASKS) ends with the fingertips on the goal."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    task_id = SEED_TASKS.index(task)
+    for goal in range(3):
+        ends = {}
+        for who in ("ours", "metaworld"):
+            with MultiTaskEnv(SEED_TASKS, (task_id,), seed=eval_env_seed(0, 0), goals={task_id: (goal,)}) as env:
+                obs, raw = env.reset(), env._env(task_id).unwrapped
+                policy = ENV_POLICY_MAP[task]()
+                for _ in range(150):
+                    action = env.expert_action(obs) if who == "ours" else policy.get_action(obs[:STATE_DIM])
+                    obs = env.step(np.clip(action, -1, 1)).next_obs
+                ends[who] = float(np.linalg.norm(raw.tcp_center - raw._target_pos))
+                assert np.allclose(raw.tcp_center - obs[:3], (0, 0, -TCP_BELOW_HAND), atol=0.007)
+        assert ends["ours"] < 0.015 and 0.035 < ends["metaworld"] < 0.05, ends
 
 
 # --- evaluation goals --------------------------------------------------------------------------

@@ -207,7 +207,11 @@ def record_demonstrations(
     records: list[DemoRecord] = []
     dropped = {"failed": 0, "repeated_goals": 0}
     attempts = count * config.max_attempts_factor
-    with MultiTaskEnv(task_names, [task_id], seed=seed, max_episode_steps=config.max_episode_steps) as env:
+    # Meta-World's experts as they are: they bring the hand to the goal, the attractor every demonstration shares
+    # (point 1); the fingertip-aimed reach experts of modec.envs.TCP_AIMED_TASKS would settle 4.5 cm above it
+    with MultiTaskEnv(
+        task_names, [task_id], seed=seed, max_episode_steps=config.max_episode_steps, aim_fingertips=False
+    ) as env:
         for _ in range(attempts):
             if should_stop is not None and should_stop():
                 return records, dropped
