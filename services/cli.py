@@ -36,6 +36,7 @@ from services.commands.encoders import (
 from services.commands.eval import EvalSettings
 from services.commands.fuzz import FuzzSettings
 from services.commands.router import RouterSettings
+from services.commands.study import StudySettings, forward_up_arguments
 from services.commands.summarize import SummarizeSettings
 from services.commands.up import UpSettings
 from services.commands.view import ViewSettings
@@ -176,6 +177,12 @@ def _view(loaded: Loaded) -> int:
     return run_view(loaded.settings)
 
 
+def _study(loaded: Loaded) -> int:
+    from services.commands.study import run_study
+
+    return run_study(loaded.settings)
+
+
 def _summarize(loaded: Loaded) -> int:
     from services.commands.summarize import run_summarize
 
@@ -187,6 +194,7 @@ class Command:
     settings: type[BaseSettings]
     run: Callable[[Loaded], int]
     summary: str
+    rewrite: Callable[[Sequence[str]], list[str]] | None = None  # the command line, before it is parsed
 
 
 COMMANDS: dict[str, Command] = {
@@ -200,6 +208,12 @@ COMMANDS: dict[str, Command] = {
     "view": Command(ViewSettings, _view, "open a run's recording in the Rerun viewer"),
     "router": Command(RouterSettings, _router, "run a Zenoh router (scale-out: services join it as clients)"),
     "eval": Command(EvalSettings, _eval, "evaluate trained runs on a grid of devices x constraints x seeds"),
+    "study": Command(
+        StudySettings,
+        _study,
+        "train every policy x seed, evaluate each on one grid, compare with intervals over runs",
+        forward_up_arguments,
+    ),
     "eval-actor": Command(EvalActorSettings, _eval_actor, "one evaluation actor (modec eval starts these)"),
     "evaluator": Command(EvaluatorSettings, _evaluator, "the evaluator of a training run (modec up starts it)"),
     "frames": Command(FramesSettings, _frames, "mine Meta-World frames for the image encoders (seed 002)"),
@@ -261,7 +275,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"modec: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     try:
-        loaded = load(command.settings, args[words:], prog=f"modec {name}")
+        argv = command.rewrite(args[words:]) if command.rewrite else args[words:]
+        loaded = load(command.settings, argv, prog=f"modec {name}")
         return command.run(loaded)
     except BadSettings as exc:
         for path, message, source in exc.problems:

@@ -32,10 +32,10 @@ from modec.emulation.devices import COMPONENTS, get_profile
 from modec.encoders.frozen import encoding_ms, observation_env
 from modec.envs import N_VARIATIONS, TRAINING_EVAL_SEED, MultiTaskEnv, eval_env_seed, resolve_tasks, sample_goals
 from modec.errors import ConfigError, TransportError
-from modec.evaluation.stats import wilson
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import Telemetry
 from modec.settings import TrainingEvalGroup
+from modec.stats import wilson
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.keys import Keys
 from modec.wire.models import EvalReport, EvalRequest, Weights

@@ -220,7 +220,8 @@ def run_compare(s: EncoderCompareSettings) -> int:
     from modec.encoders.checkpoint import read_metadata
     from modec.encoders.compare import RAW, aggregate, markdown, plot
     from modec.errors import ConfigError
-    from modec.files import read_json, write_json_atomic
+    from modec.files import write_json_atomic
+    from services.commands.up import run_finished
 
     configure_logging(s.log_level)
     found = {p.stem: p for p in sorted(s.encoders.glob("*.safetensors"))}
@@ -250,8 +251,7 @@ def run_compare(s: EncoderCompareSettings) -> int:
         for config, extra in configs.items():
             folder = s.out / "runs" / f"{config}-s{seed}"
             runs[config].append(folder)
-            summary = folder / "summary.json"
-            if summary.is_file() and read_json(summary).get("status") == "finished":
+            if run_finished(folder):
                 log.info("%s seed %d: done before, kept", config, seed)
                 continue
             run = ["--seed", str(seed), "--run-id", f"cmp-{config}-s{seed}", "--out", str(folder)]

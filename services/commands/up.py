@@ -212,6 +212,19 @@ class UpSettings(
                 raise ConfigError(f"--{key} ({where}) is wired by modec up itself: {WIRED[name]}")
 
 
+FINISHED = "finished"
+"""``summary.json``'s ``status`` of a run that did all its steps."""
+
+
+def run_finished(folder: Path) -> bool:
+    """Whether ``folder`` holds a run that finished (a stopped, failed or unreadable one did not)."""
+    summary = folder / "summary.json"
+    try:
+        return summary.is_file() and read_json(summary).get("status") == FINISHED
+    except (OSError, ValueError):
+        return False
+
+
 def actor_ids(devices: list[str]) -> list[str]:
     """One id per device entry: ``<device>-<n>``, n counting per device."""
     seen: Counter[str] = Counter()
@@ -493,7 +506,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
         flush=True,
     )
     started = time.monotonic()
-    code, reason = 0, "finished"
+    code, reason = 0, FINISHED
     progress = FleetProgress(fleet.actor_ids)
     interactive = sys.stdout.isatty()
     chaos = s.chaos_events()

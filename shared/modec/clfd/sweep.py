@@ -238,6 +238,18 @@ class SpecRuns:
             raise ValueError(f"{self.spec.id}: the CL criteria need at least 2 trained tasks")
         return {k: float(np.mean([r["summary"][k] for r in self.results])) for k in ("ACC", "REM", "MS", "TE")}
 
+    def criteria_intervals(self) -> dict[str, tuple[float, float]]:
+        """ACC, REM, MS, TE: the 95% bootstrap interval over the seeds of each one's mean (the
+        statistics of ``modec study``, :func:`modec.stats.mean_over_runs`)."""
+        from modec.stats import mean_over_runs
+
+        self.criteria()  # the same check: every seed trained at least 2 tasks
+        intervals = {}
+        for k in ("ACC", "REM", "MS", "TE"):
+            e = mean_over_runs(np.array([[r["summary"][k]] for r in self.results], dtype=np.float64))
+            intervals[k] = (round(e.lo, 6), round(e.hi, 6))
+        return intervals
+
     def final_size(self) -> int:
         return int(self.results[0]["model_sizes"][-1])
 
@@ -474,8 +486,10 @@ def build_report(folder: Path, experiments: Sequence[str], out: Path) -> dict[st
                     if not pair:
                         continue
                     rows = table_rows(pair)
+                    intervals = {h.upper(): r.criteria_intervals() for h, r in pair.items()}
                     exp[f"{target}-{v}"] = {
                         "criteria": rows,
+                        "criteria_ci": intervals,
                         "final_dtw": {h.upper(): _median_iqr(r.final_errors()) for h, r in pair.items()},
                         "final_quaternion": {h.upper(): _median_iqr(r.final_errors(True)) for h, r in pair.items()},
                     }
@@ -489,6 +503,12 @@ def build_report(folder: Path, experiments: Sequence[str], out: Path) -> dict[st
                         errors = f"{_median_iqr(r.final_errors())} | {_median_iqr(r.final_errors(True))}"
                         lines.append(f"| {name} | {values} | {errors} |")
                     lines.append("")
+                    seeds = len(next(iter(pair.values())).results)
+                    spans = "; ".join(
+                        f"{h} " + ", ".join(f"{c} [{lo:.3f}, {hi:.3f}]" for c, (lo, hi) in ci.items())
+                        for h, ci in intervals.items()
+                    )
+                    lines += [f"95% intervals over the {seeds} seeds (bootstrap, as `modec study`): {spans}.", ""]
                 png = line_plot(runs, experiment, target, out / f"{experiment}_{target}.png")
                 if png is not None:
                     report["images"].append(png.name)

@@ -7,7 +7,9 @@ held-out goals, every ``eval_every`` env steps), read at the same nominal env st
 configuration. Every run keeps SAC's replay ratio exactly (``--offline-steps 0``: an actor never
 steps past its credits), so a slow learner (raw pixels) gets as many updates per env step as a
 fast one and only takes longer. This module turns the runs' ``summary.json`` into the table
-(final and mean-over-the-curve return, success, wall time, mean ± std over seeds) and the plot.
+(final and mean-over-the-curve return, success, wall time: the mean over seeds with its bootstrap
+interval, as :mod:`modec.evaluation.study` reports; each encoder's probability of beating raw
+pixels) and the plot (mean and one std).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from modec.files import read_json
+from modec.stats import improvement_probability, mean_over_runs
 
 RAW = "raw"
 
@@ -70,35 +73,60 @@ def aggregate(runs: Mapping[str, Sequence[Path]], every: int) -> dict[str, Any]:
             "final_return": (float(returns[:, -1].mean()), float(returns[:, -1].std())),
             "curve_return": (float(returns.mean(1).mean()), float(returns.mean(1).std())),
             "final_success": (float(success[:, -1].mean()), float(success[:, -1].std())),
+            # the study's statistics (modec.stats): 95% bootstrap intervals over the seeds
+            "final_return_ci": _interval(returns[:, -1:]),
+            "curve_return_ci": _interval(returns.mean(1, keepdims=True)),
+            "final_success_ci": _interval(success[:, -1:]),
+            "curve_returns": [float(v) for v in returns.mean(1)],
             "updates": float(np.mean([s["learner"]["updates"] for s in summaries])),
             "wall_s": float(np.mean([s.get("wall_s", float("nan")) for s in summaries])),
             "bytes_per_transition": float(np.mean([a.get("bytes_per_transition", 0) for a in actors])),
             "encoder_ms": float(np.mean([a.get("latency_mean_ms", {}).get("encoder", 0.0) for a in actors])),
         }
+    raw = table.get(RAW, {}).get("curve_returns")
+    for config, row in table.items():
+        if config != RAW and raw and "curve_returns" in row:  # P(a run on these latents beats a raw-pixel run)
+            e = improvement_probability(np.array(row["curve_returns"])[:, None], np.array(raw)[:, None])
+            row["beats_raw"] = e.interval(count=None)
     return table
+
+
+def _interval(scores: np.ndarray) -> tuple[float, float]:
+    """The 95% interval over seeds of the mean of ``scores`` (seeds x 1), as every study reports it."""
+    e = mean_over_runs(scores)
+    return (round(e.lo, 4), round(e.hi, 4))
 
 
 def markdown(table: Mapping[str, Any], steps: int, tasks: str) -> str:
     lines = [
         f"# SAC on raw pixels against SAC on encoder latents ({tasks}, {steps} env steps per run)",
         "",
-        "Mean ± std over seeds of the evaluation during training (deterministic, held-out goals); "
-        "final: the last evaluation every seed has, at the env steps given; over the curve: the mean of "
-        "the evaluations every seed has.",
+        "Mean over seeds of the evaluation during training (deterministic, held-out goals) with its 95% "
+        "stratified-bootstrap interval over the seeds (as `modec study`); final: the last evaluation every seed "
+        "has, at the env steps given; over the curve: the mean of the evaluations every seed has. P(beats raw): "
+        "the probability that a run on the latents has a higher return over the curve than a raw-pixel run "
+        "(rliable's probability of improvement, with its interval).",
         "",
         "| configuration | seeds | final return (at env steps) | return over the curve | final success | "
-        "updates | bytes / transition | encoder ms (charged) | wall s / run |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "P(beats raw) | updates | bytes / transition | encoder ms (charged) | wall s / run |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     ranked = sorted(table.items(), key=lambda kv: -kv[1].get("curve_return", (-np.inf,))[0])
     for config, row in ranked:
         if "error" in row:
-            lines.append(f"| {config} | {row['seeds']} | {row['error']} | | | | | | |")
+            lines.append(f"| {config} | {row['seeds']} | {row['error']} | | | | | | | |")
             continue
+        (r_lo, r_hi), (c_lo, c_hi), (s_lo, s_hi) = (
+            row["final_return_ci"],
+            row["curve_return_ci"],
+            row["final_success_ci"],
+        )
+        beats = row.get("beats_raw")
+        versus = f"{beats['value']:.2f} [{beats['lo']:.2f}, {beats['hi']:.2f}]" if beats else "-"
         lines.append(
-            f"| {config} | {row['seeds']} | {row['final_return'][0]:.1f} ± {row['final_return'][1]:.1f} "
-            f"({row['final_env_steps']}) | {row['curve_return'][0]:.1f} ± {row['curve_return'][1]:.1f} | "
-            f"{row['final_success'][0]:.2f} ± {row['final_success'][1]:.2f} | {row['updates']:.0f} | "
+            f"| {config} | {row['seeds']} | {row['final_return'][0]:.1f} [{r_lo:.1f}, {r_hi:.1f}] "
+            f"({row['final_env_steps']}) | {row['curve_return'][0]:.1f} [{c_lo:.1f}, {c_hi:.1f}] | "
+            f"{row['final_success'][0]:.2f} [{s_lo:.2f}, {s_hi:.2f}] | {versus} | {row['updates']:.0f} | "
             f"{row['bytes_per_transition']:.0f} | {row['encoder_ms']:.2f} | {row['wall_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"

@@ -6,7 +6,7 @@ over that cell's seeds. Success is Meta-World's ``info["success"]`` at any step 
 episode stops at its first success, so ``steps`` of a successful one is its steps to success); a
 cell's success is the share of its episodes that succeeded, with its Wilson interval and its
 number of episodes, and so is each task's within it. Means over a run's cells and over several
-runs of one policy carry stratified-bootstrap intervals (:mod:`modec.evaluation.stats`).
+runs of one policy carry stratified-bootstrap intervals (:mod:`modec.stats`).
 
 A step is *feasible* when its constraint leaves room for the policy's smallest executable network
 on that device (nominal cost); misses of infeasible steps are reported apart, since no network
@@ -23,7 +23,8 @@ import numpy as np
 
 from modec.emulation.devices import COMPONENTS
 from modec.evaluation.grid import constraint_order
-from modec.evaluation.stats import (
+from modec.files import write_json_atomic
+from modec.stats import (
     BOOTSTRAP_REPS,
     BOOTSTRAP_SEED,
     CONFIDENCE,
@@ -32,7 +33,6 @@ from modec.evaluation.stats import (
     mean_over_runs,
     proportion,
 )
-from modec.files import write_json_atomic
 
 STATISTICS = {
     "confidence": CONFIDENCE,
@@ -256,6 +256,22 @@ def _goals(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     return lines
 
 
+def save_against_constraint(fig: Any, ax: Any, specs: Sequence[str], ylabel: str, title: str, path: Path) -> Path:
+    """Finish a plot whose x axis is the constraint specs (ticks, labels, grid, legend) and write it to ``path``."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xticks(range(len(specs)), specs, rotation=30, ha="right")
+    ax.set_xlabel("constraint (budget spec)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plots(rows: Sequence[Mapping[str, Any]], out: Path) -> list[Path]:
     """success_<device>.png (with each cell's Wilson interval), misses_<device>.png (against
     constraint, a line per policy) and latency_components.png (stacked per constraint, per policy,
@@ -287,18 +303,9 @@ def plots(rows: Sequence[Mapping[str, Any]], out: Path) -> list[Path]:
                     n = sorted({by[specs[i]]["episodes"] for i in xs})
                     legend = f"{p}, n = {'/'.join(str(v) for v in n)}"
                 ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=legend)
-            ax.set_xticks(range(len(specs)), specs, rotation=30, ha="right")
             ax.set_ylim(-0.02, 1.02)
-            ax.set_xlabel("constraint (budget spec)")
-            ax.set_ylabel(label)
-            ax.set_title(f"{device}: {label.split(' (')[0]} against the constraint")
-            ax.grid(alpha=0.3)
-            ax.legend()
-            fig.tight_layout()
-            path = out / f"{name}_{device}.png"
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            title = f"{device}: {label.split(' (')[0]} against the constraint"
+            written.append(save_against_constraint(fig, ax, specs, label, title, out / f"{name}_{device}.png"))
     device = "orin" if any(r["device"] == "orin" for r in rows) else rows[0]["device"]
     specs = sorted({r["constraint"] for r in rows if r["device"] == device}, key=constraint_order)
     fig, axes = plt.subplots(1, len(policies), figsize=(max(6, 0.8 * len(specs) + 2) * len(policies), 4), squeeze=False)

@@ -109,8 +109,13 @@ def test_sweep_writes_appendix_b_tables_plots_and_resumes(tmp_path: Path) -> Non
     assert min(rows["HN"]["FS"], rows["CHN"]["FS"]) == 0.0 < max(rows["HN"]["FS"], rows["CHN"]["FS"])  # the larger
     for row in rows.values():
         assert all(0.0 <= row[c] <= 1.0 for c in ("ACC", "REM", "MS", "TE", "SSS")) and row["SSS"] == 1.0
+    for entry in report["experiments"]["optimiser"].values():  # the criteria's intervals over the 2 seeds
+        for system, intervals in entry["criteria_ci"].items():
+            mean = entry["criteria"][system]
+            assert all(intervals[c][0] <= mean[c] + 1e-6 and mean[c] - 1e-6 <= intervals[c][1] for c in intervals)
     text = (out / "report.md").read_text()
     assert "| MET | ACC | REM | MS | TE | FS | SSS | CL_sco | CL_stab |" in text
+    assert "95% intervals over the 2 seeds (bootstrap, as `modec study`): HN ACC [" in text
     assert "### Optimiser: sNODE SGD" in text and "### Optimiser: sNODE SGD" in first.stdout
     for name in ("optimiser_node.png", "optimiser_snode.png"):
         assert (out / name).read_bytes()[:8] == PNG

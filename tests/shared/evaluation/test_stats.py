@@ -1,11 +1,11 @@
-"""modec.evaluation.stats: Wilson intervals of one cell, bootstrap intervals of means, on known inputs."""
+"""modec.stats: Wilson intervals of one cell, bootstrap intervals of means, on known inputs."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from modec.evaluation.stats import Estimate, mean_over_cells, mean_over_runs, proportion, wilson
+from modec.stats import Estimate, mean_over_cells, mean_over_runs, proportion, wilson
 
 
 def test_wilson_of_known_counts() -> None:

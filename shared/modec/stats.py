@@ -7,7 +7,13 @@
   episodes the resampled units (``rliable``'s ``StratifiedIndependentBootstrap``, so cells may hold
   different numbers of episodes); over one cell, that cell's Wilson interval;
 - a mean over runs (several training runs of one policy): a stratified bootstrap, the runs the
-  resampled units within each cell (``rliable``'s ``StratifiedBootstrap`` on runs x cells).
+  resampled units within each cell (``rliable``'s ``StratifiedBootstrap`` on runs x cells); the
+  interquartile mean (``rliable.metrics.aggregate_iqm``) likewise;
+- a ratio of two means over the same runs (retained success: a constrained cell over the
+  unconstrained one): the runs resampled whole, so each run's two figures stay paired;
+- the probability that one policy's run beats another's (``rliable.metrics.probability_of_improvement``,
+  Mann-Whitney's U per task or cell, averaged): each policy's runs resampled independently
+  (``StratifiedIndependentBootstrap``).
 
 Bootstraps take the percentile interval of ``BOOTSTRAP_REPS`` resamples. rliable draws its indices from
 numpy's global generator whatever ``random_state`` it is given, so it runs seeded by
@@ -49,6 +55,11 @@ class Estimate:
             f"{prefix}_hi": round(self.hi, 4),
             count: self.n,
         }
+
+    def interval(self, count: str | None = "runs") -> dict[str, Any]:
+        """``{"value", "lo", "hi"}`` rounded to 4 places, and ``n`` under ``count`` (None: without it)."""
+        figures: dict[str, Any] = {"value": round(self.value, 4), "lo": round(self.lo, 4), "hi": round(self.hi, 4)}
+        return figures if count is None else {**figures, count: self.n}
 
     def text(self) -> str:
         """``"70.0% [39.7, 89.2] (10)"``: percent, interval, n."""
@@ -123,13 +134,78 @@ def mean_over_runs(scores: Any, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRA
     return Estimate(value, min(lo, value), max(hi, value), matrix.shape[0])
 
 
+def _matrix(scores: Any, name: str = "scores") -> np.ndarray:
+    matrix = np.asarray(scores, dtype=np.float64)
+    if matrix.ndim != 2 or matrix.shape[0] == 0 or matrix.shape[1] == 0:
+        raise ValueError(f"{name} must be runs x cells with at least one of each, got shape {matrix.shape}")
+    return matrix
+
+
+def iqm_over_runs(scores: Any, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> Estimate:
+    """The interquartile mean of ``scores`` (runs x cells, all pooled: rliable's IQM), with a
+    bootstrap interval that resamples runs within each cell. ``n`` is the runs."""
+    from rliable import metrics
+
+    matrix = _matrix(scores)
+    value, lo, hi = _bootstrap(matrix, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
+    return Estimate(value, min(lo, value), max(hi, value), matrix.shape[0])
+
+
+def ratio_over_runs(
+    numerator: Any, denominator: Any, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
+) -> Estimate:
+    """``mean(numerator) / mean(denominator)`` (each runs x cells, the same runs in the same order),
+    with a bootstrap interval that resamples whole runs, so a run's two figures stay together.
+    A zero denominator gives 0 (nothing to retain). ``n`` is the runs."""
+    top, bottom = _matrix(numerator, "numerator"), _matrix(denominator, "denominator")
+    if top.shape[0] != bottom.shape[0]:
+        raise ValueError(f"numerator and denominator need the same runs, got {top.shape[0]} and {bottom.shape[0]}")
+
+    def ratio(index: np.ndarray) -> np.ndarray:
+        rows = index.reshape(-1).astype(int)
+        below = bottom[rows].mean()
+        return np.array([top[rows].mean() / below if below > 0 else 0.0])
+
+    runs = np.arange(top.shape[0], dtype=np.float64).reshape(-1, 1)  # resample run indices, one stratum
+    value, lo, hi = _bootstrap(runs, ratio, reps, seed)
+    return Estimate(value, min(lo, value), max(hi, value), top.shape[0])
+
+
+def improvement_probability(x: Any, y: Any, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> Estimate:
+    """P(a run of X scores above a run of Y), per cell (Mann-Whitney's U over the two sets of runs,
+    ties half) and averaged over cells, as rliable's ``probability_of_improvement``; ``x`` and
+    ``y`` are runs x cells (their runs need not match in number). The interval resamples each
+    side's runs independently. ``n`` is the smaller number of runs."""
+    from rliable import metrics
+
+    left, right = _matrix(x, "x"), _matrix(y, "y")
+    if left.shape[1] != right.shape[1]:
+        raise ValueError(f"x and y need the same cells, got {left.shape[1]} and {right.shape[1]}")
+
+    value = float(metrics.probability_of_improvement(left, right))
+    _, lo, hi = _bootstrap((left, right), pairwise_improvement, reps, seed)
+    return Estimate(value, min(lo, value), max(hi, value), min(left.shape[0], right.shape[0]))
+
+
+def pairwise_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """rliable's ``probability_of_improvement`` (each cell's Mann-Whitney U over its pairs of runs,
+    ties half, averaged over cells) in one numpy expression: the bootstrap calls it thousands of
+    times, and scipy's test per cell took 8 ms a call here."""
+    difference = x[:, None, :] - y[None, :, :]  # runs of x, runs of y, cells
+    return np.array([((difference > 0) + 0.5 * (difference == 0)).mean(axis=(0, 1)).mean()])
+
+
 __all__ = [
     "BOOTSTRAP_REPS",
     "BOOTSTRAP_SEED",
     "CONFIDENCE",
     "Estimate",
+    "improvement_probability",
+    "iqm_over_runs",
     "mean_over_cells",
     "mean_over_runs",
+    "pairwise_improvement",
     "proportion",
+    "ratio_over_runs",
     "wilson",
 ]
