@@ -17,8 +17,9 @@ env visiting the tasks round-robin (SB3's SAC, MLP [256, 256], replay ratio 1 / 
 batch ``--sb3-batch``) and is evaluated on the very same goals (``modec.envs.sample_goals`` of the
 run's seed). Runs already finished in ``--out`` are kept (an interrupted comparison goes on).
 Writes ``learning.json`` and ``learning.md``: per system the mean success over tasks and runs with
-its stratified-bootstrap 95% interval over runs (:func:`modec.evaluation.stats.mean_over_runs`),
-per task likewise, and the wall time of each run.
+its stratified-bootstrap 95% interval over runs (:func:`modec.stats.mean_over_runs`),
+per task likewise, the wall time of each run, and the probability that a run of each system beats
+one of the first (SB3 when it is there; rliable's probability of improvement over the tasks).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from modec.envs import resolve_tasks
-from modec.evaluation.stats import mean_over_runs
+from modec.stats import improvement_probability, mean_over_runs
 from services.process import child_environment
 
 DEVICES = ("orin", "xavier", "nano")
@@ -112,11 +113,20 @@ def table(results: list[dict[str, Any]], tasks: tuple[str, ...]) -> tuple[str, d
     """The Markdown report and its JSON: per system, mean success over tasks and runs, per task."""
     systems = list(dict.fromkeys(r["system"] for r in results))
     report: dict[str, Any] = {}
-    lines = ["| system | runs | mean success [95% CI] | train s (mean) | " + " | ".join(tasks) + " |"]
-    lines.append("|" + "---|" * (4 + len(tasks)))
+    lines = [
+        "| system | runs | mean success [95% CI] | P(beats the first) | train s (mean) | " + " | ".join(tasks) + " |"
+    ]
+    lines.append("|" + "---|" * (5 + len(tasks)))
+
+    def scores_of(system: str) -> np.ndarray:
+        runs = [r for r in results if r["system"] == system]
+        return np.array([[np.mean(r["successes"][t]) for t in tasks] for r in runs])
+
+    first = scores_of(systems[0])
     for system in systems:
         runs = [r for r in results if r["system"] == system]
-        scores = np.array([[np.mean(r["successes"][t]) for t in tasks] for r in runs])
+        scores = scores_of(system)
+        beats = improvement_probability(scores, first) if system != systems[0] else None
         overall = mean_over_runs(scores)
         per_task = [mean_over_runs(scores[:, [i]]) for i in range(len(tasks))]
         train_s = float(np.mean([r["train_s"] for r in runs]))
@@ -127,11 +137,12 @@ def table(results: list[dict[str, Any]], tasks: tuple[str, ...]) -> tuple[str, d
             "by_task": {t: e.as_dict(count="runs") for t, e in zip(tasks, per_task, strict=True)},
             "by_run": {str(r["seed"]): float(np.mean([np.mean(r["successes"][t]) for t in tasks])) for r in runs},
             "train_s": round(train_s, 1),
+            **({f"beats_{systems[0]}": beats.as_dict("probability", count="runs")} if beats else {}),
         }
         cells = " | ".join(f"{e.value:.0%}" for e in per_task)
         lines.append(
             f"| {system} | {len(runs)} | {overall.value:.1%} [{overall.lo:.1%}, {overall.hi:.1%}] | "
-            f"{train_s:.0f} | {cells} |"
+            f"{f'{beats.value:.2f} [{beats.lo:.2f}, {beats.hi:.2f}]' if beats else '-'} | {train_s:.0f} | {cells} |"
         )
     return "\n".join(lines), report
 
