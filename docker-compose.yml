@@ -26,7 +26,7 @@ services:
     image: eclipse/zenoh:1.10.2
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     ports:
-      - "7447:7447"
+      - "${MODEC_ROUTER_PUBLISH:-7447:7447}"  # the check: 127.0.0.1::7447 (loopback, any free port)
     restart: unless-stopped
 
   budget:

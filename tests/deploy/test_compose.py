@@ -6,6 +6,7 @@ existing setting (nested ones too), and the settings it builds validate.
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -91,3 +92,60 @@ def test_every_service_draws_the_same_dashboard() -> None:
             SETTINGS[svc["command"][1]], [], environ={k: resolve(v) for k, v in svc["environment"].items()}
         ).settings
         assert sorted(settings.run_actors) == actor_ids, f"{name} ({prefix}RUN_ACTORS) names other actors"
+
+
+# ---------------------------------------------------------------------------- without a registry
+
+OFFLINE = yaml.safe_load((ROOT / "docker-compose.offline.yml").read_text())
+OFFLINE_SECURE = yaml.safe_load((ROOT / "docker-compose.offline-secure.yml").read_text())
+
+
+def router_environment(*overrides: dict) -> dict[str, str]:
+    environ: dict[str, str] = {}
+    for override in overrides:
+        environ.update(override["services"]["zenoh-router"].get("environment", {}))
+    return {k: resolve(v) for k, v in environ.items()}
+
+
+def test_the_offline_router_is_modec_router_from_the_project_image() -> None:
+    assert set(OFFLINE["services"]) == {"zenoh-router"}, "the offline override changes the router only"
+    router = OFFLINE["services"]["zenoh-router"]
+    assert resolve(router["image"]) == COMPOSE["services"]["budget"]["image"]  # the image the services run
+    assert router["command"] == ["modec", "router"]
+    settings = load(SETTINGS["router"], [], environ=router_environment(OFFLINE)).settings
+    assert settings.listen == ["tcp/0.0.0.0:7447"]  # where the services' tcp/zenoh-router:7447 reaches it
+
+
+def test_the_offline_secure_router_holds_the_secure_profile() -> None:
+    router = OFFLINE_SECURE["services"]["zenoh-router"]
+    assert router["command"] == ["modec", "router"]
+    environ = router_environment(OFFLINE, OFFLINE_SECURE)
+    prefix = SETTINGS["router"].model_config["env_prefix"]
+    for var in environ:
+        assert setting_exists(SETTINGS["router"], var[len(prefix) :].lower().split("__")), var
+    assert json.loads(environ["MODEC_ROUTER_LISTEN"]) == ["tls/0.0.0.0:7447"]
+    # what docker-compose.secure.yml mounts: the certificates and the router's two secrets
+    secure = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())["services"]["zenoh-router"]
+    assert set(secure["secrets"]) == {"router_key", "zenoh_users"}
+    assert environ["MODEC_ROUTER_TLS_KEY"] == "/run/secrets/router_key"
+    assert environ["MODEC_ROUTER_USERS_FILE"] == "/run/secrets/zenoh_users"
+    assert environ["MODEC_ROUTER_ACL_FILE"] == "/etc/zenoh/acl.json"
+    assert "./deploy/secure/acl.json:/etc/zenoh/acl.json:ro" in router["volumes"]
+
+
+def test_the_offline_acl_is_the_secure_routers_block() -> None:
+    from modec.wire.security import access_control
+
+    acl = json.loads((ROOT / "deploy/secure/acl.json").read_text())
+    assert acl == access_control(None, ["nano-0", "xavier-0", "orin-0"])
+    router = (ROOT / "deploy/secure/router.json5").read_text()
+    for rule in acl["rules"]:
+        assert json.dumps(rule) in router, rule["id"]  # the same rules as the eclipse/zenoh router's file
+
+
+def test_the_image_takes_its_base_and_a_wheelhouse() -> None:
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "ARG BASE=python:3.11-slim" in dockerfile and "FROM ${BASE}" in dockerfile
+    assert "--no-index --find-links /wheelhouse" in dockerfile
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {".venv", ".git", "runs", "secrets"} <= set(ignored)
