@@ -3,13 +3,20 @@
 its parent, stopping children, and waiting by polling.
 
 A child runs ``python -m services.cli <command> <settings as options>`` with the roots of this
-checkout first on ``PYTHONPATH``, its output in its own log file.
+checkout first on ``PYTHONPATH``, its output in its own log file. ``modec up`` starts its
+services from a fork server instead (:func:`spawn` with ``fork=True``): one process that imported
+torch, Meta-World, MuJoCo, Zenoh and Rerun once forks each service, so that six processes starting
+together on two cores do not each pay 6 to 20 s of imports (issue 24). The child is the same
+command, in the same kind of session, with the same log file and exit code.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
+import multiprocessing
+import multiprocessing.process
 import os
 import signal
 import socket
@@ -19,7 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from pydantic_settings import BaseSettings
 
@@ -49,13 +56,99 @@ def die_with_parent() -> None:  # runs in the child before exec: no orphans if t
     _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+FORK_PRELOAD = [
+    # what the services import, once, in the fork server (each service forks with them loaded)
+    "torch",
+    "torch._dynamo",  # the first optimiser imports it (4 s here)
+    "numpy",
+    "mujoco",
+    "gymnasium",
+    "metaworld",
+    "metaworld.policies",
+    "zenoh",
+    "rerun",
+    "rerun.blueprint",
+    "services.cli",
+    "services.actor.main",
+    "services.actor.evaluator",
+    "services.learner.main",
+    "services.budget.main",
+    "modec.policies.modec.learning",
+]
+
+
+class ForkedProcess:
+    """A child of the fork server, behind the part of :class:`subprocess.Popen` the commands use
+    (``pid``, ``poll``, ``wait``, ``returncode``, ``send_signal``, ``terminate``, ``kill``)."""
+
+    def __init__(self, process: multiprocessing.process.BaseProcess) -> None:
+        self._process = process
+        self.pid: int = process.pid  # type: ignore[assignment]
+
+    @property
+    def returncode(self) -> int | None:
+        return self._process.exitcode
+
+    def poll(self) -> int | None:
+        return self._process.exitcode  # reads the fork server's report when there is one
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._process.join(timeout)
+        code = self._process.exitcode
+        if code is None:
+            raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout or 0.0)
+        return code
+
+    def send_signal(self, signum: int) -> None:
+        if self._process.exitcode is None:
+            with contextlib.suppress(ProcessLookupError):  # it ended meanwhile
+                os.kill(self.pid, signum)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+_FORK_CONTEXT: Any = None
+
+
+def _fork_context() -> Any:
+    """multiprocessing's fork server (started once, by exec: it inherits no threads), preloaded."""
+    global _FORK_CONTEXT
+    if _FORK_CONTEXT is None:
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(FORK_PRELOAD)
+        _FORK_CONTEXT = context
+    return _FORK_CONTEXT
+
+
+def _forked_main(argv: list[str], log_path: str, environment: dict[str, str]) -> None:
+    """The fork server's child: a session of its own, killed with its parent, output to its log."""
+    os.setsid()
+    die_with_parent()
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    log_fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(log_fd, 1)
+    os.dup2(log_fd, 2)
+    os.environ.clear()
+    os.environ.update(environment)
+    from services.cli import main
+
+    sys.exit(main(argv))
+
+
 @dataclass
 class Child:
     """One child process, the file its output goes to, and when it started."""
 
     name: str
     role: str
-    process: subprocess.Popen
+    process: subprocess.Popen | ForkedProcess
     log_path: Path
     log_file: IO[str]
     restart: int = 0  # 0 for the first process under this name
@@ -82,12 +175,26 @@ def child_environment() -> dict[str, str]:
 
 
 def spawn(
-    name: str, role: str, command: Sequence[str], settings: BaseSettings, log_path: Path, restart: int = 0
+    name: str,
+    role: str,
+    command: Sequence[str],
+    settings: BaseSettings,
+    log_path: Path,
+    restart: int = 0,
+    fork: bool = False,
 ) -> Child:
     """Start ``modec <command...> <settings>`` as a child named ``name``, in its own session (a
-    Ctrl-C reaches only the parent, which stops the children in order), killed with its parent."""
+    Ctrl-C reaches only the parent, which stops the children in order), killed with its parent.
+    ``fork``: forked by the fork server, with the services' imports done (see the module)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log_file = log_path.open("w")
+    if fork:
+        argv = [*command, *to_argv(settings)]
+        forked = _fork_context().Process(
+            target=_forked_main, args=(argv, str(log_path), child_environment()), name=name, daemon=True
+        )
+        forked.start()
+        return Child(name, role, ForkedProcess(forked), log_path, log_file, restart)
     process = subprocess.Popen(
         [sys.executable, "-m", "services.cli", *command, *to_argv(settings)],
         env=child_environment(),
@@ -125,4 +232,14 @@ def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 
     return predicate()
 
 
-__all__ = ["Child", "child_environment", "die_with_parent", "free_ports", "spawn", "stop_children", "wait_until"]
+__all__ = [
+    "FORK_PRELOAD",
+    "Child",
+    "ForkedProcess",
+    "child_environment",
+    "die_with_parent",
+    "free_ports",
+    "spawn",
+    "stop_children",
+    "wait_until",
+]

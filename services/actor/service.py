@@ -22,7 +22,7 @@ from modec.errors import TransportError
 from modec.imitation.config import LearningPlan
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import Telemetry
-from modec.runtime import PartFile
+from modec.runtime import PartFile, Startup
 from modec.wire.codec import decode_or_none, encode
 from modec.wire.keys import Keys
 from modec.wire.models import ActorStats, Credits, Weights
@@ -53,7 +53,8 @@ class ActorService:
             obs=settings.obs,
             image_size=settings.net.image_size,
         )
-        self.env.build_all()  # no 0.7 s stall at a task's first episode while stepping
+        # every task built beside the first steps (issue 24: 10 builds were 28 s of a 32 s start here)
+        self.env.build_all(background=True)
         self.env = observation_env(self.env, settings.encoder)  # --encoder: the policy sees latents
         self.device = get_profile(settings.device)
         builder = get_builder(settings.policy).configure(settings)
@@ -91,6 +92,7 @@ class ActorService:
         self.offline_steps_taken = 0  # env steps beyond the grant while the learner was down
         self.outbox_full_waits = 0  # loop turns spent waiting for acknowledgements to free the outbox
         self.part = PartFile(None)  # run_process sets the real one
+        self.startup = Startup()  # run_process sets the process's own
         self.granted = 0
         self.transitions_sent = 0
         self.transition_bytes_sent = 0  # encoded batches, first sends only
@@ -279,6 +281,7 @@ class ActorService:
                 if self.learning.dagger:  # beta: the share of steps the expert's action is executed
                     self.rollout.expert_share = self.learning.imitation.beta_at(self.rollout.env_step)
                 record = self.rollout.step(constraint, self.policy_version)
+                self.startup.mark("first_step")
                 self.deadline_misses += int(record.deadline_miss)
                 self.expert_steps += int(record.expert_acted)
                 self.metrics.record(record)

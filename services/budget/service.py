@@ -10,6 +10,7 @@ from modec.emulation.budget import DEFAULT_PRESET_BY_DEVICE, ConstraintStream, R
 from modec.errors import WireError
 from modec.reporting.dashboard import Style, actor_color, budget_samples_path
 from modec.reporting.telemetry import Telemetry
+from modec.runtime import Startup
 from modec.wire.codec import decode, encode
 from modec.wire.keys import Keys
 from modec.wire.models import BudgetChunk, BudgetRequest
@@ -33,6 +34,7 @@ class BudgetService:
         # every spec parsed once, at start (a trace file is read here, not per request)
         specs = {**DEFAULT_PRESET_BY_DEVICE, **settings.budget_presets}
         self._constraints = {spec: parse_spec(spec) for spec in specs.values()}
+        self.startup = Startup()  # run_process sets the process's own
 
     def preset_for(self, actor_id: str, device: str) -> str:
         presets = self.settings.budget_presets
@@ -80,6 +82,7 @@ class BudgetService:
         """Serve until ``stop`` is set; return the summary part."""
         queryable = self.transport.serve(self.keys.budget_all(), self.handle)
         token = self.transport.announce(self.keys.alive("budget", "main"))
+        self.startup.mark("serving")
         tick = 0
         try:
             while not stop.wait(self.settings.stats_every_s):

@@ -146,6 +146,11 @@ class UpSettings(
         ge=0,
         description="restarts allowed per process (back-off 0.5 s doubling to 10 s); then the run fails",
     )
+    fork_server: bool = Field(
+        default=True,
+        description="start the services from one process that imported torch, Meta-World, Zenoh and Rerun once "
+        "(each then starts in seconds, also when several start together); off: each is a fresh interpreter",
+    )
 
     @field_validator("run_id")
     @classmethod
@@ -284,7 +289,7 @@ class Fleet:
 
     def _spawn(self, name: str, role: str, settings: BaseSettings, restart: int = 0) -> None:
         log_path = self.folder / "logs" / (f"{name}.r{restart}.log" if restart else f"{name}.log")
-        child = spawn(name, role, [role], settings, log_path, restart)
+        child = spawn(name, role, [role], settings, log_path, restart, fork=self.s.fork_server)
         self.children.append(child)
         self.current[name] = child
 
@@ -414,7 +419,12 @@ class Fleet:
 
 
 class Recovery:
-    """How long each process killed by --chaos took to serve again (its liveliness token back)."""
+    """How long each process killed by --chaos took to serve again (its liveliness token back),
+    and what the fleet's collection did meanwhile: when it grew again after the process was back
+    (``collecting_again_after_s``, from the kill) and its longest stall in the two minutes after
+    the kill (``collection_stalled_max_s``; the actors' steps as their stats report them, each second)."""
+
+    WINDOW_S = 120.0
 
     def __init__(self, fleet: Fleet, transport: ZenohTransport, keys: Keys) -> None:
         self.fleet, self.transport, self.keys = fleet, transport, keys
@@ -433,14 +443,23 @@ class Recovery:
                 "killed": pid is not None,
             }
         )
-        self.events[-1]["_at"] = time.monotonic()
+        now = time.monotonic()
+        self.events[-1].update({"_at": now, "_steps": env_steps, "_grew_at": now, "_stall": 0.0})
 
-    def check(self) -> None:
+    def check(self, steps: int | None = None) -> None:
+        """Look again (at most twice a second); ``steps``: the fleet's env steps now."""
         now = time.monotonic()
         if now - self._checked_at < 0.5:
             return
         self._checked_at = now
         for event in self.events:
+            if steps is not None and event["killed"] and now - event["_at"] <= self.WINDOW_S:
+                if steps > event["_steps"]:
+                    if "recovered_after_s" in event and "collecting_again_after_s" not in event:
+                        event["collecting_again_after_s"] = round(now - event["_at"], 2)
+                    event["_steps"], event["_grew_at"] = steps, now
+                event["_stall"] = max(event["_stall"], now - event["_grew_at"])
+                event["collection_stalled_max_s"] = round(event["_stall"], 1)
             if not event["killed"] or "recovered_after_s" in event:
                 continue
             child = self.fleet.current[event["target"]]
@@ -547,7 +566,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
                         file=sys.stderr,
                     )
                     break
-                recovery.check()
+                recovery.check(progress.steps())
                 if fleet.actors_finished():
                     break
             else:
@@ -559,7 +578,7 @@ def run_up(s: UpSettings, sources: Mapping[str, str] | None = None) -> int:
             if code != 1:  # after a failure nobody may be left to drain
 
                 def drained() -> bool:
-                    recovery.check()  # a process restarted late is still timed
+                    recovery.check(progress.steps())  # a process restarted late is still timed
                     return _drained(progress, actor_sub, learner_sub, actors_done_at)
 
                 def drained_and_evaluated() -> bool:

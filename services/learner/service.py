@@ -26,7 +26,7 @@ from modec.policies import EnvSpec, get_builder
 from modec.reporting.dashboard import LEARNER_WEIGHTS_VERSION, learner_figure_path, learner_styles, learner_system_path
 from modec.reporting.telemetry import Telemetry
 from modec.reservoir import Recent
-from modec.runtime import PartFile, run_figures
+from modec.runtime import Heartbeats, PartFile, Startup, run_figures
 from modec.wire.codec import decode, decode_or_none, encode
 from modec.wire.keys import Keys, actor_id_of
 from modec.wire.models import ActorStats, Credits, EvalReport, LearnerStats, TransitionBatch, Weights
@@ -52,6 +52,7 @@ class LearnerService:
     def __init__(self, settings: LearnerSettings, transport: Transport, telemetry: Telemetry) -> None:
         self.s, self.transport, self.telemetry = settings, transport, telemetry
         self.part = PartFile(None)  # run_process sets the real one
+        self.startup = Startup()  # run_process sets the process's own
         self.keys = Keys(settings.run_id)
         torch.set_num_threads(settings.torch_threads)
         torch.manual_seed(settings.seed)
@@ -66,7 +67,7 @@ class LearnerService:
         self.plan = TrainingPlan(self.learner.schedules)
         self.replay = ReplayBuffer(self.spec, self.config.buffer_size, seed=settings.seed)
         self.ingest = Ingest(self.spec, settings.policy)
-        self.credits = CreditController(self.plan, settings.credit_chunk)
+        self.credits = CreditController(self.plan, settings.credit_chunk, debt_spread=settings.restart_debt_spread)
         self.started_at = time.time()  # weights order by (started_at, version): a restart outranks
         self.version = 0
         self.published_at: Recent[int, float] = Recent(1000)  # the newest versions -> unix time published
@@ -81,6 +82,9 @@ class LearnerService:
         self.recovered_from_log = 0  # batches read back from the replay log on resume
         self.log_audit: dict = {}  # the log read back once at the end: rows stored twice
         self._update_seconds = 0.0
+        self.serving = Heartbeats()  # the longest the loop, credits and stats went quiet (issue 24)
+        self._last_ack = self._last_stats = time.monotonic()  # when the chores were done last
+        self._updates_at_last = 0
         log_dir = self.checkpoint_dir / "replay-log"
         if not settings.resume and log_dir.exists():
             log.warning("not resuming: the replay log in %s is discarded", log_dir)
@@ -94,6 +98,8 @@ class LearnerService:
         if settings.resume:
             self._resume()
         self.received_before = self.ingest.total  # from the checkpoint and the log, when resumed
+        # the updates lost since the checkpoint are owed: paid while the fleet collects (flow_control)
+        self.credits.forgive(self.credits.owed_at_resume(self._done(), self.ingest.total))
 
     @property
     def updates(self) -> int:
@@ -292,6 +298,7 @@ class LearnerService:
                 del self._seen[stream]  # a stream long gone: stop looking at it
 
     def _send_credits(self, stream: str) -> None:
+        self.serving.beat("credits")
         actor_id, incarnation = stream.rsplit("/", 1)
         acked = self.ingest.next_seq.get(stream, 0)
         credits = Credits(
@@ -322,7 +329,8 @@ class LearnerService:
 
     def _maintain(self) -> None:
         """The learner's own upkeep between updates (MoDeC fits device adapters here)."""
-        figures = self.learner.maintain(self.replay, dict(self.ingest.received_by_device))
+        # a fit runs in slices of at most 50 ms a call (background), between the loop's updates
+        figures = self.learner.maintain(self.replay, dict(self.ingest.received_by_device), background=True)
         if figures:
             times = {"learner_step": self.updates, "policy_version": self.version}
             plots = self.figures.get("adapter", {})
@@ -362,18 +370,39 @@ class LearnerService:
 
         Between two updates it takes what arrived and grants what the updates earned: an update
         is tens of ms, and neither a transition nor an actor waiting for credits should wait
-        for a run of them (collect-to-replay latency and credit waits, issue 9)."""
+        for a run of them (collect-to-replay latency and credit waits, issue 9). A pass ends
+        after ``max_train_pass_s``, once each schedule has had one update: MoDeC's selector
+        update takes 0.5 s here, and eight of each schedule held the loop (its stats and
+        acknowledgements) 29 s under load, so that the actors went offline."""
         due = self.plan.due(self.ingest.total, len(self.replay))
         behind = False
+        deadline = time.monotonic() + self.s.max_train_pass_s
         for schedule in self.plan.schedules:
             pending = due[schedule.name] - self.learner.done(schedule.name)
-            behind |= pending > self.s.max_updates_per_loop
-            for _ in range(min(pending, self.s.max_updates_per_loop)):
+            for k in range(min(pending, self.s.max_updates_per_loop)):
+                if k and time.monotonic() > deadline:  # the rest of the loop is due: stats, acks, fits
+                    behind = True  # (each schedule has one update a pass: none starves)
+                    break
                 self._update(schedule, log_every=10)
                 if self._transitions is not None:
                     self._take_transitions(self._transitions)
                 self._grant()
+                self._chores()
+            behind |= pending > self.s.max_updates_per_loop
         return behind
+
+    def _chores(self) -> None:
+        """Acknowledgements and stats when they are due (between two updates too: one update of
+        MoDeC's selector is 0.5 s here, and the actors must hear from the learner)."""
+        now = time.monotonic()
+        if now - self._last_ack >= self.s.ack_every_s:
+            self._acknowledge()
+            self._last_ack = now
+        if now - self._last_stats >= self.s.stats_every_s:
+            self._grant(resend=True)
+            self._acknowledge(resend=True)
+            self._log_system(now - self._last_stats, self.updates - self._updates_at_last)
+            self._last_stats, self._updates_at_last = now, self.updates
 
     def run(self, stop: threading.Event) -> dict:
         transitions = self.transport.subscribe(self.keys.transitions_all(), maxsize=self.s.transition_queue)
@@ -383,31 +412,35 @@ class LearnerService:
         reports = self.transport.subscribe(self.keys.eval_report())
         token = self.transport.announce(self.keys.alive("learner", "main"))
         self._publish_weights()
-        started = last_stats = last_maintain = last_ack = time.monotonic()
+        started = last_maintain = self._last_ack = self._last_stats = time.monotonic()
         self.last_checkpoint_at = started
-        updates_at_last = self.updates
+        self._updates_at_last = self.updates
         try:
             while not stop.is_set():
-                self._take_stats(actor_stats)
-                self._take_transitions(transitions)
-                behind = self._train()
+                self.serving.beat("loop", active=self._collecting())
+                self.startup.mark("serving")
+                section = self.serving.section
+                with section("ingest"):
+                    self._take_stats(actor_stats)
+                    self._take_transitions(transitions)
+                with section("train"):
+                    behind = self._train()
                 self._grant()
+                with section("stats"):
+                    self._chores()
                 now = time.monotonic()
-                if now - last_ack >= self.s.ack_every_s:
-                    self._acknowledge()
-                    last_ack = now
+                if self.learner.fitting() is not None or now - last_maintain >= 0.5:
+                    with section("maintain"):  # a fit under way: a slice every turn
+                        self._maintain()
                 if now - last_maintain >= 0.5:
-                    self._maintain()
-                    self._evaluations(reports)
+                    with section("evaluations"):
+                        self._evaluations(reports)
                     last_maintain = now
-                if now - last_stats >= self.s.stats_every_s:
-                    self._grant(resend=True)
-                    self._acknowledge(resend=True)
-                    self._log_system(now - last_stats, self.updates - updates_at_last)
-                    last_stats, updates_at_last = now, self.updates
                 if now - self.last_checkpoint_at >= self.s.checkpoint_every_s:
-                    self._checkpoint()
-                self.part.maybe(lambda: self.summary(time.monotonic() - started))
+                    with section("checkpoint"):
+                        self._checkpoint()
+                with section("part"):
+                    self.part.maybe(lambda: self.summary(time.monotonic() - started))
                 if not behind:
                     sample = transitions.get(timeout=0.01)  # idle: wait for data, not spin
                     if sample is not None:
@@ -431,6 +464,10 @@ class LearnerService:
             transitions.close()
             actor_stats.close()
         return self.summary(time.monotonic() - started)
+
+    def _collecting(self) -> bool:
+        """Some actor is running (then a quiet loop, credits or stats would hold it up)."""
+        return any(not st.done for st in self.actors.values())
 
     def _log_system(self, seconds: float, updates: int) -> None:
         rate = updates / seconds if seconds > 0 else 0.0
@@ -462,6 +499,7 @@ class LearnerService:
             evaluation_waiting=self.evaluation.waiting(self.ingest.total),
         )
         self.transport.put(self.keys.learner_stats(), encode(stats))
+        self.serving.beat("stats")
 
     def _queue_figures(self) -> dict[str, int]:
         """Back-pressure: batches that waited at most, and dropped because the queue was full
@@ -535,6 +573,10 @@ class LearnerService:
             "phase": self.phase(),
             "eval": {"every": self.s.eval.every, "curve": self.evaluation.curve, "best": self.evaluation.best},
             "resumed_from_updates": self.resumed_from,
+            # the longest gaps (s) between two turns of the loop, two credit messages and two stats
+            # messages while an actor was collecting; the fits that ran beside the loop
+            "serving": {**self.serving.figures(), "fitting": self.learner.fitting()},
+            "restart_debt": self.credits.debt(),  # env steps owed after restarts, and still exempt
             "checkpoint": str(Path(self.checkpoint_dir) / "checkpoint.json"),
             "elapsed_s": round(elapsed_s, 3),
         }

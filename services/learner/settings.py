@@ -23,6 +23,11 @@ class LearnerTuning(BaseModel):
 
     credit_chunk: int = Field(default=128, ge=1, description="env steps granted to an actor at a time")
     max_updates_per_loop: int = Field(default=8, ge=1, description="updates between two looks at the network")
+    max_train_pass_s: float = Field(
+        default=0.25,
+        gt=0,
+        description="longest run of updates (after one of each schedule) before the loop's other work (stats, acks)",
+    )
     stats_every_s: float = Field(default=1.0, gt=0, description="how often to publish stats and log system metrics")
     torch_threads: int = Field(default=1, ge=1, description="torch CPU threads in this process")
     checkpoint_every_s: float = Field(
@@ -36,6 +41,13 @@ class LearnerTuning(BaseModel):
     )
     transition_queue: int = Field(
         default=512, ge=1, description="transition batches waiting at most; past it they are dropped (and resent)"
+    )
+    restart_debt_spread: float = Field(
+        default=4.0,
+        ge=0,
+        description="a restart's debt of updates (offline steps, updates lost since the checkpoint) is paid while "
+        "the fleet collects: its credit check forgives it at first, one step less per this many steps collected "
+        "(0: the fleet waits until it is paid)",
     )
     ack_every_s: float = Field(default=0.2, gt=0, description="how often the learner acknowledges persisted batches")
     # float32 by default: on loopback float16 did not change how soon weights reach the actors

@@ -21,6 +21,7 @@ import functools
 import logging
 import math
 import os
+import threading
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -278,7 +279,7 @@ class MultiTaskEnv:
     ``n_tasks_total``, float32. Each task's gymnasium env is built on its first episode (about
     0.7 s each) and seeded with :func:`task_seed` ``(seed, task_id)``: two instances with equal
     arguments give identical observations and rewards for identical actions, and each task's
-    goal position varies from episode to episode. Not thread-safe.
+    goal position varies from episode to episode. Not thread-safe (but for :meth:`build_all`'s builder).
 
     ``goals`` (task id -> variation indices, e.g. from :func:`sample_goals`) fixes the goals of
     those tasks instead: the task's n-th episode runs variation ``goals[task][n % len]`` (Meta-World's
@@ -364,6 +365,9 @@ class MultiTaskEnv:
         self.action_dim = ACTION_DIM
         self._envs: dict[int, Any] = {}
         self._experts: dict[int, Any] = {}
+        self._build_lock = threading.Lock()  # one build at a time (build_all's thread, or an episode's)
+        self._builder: threading.Thread | None = None
+        self._waiting = 0  # episodes waiting for a build (the builder yields to them)
         self.aim_fingertips = aim_fingertips  # False: Meta-World's experts as they are (the hand to the goal)
         self._slot = -1  # index into task_ids of the current episode; -1 before the first reset
         self._steps = 0
@@ -382,13 +386,51 @@ class MultiTaskEnv:
         """Name of the current episode's task; needs a prior :meth:`reset`."""
         return self.task_names[self.task_id]
 
-    def build_all(self) -> None:
-        """Build every task's simulator now (about 0.7 s each) instead of on its first episode."""
-        for task_id in self.task_ids:
-            self._env(task_id)
+    def build_all(self, background: bool = False) -> None:
+        """Build every task's simulator now (0.7 to 3 s each: Meta-World samples a task's 50 goals
+        by resetting it 50 times) instead of on its first episode.
+
+        ``background``: on a thread of its own, in episode order, while this env is used (a
+        process takes its first step after one task's build, not ten; MuJoCo releases the GIL
+        while it simulates). Builds never run two at a time (Meta-World seeds NumPy's global
+        generator while it samples goals), so the envs are the same either way; an episode whose
+        task is not built yet builds it, or waits for the thread that is building it. Pixels
+        build here and now whatever ``background`` says (their GL context belongs to a thread).
+        """
+        if not background or self.pixels:
+            for task_id in self.task_ids:
+                self._env(task_id)
+            return
+        if self._builder is not None:
+            return
+
+        def build() -> None:
+            for task_id in self.task_ids:
+                while self._waiting and not self._closed:  # an episode waits for a build: it goes first
+                    time.sleep(0.01)
+                if self._closed:
+                    return
+                with self._build_lock:
+                    self._build(task_id)
+
+        self._builder = threading.Thread(target=build, name="env-builder", daemon=True)
+        self._builder.start()
 
     def _env(self, task_id: int) -> Any:
         env = self._envs.get(task_id)
+        if env is not None:
+            return env
+        self._waiting += 1  # only this thread counts; build_all's thread lets it go first
+        try:
+            with self._build_lock:  # after the build in hand, if the builder has one
+                return self._build(task_id)
+        finally:
+            self._waiting -= 1
+
+    def _build(self, task_id: int) -> Any:
+        env = self._envs.get(task_id)
+        if env is None and self._closed:
+            raise ModecError("MultiTaskEnv is closed")
         if env is None:
             import gymnasium as gym
             import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -553,6 +595,8 @@ class MultiTaskEnv:
         """Close every env built so far; idempotent. The instance cannot be reset afterwards."""
         self._closed = True
         self._done = True
+        if self._builder is not None:
+            self._builder.join()  # it stops after the build in hand
         for env in self._envs.values():
             env.close()
         self._envs.clear()

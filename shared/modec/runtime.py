@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -70,12 +71,72 @@ def configure_logging(level: str) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+class Startup:
+    """How long this process took to start: seconds from its creation (the kernel's clock, so the
+    interpreter's start and the imports count) to each phase, marked once each, in order. The
+    services mark their own last phase (``first_step``, ``serving``); every summary part carries it."""
+
+    def __init__(self) -> None:
+        import psutil
+
+        self.created = psutil.Process().create_time()
+        self.phases: dict[str, float] = {}
+
+    def mark(self, phase: str) -> None:
+        if phase not in self.phases:
+            self.phases[phase] = round(time.time() - self.created, 3)
+
+    def figures(self) -> dict[str, Any]:
+        """The phases, and ``ready_s``: the last one marked (the process's start-up time)."""
+        last = max(self.phases.values()) if self.phases else None
+        return {"phases_s": dict(self.phases), "ready_s": last}
+
+
+class Heartbeats:
+    """The longest gap between two beats of each named signal (a loop's turns, the messages it
+    sends), counted while the last :meth:`beat` that said so found the process ``active``."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, float] = {}
+        self.longest: dict[str, float] = {}
+        self.sections: dict[str, float] = {}
+        self.active = False
+
+    def beat(self, name: str, active: bool | None = None) -> None:
+        now = time.monotonic()
+        if active is not None:
+            self.active = active
+        last = self.last.get(name)
+        if last is not None and self.active:
+            self.longest[name] = max(self.longest.get(name, 0.0), now - last)
+        self.last[name] = now
+
+    @contextlib.contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        """Time one pass of a part of the loop: the longest pass of each (while active) is reported."""
+        started = time.monotonic()
+        try:
+            yield
+        finally:
+            if self.active:
+                took = time.monotonic() - started
+                self.sections[name] = max(self.sections.get(name, 0.0), took)
+
+    def figures(self) -> dict[str, Any]:
+        """``<name>_gap_max_s`` for each signal that beat twice while active; ``longest_s``: the
+        longest pass of each timed section."""
+        out: dict[str, Any] = {f"{name}_gap_max_s": round(gap, 3) for name, gap in sorted(self.longest.items())}
+        out["longest_s"] = {name: round(took, 3) for name, took in sorted(self.sections.items())}
+        return out
+
+
 class PartFile:
     """A process's summary part, rewritten at least every ``every_s`` while it runs: a process
-    killed with SIGKILL writes nothing at exit, and leaves its last part. ``path`` None: off."""
+    killed with SIGKILL writes nothing at exit, and leaves its last part. ``path`` None: off.
+    Each write carries the process's :class:`Startup` figures (``startup``) when it has one."""
 
-    def __init__(self, path: Path | None, every_s: float = 2.0) -> None:
-        self.path, self.every_s = path, every_s
+    def __init__(self, path: Path | None, every_s: float = 2.0, startup: Startup | None = None) -> None:
+        self.path, self.every_s, self.startup = path, every_s, startup
         self._written_at = time.monotonic()
 
     def maybe(self, make: Callable[[], dict]) -> None:
@@ -85,8 +146,11 @@ class PartFile:
 
     def write(self, summary: dict) -> None:
         if self.path is not None:
-            write_json_atomic(self.path, {**summary, "running": True}, fsync=False)
+            write_json_atomic(self.path, {**self.stamped(summary), "running": True}, fsync=False)
             self._written_at = time.monotonic()
+
+    def stamped(self, summary: dict) -> dict:
+        return summary if self.startup is None else {**summary, "startup": self.startup.figures()}
 
 
 def file_instance(settings: ServiceSettings, instance: str) -> str:
@@ -118,6 +182,8 @@ def run_process(
     ``<run folder>/parts/<service>-<instance>.json``, rewritten every 2 s while it runs (each
     incarnation of a restarted actor keeps its own part; the learner's is cumulative).
     """
+    startup = Startup()
+    startup.mark("imported")
     settings = loaded.settings
     configure_logging(settings.log_level)
     named = file_instance(settings, instance)
@@ -125,15 +191,21 @@ def run_process(
     stop = threading.Event()
     stop_on_signals(stop)
     telemetry = open_telemetry(settings, service, named)
-    part = part_path(settings, service, instance)
+    startup.mark("telemetry")
+    part = PartFile(part_path(settings, service, instance), startup=startup)
     try:
         with open_transport(settings) as transport:
+            startup.mark("transport")
             process = build(settings, transport, telemetry)
+            startup.mark("built")
             if hasattr(process, "part"):  # the services that rewrite their part as they run
-                process.part = PartFile(part)
+                process.part = part
+            if hasattr(process, "startup"):  # they mark their own last phase (first step, serving)
+                process.startup = startup
             summary = process.run(stop)
             log.info("%s %s done; closing Zenoh and Rerun", service, instance)
     finally:
         telemetry.close()
-    write_json_atomic(part, summary)
+    assert part.path is not None
+    write_json_atomic(part.path, part.stamped(summary))
     return 0

@@ -94,6 +94,56 @@ def test_modec_trains_end_to_end_adapters_selector_and_distillation(zenoh_mesh, 
         assert summary["weight_versions_applied"] >= 3
 
 
+def test_a_learner_whose_fit_is_slow_still_grants_credits_and_answers_stats(zenoh_mesh, tmp_path: Path) -> None:
+    """Issue 24: the adapter fit runs in slices between the learner's updates. Here the first fit
+    does not end until the test lets it (each of its slices sleeps 20 ms): meanwhile both actors
+    take every one of their steps, which needs credit after credit, and the learner keeps
+    publishing its stats."""
+    import threading
+    import time
+
+    from modec.wire.keys import Keys
+
+    modec = {"adapter_samples": 100, "adapter_epochs": 5}
+    budget, learner, actors, _ = make_fleet(zenoh_mesh, tmp_path, steps=300, policy="modec", modec=modec)
+    fitter = learner.learner.fitter
+    real_fit, release, started = fitter.fit, threading.Event(), []
+
+    def slow_fit(device, samples, model):
+        started.append(device)
+        slices = 0
+        while not release.is_set() and slices < 15000:  # at most 5 minutes
+            time.sleep(0.02)
+            slices += 1
+            yield min(0.99, slices / 15000)
+        return (yield from real_fit(device, samples, model))
+
+    fitter.fit = slow_fit
+    watcher = learner.transport.subscribe(Keys("e2e").learner_stats())  # its own puts reach it too
+    running_budget, running_learner = Running(budget), Running(learner)
+    running_actors = [Running(a) for a in actors]
+    assert wait_until(lambda: bool(started), timeout=120), "no adapter fit started"
+    watcher.drain()  # what came before the fit
+    for r in running_actors:
+        r.thread.join(240)
+        assert not r.thread.is_alive(), "an actor did not finish its steps while the fit ran"
+    # every step was granted, and the fit had not ended: the loop served beside it
+    assert fitter.job is not None and fitter.job.result is None and started == [fitter.job.device]
+    assert learner.ingest.total == 600
+    assert "fitting" in learner.phase()
+    stats_during_fit = len(watcher.drain())
+    assert stats_during_fit >= 2  # one a second (stats_every_s)
+    version = learner.version
+    release.set()
+    assert wait_until(lambda: set(fitter.log) == {"orin", "nano"}, timeout=120), fitter.log
+    assert learner.version > version  # an applied fit is published with the weights
+    summaries = [r.finish() for r in running_actors]
+    learner_summary, _ = running_learner.finish(), running_budget.finish()
+    assert all(s["env_steps"] == 300 for s in summaries)
+    assert learner_summary["duplicates_dropped"] == 0  # nothing was resent: the learner never went quiet
+    assert learner_summary["serving"]["fitting"] is None and learner_summary["adapters"]["orin"]["fits"] == 1
+
+
 def test_fleet_trains_end_to_end(fleet) -> None:
     budget, learner, actors, telemetry = fleet
     # run_fleet waits until the learner has done the updates the replay ratio asks for

@@ -197,6 +197,32 @@ def test_reproducible_given_seed() -> None:
         assert not np.allclose(other.reset()[GOAL], firsts_a[0][GOAL])
 
 
+def test_envs_built_in_the_background_are_the_ones_built_in_line() -> None:
+    """build_all(background=True) (issue 24: the actor's first step after one task's build, not
+    ten): the builds never overlap, so the goals and rewards are the same as built in line."""
+
+    def rollout(env: MultiTaskEnv) -> tuple[list[np.ndarray], list[float]]:
+        firsts, rewards = [], []
+        for episode in range(4):  # every task once, in episode order, then the first again
+            firsts.append(env.reset())
+            for a in _actions(10, seed=episode):
+                rewards.append(env.step(a).reward)
+        return firsts, rewards
+
+    tasks = (REACH, DRAWER_CLOSE, 0)
+    ids = tuple(dict.fromkeys(tasks))
+    with MultiTaskEnv(SEED_TASKS, ids, seed=5) as inline, MultiTaskEnv(SEED_TASKS, ids, seed=5) as background:
+        inline.build_all()
+        background.build_all(background=True)
+        firsts_a, rewards_a = rollout(inline)
+        firsts_b, rewards_b = rollout(background)
+        assert background._builder is not None
+    assert not background._builder.is_alive()  # close() waits for the build in hand, then it stops
+    for x, y in zip(firsts_a, firsts_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert rewards_a == rewards_b
+
+
 def test_truncation_and_step_misuse() -> None:
     with MultiTaskEnv(SEED_TASKS, (REACH,), seed=0, max_episode_steps=20) as env:
         with pytest.raises(ModecError):

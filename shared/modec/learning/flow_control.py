@@ -6,6 +6,15 @@ collected total stays within what its updates justify (every schedule of its pol
 plus one credit chunk per active actor of headroom, so a slow learner holds actors back instead
 of flooding the buffer, and neither side waits on the other (updates are due only once steps
 arrive).
+
+A restart leaves a debt (issue 24): the steps the actors took beyond their grants while the
+learner was down (``--offline-steps``), and those whose updates died with the learner after its
+last checkpoint. Charging it at once would stop the fleet until the learner has paid it (a
+minute, measured). Instead the debt is *spread*: it is exempt from the credit check at first, and
+the exemption shrinks by one step for every ``debt_spread`` steps collected afterwards, so the
+fleet collects at once, at about ``debt_spread / (debt_spread + 1)`` of the learner's pace, until
+the learner has caught up. The updates due never change: the ratio is paid in full, only later.
+``debt_spread`` 0 charges the debt at once (the fleet waits).
 """
 
 from __future__ import annotations
@@ -56,10 +65,27 @@ class CreditController:
     plan: TrainingPlan
     chunk: int
     granted: dict[str, int] = field(default_factory=dict)
+    debt_spread: float = 4.0
+    exempt: float = 0.0  # env steps of debt not (yet) charged against the grants
+    debt_steps: int = 0  # all the debt found, for the summary
+    _collected: int | None = None  # what had arrived at the last grant
 
     def __post_init__(self) -> None:
         if self.chunk < 1:
             raise ValueError("chunk must be >= 1")
+        if self.debt_spread < 0:
+            raise ValueError("debt_spread must be >= 0")
+
+    def forgive(self, steps: float) -> None:
+        """``steps`` collected whose updates are owed all at once (a restart): spread their debt."""
+        if steps > 0:
+            self.debt_steps += int(steps)
+            if self.debt_spread > 0:
+                self.exempt += steps
+
+    def owed_at_resume(self, done: Mapping[str, int], received_total: int) -> float:
+        """Steps that arrived beyond what the updates ``done`` cover (the learner's restart debt)."""
+        return max(0.0, received_total - max(float(self.plan.learning_starts), self.plan.covered(done)))
 
     def allowed_total(self, done: Mapping[str, int], n_active: int) -> float:
         """Env steps the fleet may have collected, given the updates ``done`` so far."""
@@ -80,6 +106,15 @@ class CreditController:
         included (default: the sum of progress).
         """
         collected = sum(progress.values()) if received_total is None else received_total
+        if self._collected is not None and self.exempt > 0 and self.debt_spread > 0:
+            self.exempt = max(0.0, self.exempt - max(0, collected - self._collected) / self.debt_spread)
+        self._collected = collected
+        for stream in active:  # steps beyond a grant: taken while the learner was down
+            beyond = progress.get(stream, 0) - self.granted.get(stream, 0)
+            if beyond > 0:
+                self.forgive(beyond)
+                self.granted[stream] = progress[stream]  # taken already: counted once
+        collected -= int(self.exempt)
         allowed = self.allowed_total(done, len(active))
         outstanding = sum(max(0, self.granted.get(a, 0) - progress.get(a, 0)) for a in active)
         budget = allowed - collected - outstanding
@@ -98,6 +133,10 @@ class CreditController:
             budget -= give
             changed[actor] = self.granted[actor]
         return changed
+
+    def debt(self) -> dict[str, float]:
+        """The restart debt found in all (env steps) and what is still exempt from the credit check."""
+        return {"steps": self.debt_steps, "exempt_now": round(self.exempt, 1), "spread": self.debt_spread}
 
     def resend(self, active: Sequence[str]) -> dict[str, int]:
         """Every current grant of ``active`` streams (grants are cumulative: repeats are harmless)."""

@@ -2,9 +2,9 @@
 count of updates each has done (across resumes), and the hooks the learner service calls.
 
 A policy's learner subclasses :class:`ScheduledLearner`, gives its acting network and its
-``(schedule, update)`` pairs, and overrides only what is its own: :meth:`maintain` (upkeep
-between updates, e.g. fitting each device's latency table), :meth:`sampling` (devices still in a
-sampling phase, for the progress line), its part of :meth:`state_dict` / :meth:`load_state_dict`
+``(schedule, update)`` pairs, its :attr:`fitter` if it fits per-device latency models (then
+:meth:`maintain`, :meth:`sampling` and :meth:`fitting` run and report it), and overrides only
+what is its own: its part of :meth:`state_dict` / :meth:`load_state_dict`
 and :meth:`describe`. The service owns the rest (when to publish, when to checkpoint).
 """
 
@@ -36,6 +36,7 @@ class ScheduledLearner(Generic[N]):
     ``self.network`` is its own network."""
 
     sampling_label = "latency sampling"  # how the progress line names the devices still sampling
+    fitter: Any = None  # a modec.policies.choices.DeviceFitter: the per-device fits maintain() runs
 
     def __init__(self, network: N, schedules: Sequence[tuple[Schedule, UpdateFn]]) -> None:
         self.network: N = network  # the acting network: what the service publishes
@@ -91,14 +92,22 @@ class ScheduledLearner(Generic[N]):
         return figures
 
     # ---------------------------------------------------------------- hooks with defaults
-    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
-        """Upkeep between updates; the figures of what changed the acting network (then the
-        service publishes it). ``received_by_device``: rows received per device, all sessions."""
-        return {}
+    def maintain(
+        self, replay: Any, received_by_device: Mapping[str, int], background: bool = False
+    ) -> dict[str, float]:
+        """Upkeep between updates: the fits of the :attr:`fitter` that are due; the figures of what
+        changed the acting network (then the service publishes it). ``received_by_device``: rows
+        received per device, all sessions. ``background``: a slow fit runs on a thread of its own
+        and a later call applies it (the learner service's loop never waits for one)."""
+        return {} if self.fitter is None else self.fitter.maintain(replay, received_by_device, background)
 
     def sampling(self) -> list[str]:
-        """Devices still sampling their latencies, e.g. ``["orin 420/1000"]`` (none by default)."""
-        return []
+        """Devices still sampling their latencies, e.g. ``["orin 420/1000"]``, and the fit running."""
+        return [] if self.fitter is None else self.fitter.sampling()
+
+    def fitting(self) -> dict[str, Any] | None:
+        """The fit running beside the loop (device, share done, seconds), or None."""
+        return None if self.fitter is None else self.fitter.fitting()
 
     def phase(self, received: int) -> str:
         """What is being learned now, for the progress line: devices sampling, then the schedules

@@ -159,10 +159,17 @@ class PolicyLearner(Protocol):
         """One update of ``schedule``'s networks; returns its figures for telemetry."""
         ...
 
-    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
+    def maintain(
+        self, replay: Any, received_by_device: Mapping[str, int], background: bool = False
+    ) -> dict[str, float]:
         """Upkeep between updates (fitting each device's latency table, ...); the figures of what
-        changed the acting network, so the service publishes it. Default: nothing to do."""
+        changed the acting network, so the service publishes it. ``background``: a slow fit runs
+        beside the caller and a later call applies it. Default: nothing to do."""
         return {}
+
+    def fitting(self) -> dict[str, Any] | None:
+        """The fit running in the background (device, share done, seconds), or None."""
+        return None
 
     def phase(self, received: int) -> str:
         """What is being learned now, for the progress line."""

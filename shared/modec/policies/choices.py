@@ -12,8 +12,11 @@ the step's constraint runs (options are ordered cheapest first); the cheapest wh
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Mapping
+import time
+from collections.abc import Generator, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -84,56 +87,150 @@ def device_samples(replay, device: str, column: str, samples: int) -> tuple[np.n
     return np.asarray(rows[column]).astype(np.int64).reshape(len(rows["latency_ms"])), rows["latency_ms"]
 
 
+FitSteps = Generator[float, None, "tuple[int, dict[str, float]]"]
+"""A fit in slices: it yields the share done after each slice of its work and returns (samples
+used, the fit's figures)."""
+
+
+class FitJob:
+    """One device's fit under way: the rows it reads (copied out of the replay), the copy of the
+    module it changes, and its steps. The live module is untouched until the fit is applied."""
+
+    def __init__(self, device: str, rows: int, samples: Any, model: nn.Module, steps: FitSteps) -> None:
+        self.device, self.rows, self.samples, self.model, self.steps = device, rows, samples, model, steps
+        self.progress = 0.0  # share of the fit done, for the progress line
+        self.started = time.monotonic()
+        self.busy_s = 0.0  # time spent in its slices
+        self.result: tuple[int, dict[str, float]] | None = None
+
+    def advance(self, budget_s: float | None) -> bool:
+        """Run slices until ``budget_s`` is spent (None: to the end); True once it is done."""
+        started = time.monotonic()
+        try:
+            while budget_s is None or time.monotonic() - started < budget_s:
+                self.progress = next(self.steps)
+        except StopIteration as done:
+            self.result = done.value
+        finally:
+            self.busy_s += time.monotonic() - started
+        return self.result is not None
+
+
 class DeviceFitter:
-    """The learner's side of a per-device latency table: which device is due a (re)fit, and the log.
+    """The learner's side of a per-device latency model: which device is due a (re)fit, the fit,
+    and the log.
 
     A device is due once it has sent ``samples`` rows, then after every ``refit_every`` new ones.
-    Subclasses give :meth:`fit_device` (fit one device from the replay; None when its rows have
-    left it) and :meth:`figures` (what a fit reports). Call :meth:`maintain` from the policy
-    learner's ``maintain(replay, received_by_device)``.
+    A fit has three parts, so that a slow one never holds the learner's loop (issue 24):
+    :meth:`rows_of` copies the device's latest ``samples`` rows out of the replay, :meth:`fit`
+    fits a copy of :meth:`target` on them in slices (a generator that yields after each slice),
+    and once it is done the copy's state is loaded into the live module (then published).
+    Subclasses give those three and :meth:`figures` (what a fit reports). :meth:`maintain` runs
+    them: to the end (``background`` false: the result is there when it returns), or for at most
+    ``slice_s`` a call, one fit at a time, applied by the call that finishes it (and reported then).
+    Slices, not a thread: the fit's many small tensor operations and the learner's updates would
+    fight for the GIL (a thread ran the adapter fit at a tenth of its speed here, and slowed the
+    updates by a quarter).
     """
+
+    slice_s = 0.05  # the most a background call spends on a fit
 
     def __init__(self, samples: int, quantile: float, refit_every: int) -> None:
         self.samples, self.quantile, self.refit_every = samples, quantile, refit_every
         self.log: dict[str, dict[str, float]] = {}  # device -> its last fit
         self.rows_seen: dict[str, int] = dict.fromkeys(PROFILES, 0)
+        self.job: FitJob | None = None  # the fit under way (background)
 
-    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
-        """Fit ``device`` from its latest rows: (samples used, the fit's figures), or None."""
+    def target(self, device: str) -> nn.Module:
+        """The module a fit of ``device`` changes (a latency table, or the device's adapter)."""
         raise NotImplementedError
+
+    def rows_of(self, replay, device: str) -> Any | None:
+        """Copies of ``device``'s latest rows for a fit, or None when the replay holds too few."""
+        raise NotImplementedError
+
+    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
+        """Fit ``model`` (a copy of :meth:`target`) on ``samples``, yielding the share done after
+        each slice; returns (samples used, the fit's figures)."""
+        raise NotImplementedError
+
+    def applied(self, device: str, samples: Any) -> None:
+        """Called once a fit of ``device`` is in the live module."""
 
     def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
         """The telemetry figures of one fit (default: every figure, prefixed by the device)."""
         return {f"{device}_{k}": v for k, v in fit.items()}
 
-    def maintain(self, replay, received_by_device: Mapping[str, int]) -> dict[str, float]:
-        """Fit each device that is due; the figures of the fits done (empty: nothing changed)."""
+    def maintain(self, replay, received_by_device: Mapping[str, int], background: bool = False) -> dict[str, float]:
+        """Fit each device that is due; the figures of the fits applied by this call (empty:
+        nothing changed). ``background``: spend at most :attr:`slice_s` on the fit under way (or
+        on a new one) and return; a later call goes on with it (the learner calls it every turn
+        of its loop while a fit is under way: most of an idle learner's time, a sixth of a busy one's)."""
+        budget = self.slice_s
         figures: dict[str, float] = {}
+        for device in PROFILES:
+            self.rows_seen[device] = int(received_by_device.get(device, 0))
+        if self.job is not None:
+            if not self.job.advance(budget):
+                return figures
+            figures.update(self._apply(self.job))
+            self.job = None
+            return figures  # this call's time is spent; the next device starts on the next call
         if len(replay) == 0:
             return figures
         for device in PROFILES:
-            total = self.rows_seen[device] = int(received_by_device.get(device, 0))
-            last = self.log.get(device)
+            total, last = self.rows_seen[device], self.log.get(device)
             if last is None:
                 due = total >= self.samples
             else:
                 due = bool(self.refit_every) and total - last["rows"] >= self.refit_every
             if not due:
                 continue
-            done = self.fit_device(replay, device)
-            if done is None:
-                continue  # its rows have left the replay: keep the table it has
-            n, fit = done
-            self.log[device] = {"rows": total, "samples": n, "fits": last["fits"] + 1 if last else 1}
-            self.log[device].update({k: round(v, 4) for k, v in fit.items()})
-            figures.update(self.figures(device, fit))
+            samples = self.rows_of(replay, device)
+            if samples is None:
+                continue  # its rows have left the replay: keep what it has
+            model = copy.deepcopy(self.target(device))
+            job = FitJob(device, total, samples, model, self.fit(device, samples, model))
+            if not background:
+                job.advance(None)
+                figures.update(self._apply(job))
+                continue
+            if job.advance(budget):
+                figures.update(self._apply(job))  # a quick fit (a latency table): done in one slice
+            else:
+                self.job = job
+            break  # one fit a call
         return figures
 
+    def _apply(self, job: FitJob) -> dict[str, float]:
+        assert job.result is not None
+        self.target(job.device).load_state_dict(job.model.state_dict())
+        self.applied(job.device, job.samples)
+        n, fit = job.result
+        last = self.log.get(job.device)
+        self.log[job.device] = {"rows": job.rows, "samples": n, "fits": last["fits"] + 1 if last else 1}
+        self.log[job.device].update({k: round(v, 4) for k, v in fit.items()})
+        self.log[job.device]["fit_busy_s"] = round(job.busy_s, 3)  # the fit's own time, in all its slices
+        self.log[job.device]["fit_wall_s"] = round(time.monotonic() - job.started, 3)
+        return self.figures(job.device, fit)
+
     def sampling(self) -> list[str]:
-        """Devices still in their sampling phase (seen, not fitted), for the progress line."""
-        return [f"{d} {n}/{self.samples}" for d, n in self.rows_seen.items() if n > 0 and d not in self.log]
+        """Devices still in their sampling phase (seen, not fitted), and the fit under way, for the progress line."""
+        out = [f"{d} {n}/{self.samples}" for d, n in self.rows_seen.items() if n > 0 and d not in self.log]
+        if self.job is not None:
+            out.append(f"{self.job.device} fitting {self.job.progress:.0%}")
+        return out
+
+    def fitting(self) -> dict[str, Any] | None:
+        """The fit under way: its device, share done and seconds since it started (None: none)."""
+        job = self.job
+        if job is None:
+            return None
+        since = round(time.monotonic() - job.started, 1)
+        return {"device": job.device, "progress": round(job.progress, 3), "seconds": since}
 
     def state_dict(self) -> dict:
+        # a fit under way is not in the log: a resumed learner finds its device due and fits it again
         return {"log": {d: dict(v) for d, v in self.log.items()}, "rows_seen": dict(self.rows_seen)}
 
     def load_state_dict(self, state: dict) -> None:
@@ -148,14 +245,21 @@ class ChoiceFitter(DeviceFitter):
         super().__init__(samples, quantile, refit_every)
         self.table, self.column = table, column
 
-    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
+    def target(self, device: str) -> nn.Module:
+        return self.table
+
+    def rows_of(self, replay, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         options, latency = device_samples(replay, device, self.column, self.samples)
-        if len(options) == 0:
-            return None
-        return len(options), self.table.fit(device, options, latency, self.quantile)
+        return (options, latency) if len(options) else None
+
+    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
+        options, latency = samples
+        assert isinstance(model, ChoiceLatency)
+        return len(options), model.fit(device, options, latency, self.quantile)
+        yield  # a generator of no slice: one quick fit
 
     def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
         return {f"{device}_largest_bound_ms": fit[f"option{self.table.n_options - 1}_bound_ms"]}
 
 
-__all__ = ["ChoiceFitter", "ChoiceLatency", "DeviceFitter", "device_samples"]
+__all__ = ["ChoiceFitter", "ChoiceLatency", "DeviceFitter", "FitJob", "FitSteps", "device_samples"]

@@ -32,8 +32,22 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     # what actors that ended by themselves never got acknowledged (a killed one's outbox died with it,
     # and what of it the learner lacks is in transitions_lost)
     summary["transitions_unacked"] = sum(a.get("transitions_unacked", 0) for a in actors if not a.get("running"))
+    summary["startup_s"] = startup_times(actors, learner, budget)
     summary.update(extra or {})
     return summary
+
+
+def startup_times(actors: list[dict[str, Any]], learner: dict | None, budget: dict | None) -> dict[str, Any]:
+    """Seconds from each process's creation to its first step (actors) or to serving (learner,
+    budget), and the phases on the way: one entry per actor incarnation (``nano-0``, ``nano-0.r1``);
+    the learner's and the budget's are their last incarnation's."""
+    out: dict[str, Any] = {}
+    for a in actors:
+        name = a["actor_id"] + (f".r{a['restart']}" if a.get("restart") else "")
+        out[name] = a.get("startup")
+    out["learner"] = (learner or {}).get("startup")
+    out["budget"] = (budget or {}).get("startup")
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def streams(actors: list[dict[str, Any]], by_stream: dict[str, int]) -> list[dict[str, Any]]:
@@ -113,15 +127,23 @@ def markdown(summary: dict[str, Any]) -> str:
             ("transition publish-to-receive p50 / p99 (ms)", f"{tl['p50']:.2f} / {tl['p99']:.2f}"),
         ]
         lines += [f"| {k} | {v} |" for k, v in rows]
+    startup = {k: v["ready_s"] for k, v in (summary.get("startup_s") or {}).items() if v.get("ready_s") is not None}
+    if startup:
+        lines += ["", "start-up (s from the process's creation to its first step or to serving): "]
+        lines[-1] += ", ".join(f"{name} {s:.1f}" for name, s in startup.items())
     restarts = {name: n for name, n in (summary.get("restarts") or {}).items() if n}
     if restarts or summary.get("chaos"):
         lines += ["", "## Faults", ""]
         lines.append("restarts: " + (", ".join(f"{n} {k}" for n, k in sorted(restarts.items())) or "none"))
         for event in summary.get("chaos") or []:
             back = event.get("recovered_after_s")
+            collecting = event.get("collecting_again_after_s")
+            stalled = event.get("collection_stalled_max_s")
             lines.append(
                 f"- {event['event']} at {event['at_s']} s: "
                 + (("serving again after " + f"{back} s") if back is not None else "not seen serving again")
+                + (f", the fleet collecting again after {collecting} s" if collecting is not None else "")
+                + (f", its longest stall {stalled} s" if stalled is not None else "")
                 if event["killed"]
                 else f"- {event['event']}: nothing running to kill"
             )

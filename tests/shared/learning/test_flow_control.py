@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from modec.learning.flow_control import CreditController, TrainingPlan, progress_of
@@ -217,3 +219,55 @@ def test_the_slowest_schedule_holds_the_fleet_and_a_finished_phase_does_not() ->
     assert plan.covered({"base": 250, "selector": 10, "distill": 10}) == 3000
     controller = CreditController(plan, chunk=64)
     assert controller.allowed_total({"base": 250, "selector": 5, "distill": 10}, n_active=1) == 1500 + 64 + 300
+
+
+def restart_debt_sequence(spread: float) -> list[tuple[int, int, int]]:
+    """A learner that restarts from its checkpoint (500 steps granted and covered per actor, ratio
+    0.25) while each of two actors took 200 offline steps beyond its grant. After the restart it
+    does 1 update per tick, the actors take whatever they are granted. Per tick: (collected,
+    updates done, steps still exempt)."""
+    controller = controller_of(replay_ratio=0.25, learning_starts=100, chunk=100)
+    controller.debt_spread = spread
+    controller.granted = {"a": 500, "b": 500}
+    received = {"a": 700, "b": 700}  # the offline steps arrive (resent) after the restart
+    updates, trace = 250, []  # 250 updates cover 1,000 steps: the 400 offline ones are owed
+    for _ in range(800):
+        controller.grant(dict(received), {"sac": updates}, {"a", "b"})
+        for actor in received:  # the actors take what they were granted
+            received[actor] = max(received[actor], controller.granted[actor])
+        collected = sum(received.values())
+        updates = min(updates + 1, updates_due(controller, collected, collected))
+        trace.append((collected, updates, int(controller.exempt)))
+    return trace
+
+
+def longest_wait(trace: list[tuple[int, int, int]]) -> int:
+    """The most ticks in a row in which the fleet collected nothing."""
+    longest = run = 0
+    for before, now in itertools.pairwise(trace):
+        run = run + 1 if now[0] == before[0] else 0
+        longest = max(longest, run)
+    return longest
+
+
+def test_a_restarts_debt_is_spread_over_the_next_grants() -> None:
+    trace = restart_debt_sequence(spread=4.0)
+    # the fleet collects on the first tick after the restart: the debt is exempt at first
+    assert trace[0][0] == 1400 + 2 * 100 and trace[0][2] == 400
+    # the exemption shrinks by one step per 4 collected: gone once about 4 x 400 more have arrived
+    gone = next(i for i, (_, _, exempt) in enumerate(trace) if exempt == 0)
+    assert abs(trace[gone][0] - (1400 + 4 * 400)) <= 2 * 100
+    # the fleet never waits as long as it waits when the debt is charged at once
+    assert longest_wait(trace) <= 20 < 40 <= longest_wait(restart_debt_sequence(spread=0.0))
+    # and the ratio is paid in full: at the end the updates are as far behind as before the restart
+    collected, updates, exempt = trace[-1]
+    assert exempt == 0 and collected - updates / 0.25 <= 2 * 100 + 4
+    assert CreditController(TrainingPlan((Schedule("s", 0.25, 1, 0, ()),)), 8).debt()["steps"] == 0
+
+
+def test_without_spreading_the_fleet_waits_until_the_debt_is_paid() -> None:
+    trace = restart_debt_sequence(spread=0.0)
+    waited = next(i for i, (collected, _, _) in enumerate(trace) if collected > 1400)
+    # the 400 offline steps' 100 updates, less the headroom's worth, before the first new credit
+    assert waited >= 40
+    assert all(exempt == 0 for _, _, exempt in trace)

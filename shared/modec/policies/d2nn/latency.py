@@ -23,7 +23,7 @@ from torch import nn
 
 from modec.emulation.devices import PROFILES, device_index
 from modec.learning.replay import device_rows
-from modec.policies.choices import DeviceFitter
+from modec.policies.choices import DeviceFitter, FitSteps
 
 SLACK_RANGE = (-1.0, 1.5)  # a node's slack input, in shares of every optional module's latency
 
@@ -137,11 +137,18 @@ class LatencyFitter(DeviceFitter):
         super().__init__(samples, quantile, refit_every)
         self.table = table
 
-    def fit_device(self, replay, device: str) -> tuple[int, dict[str, float]] | None:
+    def target(self, device: str) -> nn.Module:
+        return self.table
+
+    def rows_of(self, replay, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         counts, latency = layer_samples(replay, device, self.samples, self.table.layers)
-        if len(latency) < self.table.layers + 1:
-            return None
-        return len(latency), self.table.fit(device, counts, latency, self.quantile)
+        return (counts, latency) if len(latency) >= self.table.layers + 1 else None
+
+    def fit(self, device: str, samples, model: nn.Module) -> FitSteps:
+        counts, latency = samples
+        assert isinstance(model, LayerLatency)
+        return len(latency), model.fit(device, counts, latency, self.quantile)
+        yield  # a generator of no slice: one quick fit
 
 
 __all__ = ["LatencyFitter", "LayerBudget", "LayerLatency", "layer_samples", "nonnegative_lstsq"]

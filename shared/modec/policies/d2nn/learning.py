@@ -214,7 +214,9 @@ class D2NNLearner(ScheduledLearner[D2NNNetwork]):
         self.penalty = min(self.d2nn.lambda_max, max(0.0, self.penalty + step))
 
     # ---------------------------------------------------------------- upkeep
-    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
+    def maintain(
+        self, replay: ReplayBuffer, received_by_device: Mapping[str, int], background: bool = False
+    ) -> dict[str, float]:
         """Fit each device's latency table that is due (its figures: the weights change), and
         measure the recent miss rate of the control nodes' decisions (for lambda)."""
         if len(replay) == 0:
@@ -222,10 +224,7 @@ class D2NNLearner(ScheduledLearner[D2NNNetwork]):
         decided = ~replay["control_sampled"]
         misses = replay["deadline_miss"][decided][-self.d2nn.dual_window :]
         self.recent_miss_rate = float(misses.mean()) if len(misses) else None
-        return self.fitter.maintain(replay, received_by_device)
-
-    def sampling(self) -> list[str]:
-        return self.fitter.sampling()
+        return super().maintain(replay, received_by_device, background)
 
     def state_dict(self) -> dict[str, Any]:
         return {

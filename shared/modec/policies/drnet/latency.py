@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES, device_index
 from modec.learning.replay import device_rows
-from modec.policies.choices import DeviceFitter
+from modec.policies.choices import DeviceFitter, FitSteps
 
 RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the rows leave free
 
@@ -97,11 +97,18 @@ class BranchLatencyFitter(DeviceFitter):
         super().__init__(samples, quantile, refit_every)
         self.table = table
 
-    def fit_device(self, replay: Any, device: str) -> tuple[int, dict[str, float]] | None:
+    def target(self, device: str) -> nn.Module:
+        return self.table
+
+    def rows_of(self, replay: Any, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         counts, latency = branch_samples(replay, device, self.samples)
-        if len(latency) < self.table.cells + 1:
-            return None
-        return len(latency), self.table.fit(device, counts, latency, self.quantile)
+        return (counts, latency) if len(latency) >= self.table.cells + 1 else None
+
+    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
+        counts, latency = samples
+        assert isinstance(model, BranchLatency)
+        return len(latency), model.fit(device, counts, latency, self.quantile)
+        yield  # a generator of no slice: one quick fit
 
     def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
         return {f"{device}_abs_error_ms": fit["abs_error_ms"], f"{device}_margin": fit["margin"]}

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -47,7 +46,6 @@ from torch import Tensor
 
 from modec.imitation.config import LearningPlan
 from modec.imitation.losses import bc_loss
-from modec.learning.replay import ReplayBuffer
 from modec.learning.scheduled import ScheduledLearner
 from modec.policies.base import EnvSpec
 from modec.policies.drnet.config import DRNetConfig
@@ -234,13 +232,6 @@ class DRNetLearner(ScheduledLearner[DRNetNetwork]):
                 self.log_penalty.add_(step).clamp_(*bounds)
 
     # ---------------------------------------------------------------- latency tables
-    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
-        """Fit the latency table of each device that has enough new samples; their figures."""
-        return self.fitter.maintain(replay, received_by_device)
-
-    def sampling(self) -> list[str]:
-        return self.fitter.sampling()
-
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -18,7 +18,6 @@ device's latency table fitted from that device's own samples.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -91,13 +90,6 @@ class DSNetLearner(ScheduledLearner[SlimmableActor | SlimmablePixelActor]):
         return {**minibatch, COLUMN: mixed}
 
     # ---------------------------------------------------------------- latency tables
-    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
-        """Fit the latency table row of each device that has enough new samples; their figures."""
-        return self.fitter.maintain(replay, received_by_device)
-
-    def sampling(self) -> list[str]:
-        return self.fitter.sampling()
-
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {

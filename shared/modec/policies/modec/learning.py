@@ -34,23 +34,23 @@ the prediction times (1 + the ``adapter_quantile`` of the samples' relative resi
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
+from collections.abc import Generator, Mapping
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
-from modec.emulation.devices import PROFILES
+from modec.emulation.devices import PROFILES, device_index
 from modec.imitation.config import LearningPlan
 from modec.learning.replay import ReplayBuffer, device_rows
 from modec.learning.schedule import Schedule, after_sac
 from modec.learning.scheduled import ScheduledLearner, UpdateFn
 from modec.policies.base import EnvSpec
-from modec.policies.choices import DeviceFitter
+from modec.policies.choices import DeviceFitter, FitSteps
 from modec.policies.modec.config import ModecConfig
-from modec.policies.modec.networks import IterativeSelector, ModecNetwork, layer_counts, project
+from modec.policies.modec.networks import DeviceAdapter, IterativeSelector, ModecNetwork, layer_counts, project
 from modec.policies.sac import SAC_FIGURES, ActingUpdate, acting_schedule, describe_learning, make_critic
 from modec.sac.config import SACConfig
 from modec.sac.learning import SAC
@@ -73,17 +73,33 @@ ADAPTER_FIGURES: dict[str, tuple[str, str]] = {
 
 
 class AdapterFitter(DeviceFitter):
-    """When each device's adapter is (re)fitted, and the log of its fits (:class:`DeviceFitter`)."""
+    """When each device's adapter is (re)fitted, and the log of its fits (:class:`DeviceFitter`).
+    A fit trains a copy of the device's adapter (100 epochs by default: tens of seconds on a slow
+    machine), so the learner runs it beside its loop."""
 
     def __init__(self, learner: ModecLearner, modec: ModecConfig) -> None:
         super().__init__(modec.adapter_samples, modec.adapter_quantile, modec.adapter_refit_every)
         self.learner, self.min_samples = learner, modec.adapter_batch
 
-    def fit_device(self, replay: ReplayBuffer, device: str) -> tuple[int, dict[str, float]] | None:
+    def target(self, device: str) -> nn.Module:
+        return self.learner.network.adapter(device)
+
+    def rows_of(self, replay: ReplayBuffer, device: str) -> tuple[Tensor, Tensor] | None:
         counts, latency = self.learner.latest_samples(replay, device)
-        if len(latency) < self.min_samples:
-            return None  # its rows have left the replay: keep the adapter it has
-        return len(latency), self.learner.fit_adapter(device, counts, latency)
+        return (counts, latency) if len(latency) >= self.min_samples else None
+
+    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
+        counts, latency = samples
+        assert isinstance(model, DeviceAdapter)
+        fits = self.log.get(device, {}).get("fits", 0)
+        entropy = np.random.SeedSequence([self.learner.seed, device_index(device), int(fits)]).generate_state(1)[0]
+        generator = torch.Generator().manual_seed(int(entropy))  # its own: the learner's draws are its updates'
+        figures = yield from self.learner.adapter_fit_steps(device, counts, latency, model, generator)
+        return len(latency), figures
+
+    def applied(self, device: str, samples: Any) -> None:
+        counts, latency = samples
+        self.learner.adapter_samples[device] = {"counts": counts.clone(), "latency_ms": latency.clone()}
 
 
 class ModecLearner(ScheduledLearner[ModecNetwork]):
@@ -120,6 +136,7 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         )
         self.ims_actor_opt = torch.optim.Adam(self.ims.actor.parameters(), lr=modec.selector_lr)
         self.distill_opt = torch.optim.Adam(network.selector.parameters(), lr=modec.distill_lr)
+        self.seed = seed
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.rng = np.random.default_rng([seed, 0x1E5])
         self.adapter_samples: dict[str, dict[str, Tensor]] = {}  # device -> the samples it was fitted on
@@ -280,14 +297,16 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         return {"bce_loss": loss.item(), "agreement": agreement.item()}
 
     # ---------------------------------------------------------------- adapters
-    def maintain(self, replay: ReplayBuffer, received_by_device: Mapping[str, int]) -> dict[str, float]:
+    def maintain(
+        self, replay: ReplayBuffer, received_by_device: Mapping[str, int], background: bool = False
+    ) -> dict[str, float]:
         """Fit the adapter of each device that has enough new samples; returns their figures."""
         if "adapter" not in self.modec.train:
             return {}
-        return self.fitter.maintain(replay, received_by_device)
+        return super().maintain(replay, received_by_device, background)
 
     def sampling(self) -> list[str]:
-        return self.fitter.sampling() if "adapter" in self.modec.train else []
+        return super().sampling() if "adapter" in self.modec.train else []
 
     def latest_samples(self, replay: ReplayBuffer, device: str) -> tuple[Tensor, Tensor]:
         """``device``'s latest ``adapter_samples`` rows: (modules per layer, decision latency ms)."""
@@ -296,8 +315,28 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         return layer_counts(masks, self.net.layers, self.net.modules), torch.from_numpy(rows["latency_ms"])
 
     def fit_adapter(self, device: str, counts: Tensor, latency_ms: Tensor) -> dict[str, float]:
-        """Fit ``device``'s adapter on (modules per layer, decision latency) samples."""
-        adapter = self.network.adapter(device)
+        """Fit ``device``'s live adapter on (modules per layer, decision latency) samples, at once."""
+        steps = self.adapter_fit_steps(device, counts, latency_ms, self.network.adapter(device), self.generator)
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                figures: dict[str, float] = done.value
+                break
+        self.adapter_samples[device] = {"counts": counts.clone(), "latency_ms": latency_ms.clone()}
+        return figures
+
+    def adapter_fit_steps(
+        self,
+        device: str,
+        counts: Tensor,
+        latency_ms: Tensor,
+        adapter: DeviceAdapter,
+        generator: torch.Generator,
+    ) -> Generator[float, None, dict[str, float]]:
+        """Fit ``adapter`` on ``device``'s samples, its batches drawn by ``generator``, yielding the
+        share done after each minibatch (the learner runs it in slices between its updates);
+        returns the fit's figures."""
         scale = float(latency_ms.median()) or 1.0
         with torch.no_grad():
             adapter.scale_ms.fill_(scale)
@@ -307,13 +346,15 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
                 reset()
         optimizer = torch.optim.Adam(adapter.net.parameters(), lr=self.modec.adapter_lr)
         target = latency_ms / scale
-        n = len(target)
-        for _ in range(self.modec.adapter_epochs):
-            for batch in torch.randperm(n, generator=self.generator).split(self.modec.adapter_batch):
+        n, epochs = len(target), self.modec.adapter_epochs
+        for epoch in range(epochs):
+            batches = torch.randperm(n, generator=generator).split(self.modec.adapter_batch)
+            for k, batch in enumerate(batches):
                 loss = F.mse_loss(adapter.net(counts[batch]).squeeze(-1), target[batch])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                yield (epoch + (k + 1) / len(batches)) / epochs
         with torch.no_grad():
             predicted = adapter(counts)
             residual = latency_ms / predicted.clamp_min(1e-6) - 1
@@ -321,7 +362,6 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
             adapter.margin.fill_(margin)
             adapter.fitted.fill_(True)
             error = float((predicted - latency_ms).abs().mean())
-        self.adapter_samples[device] = {"counts": counts.clone(), "latency_ms": latency_ms.clone()}
         return {"abs_error_ms": error, "margin": margin}
 
     # ---------------------------------------------------------------- bookkeeping

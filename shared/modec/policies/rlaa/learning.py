@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -229,13 +228,6 @@ class RLAALearner(ScheduledLearner[RLAANetwork]):
         }
 
     # ---------------------------------------------------------------- latency table
-    def maintain(self, replay: Any, received_by_device: Mapping[str, int]) -> dict[str, float]:
-        """Fit the latency table of each device that has enough new samples; returns their figures."""
-        return self.fitter.maintain(replay, received_by_device)
-
-    def sampling(self) -> list[str]:
-        return self.fitter.sampling()
-
     # ---------------------------------------------------------------- bookkeeping
     def state_dict(self) -> dict[str, Any]:
         return {
