@@ -40,6 +40,17 @@ def processes_of(run: Path) -> list[int]:
                 continue
             if str(run).encode() in cmdline and int(entry.name) != os.getpid():
                 pids.append(int(entry.name))
+    # the services forked by the fork server carry its command line: look for the pids up recorded
+    summary = run / "summary.json"
+    if summary.exists():
+        for entry in json.loads(summary.read_text()).get("exit_codes_by_process", []):
+            status = Path(f"/proc/{entry['pid']}/stat")
+            try:
+                state = status.read_text().rsplit(")", 1)[1].split()[0]
+            except (OSError, IndexError):
+                continue  # gone
+            if state != "Z" and entry["pid"] not in pids:  # a zombie has exited (its parent reaps it)
+                pids.append(int(entry["pid"]))
     return pids
 
 
