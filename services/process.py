@@ -18,6 +18,7 @@ import logging
 import multiprocessing
 import multiprocessing.process
 import os
+import runpy
 import signal
 import socket
 import subprocess
@@ -137,9 +138,8 @@ def _forked_main(argv: list[str], log_path: str, environment: dict[str, str]) ->
     os.dup2(log_fd, 2)
     os.environ.clear()
     os.environ.update(environment)
-    from services.cli import main
-
-    sys.exit(main(argv))
+    sys.argv = ["services.cli", *argv]  # as `python -m services.cli ...` (already imported: no cost)
+    runpy.run_module("services.cli", run_name="__main__", alter_sys=True)
 
 
 @dataclass

@@ -84,6 +84,7 @@ class LearnerService:
         self._update_seconds = 0.0
         self.serving = Heartbeats()  # the longest the loop, credits and stats went quiet (issue 24)
         self._last_ack = self._last_stats = time.monotonic()  # when the chores were done last
+        self._evaluator_seen = False
         self._updates_at_last = 0
         log_dir = self.checkpoint_dir / "replay-log"
         if not settings.resume and log_dir.exists():
@@ -342,7 +343,7 @@ class LearnerService:
 
     def _evaluations(self, reports: Subscription) -> None:
         """Ask for an evaluation when one is due; keep what came back, and the best weights."""
-        if self.evaluation.due(self.ingest.total):
+        if self.evaluation.due(self.ingest.total) and self._evaluator_ready():
             request = self.evaluation.request(self.version, self.ingest.total, policy_state_bytes(self.learner.network))
             self.transport.put(self.keys.eval_request(), encode(request))
         for sample in reports.drain():
@@ -361,6 +362,14 @@ class LearnerService:
                 meta = {"kind": "acting", "version": report.version, **self.evaluation.best, **self._identity()}
                 save_checkpoint(self.checkpoint_dir / "best", tensors, meta)
                 log.info("best so far: version %d, success %.2f", report.version, report.success_rate)
+
+    def _evaluator_ready(self) -> bool:
+        """An evaluator has announced itself (after subscribing to requests): a request published
+        before that reached nobody and was never answered, and the run's curve stayed empty."""
+        if not self._evaluator_seen:
+            alive = self.transport.alive(self.keys.alive_all(), timeout=0.2)
+            self._evaluator_seen = any("/alive/evaluator/" in key for key in alive)
+        return self._evaluator_seen
 
     def phase(self) -> str:
         return self.learner.phase(self.ingest.total)

@@ -77,7 +77,7 @@ class Startup:
     services mark their own last phase (``first_step``, ``serving``); every summary part carries it."""
 
     def __init__(self) -> None:
-        import psutil
+        import psutil  # type: ignore[import-untyped]
 
         self.created = psutil.Process().create_time()
         self.phases: dict[str, float] = {}
