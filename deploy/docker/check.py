@@ -27,6 +27,7 @@ router's port published on loopback only. Each step prints its wall time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -34,7 +35,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +93,9 @@ def ensure_engine() -> None:
             )
         say(f"installing {', '.join(missing)} (apt-get)")
         env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        if run(["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"], False, env=env).returncode:
+        if run(
+            ["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"], False, env=env
+        ).returncode:
             run(["apt-get", "update", "-q"], env=env)
             run(["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"], env=env)
     if not root:
@@ -145,7 +148,9 @@ def commands_in_image() -> None:
     helped = run(["docker", "run", "--rm", "--network", "none", IMAGE, "python", "-c", COMMANDS_IN_IMAGE])
     fuzz = run(["docker", "run", "--rm", "--network", "none", IMAGE, "modec", "fuzz", "--cases", "50"])
     last = (fuzz.stdout.strip().splitlines() or ["(no output)"])[-1]
-    say(f"inside the image: {helped.stdout.strip()}; modec fuzz --cases 50: {last} ({time.monotonic() - started:.0f} s)")
+    say(
+        f"inside the image: {helped.stdout.strip()}; modec fuzz --cases 50: {last} ({time.monotonic() - started:.0f} s)"
+    )
 
 
 # ---------------------------------------------------------------------------- 3. and 4. the fleet
@@ -195,7 +200,9 @@ class Fleet:
         if self.folder.exists():
             shutil.rmtree(self.folder)
         self.compose("up", "-d", "--no-build")
-        say(f"{self.project}: up ({len(self.compose('ps', '-q').stdout.split())} containers) in {time.monotonic() - started:.0f} s")
+        say(
+            f"{self.project}: up ({len(self.compose('ps', '-q').stdout.split())} containers) in {time.monotonic() - started:.0f} s"
+        )
 
     def finish(self, timeout_s: float) -> dict[str, Any]:
         started = time.monotonic()
@@ -211,6 +218,20 @@ class Fleet:
 
     def down(self) -> None:
         self.compose("down", "-v", "--remove-orphans", "-t", "10", check=False)
+
+    @contextlib.contextmanager
+    def running(self, keep: bool) -> Iterator[None]:
+        """Up (from a clean slate); on a failure its last log lines; down afterwards unless ``keep``."""
+        self.down()
+        try:
+            self.up()
+            yield
+        except CheckFailed:
+            print(self.logs(), file=sys.stderr)
+            raise
+        finally:
+            if not keep:
+                self.down()
 
 
 def assert_delivered(summary: dict[str, Any], steps: int, project: str) -> dict[str, int]:
@@ -241,10 +262,10 @@ def assert_files(folder: Path) -> list[str]:
 
 
 def plain_fleet(compose: list[str], steps: int, keep: bool) -> None:
-    fleet = Fleet(compose, "modec-check", PLAIN, {"MODEC_RUN_ID": f"compose-check-{os.getpid()}", "MODEC_STEPS": str(steps)})
-    fleet.down()
-    try:
-        fleet.up()
+    fleet = Fleet(
+        compose, "modec-check", PLAIN, {"MODEC_RUN_ID": f"compose-check-{os.getpid()}", "MODEC_STEPS": str(steps)}
+    )
+    with fleet.running(keep):
         wait_for("a third of the steps", lambda: fleet.steps_done() >= steps, 600)  # 3 actors: steps = a third
         before = fleet.state("learner")
         # SIGKILL of the learner's process from the host, as a crash or the OOM killer: Docker's engine
@@ -273,12 +294,6 @@ def plain_fleet(compose: list[str], steps: int, keep: bool) -> None:
             f"{learner.get('replay_log', {}).get('recovered_batches')} batches read back from its log; "
             f"{len(rrd)} Rerun files in {fleet.folder}"
         )
-    except CheckFailed:
-        print(fleet.logs(), file=sys.stderr)
-        raise
-    finally:
-        if not keep:
-            fleet.down()
 
 
 def make_secrets(folder: Path) -> None:
@@ -293,7 +308,9 @@ def make_secrets(folder: Path) -> None:
     users = []
     for who in IDENTITIES:
         csr = folder / f"{who}.csr"
-        run(["openssl", "req", *ec, "-keyout", str(folder / f"keys/{who}.key"), "-out", str(csr), "-subj", f"/CN={who}"])
+        run(
+            ["openssl", "req", *ec, "-keyout", str(folder / f"keys/{who}.key"), "-out", str(csr), "-subj", f"/CN={who}"]
+        )
         run(["openssl", "x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial",
              "-days", "2", "-extfile", str(ext), "-out", str(folder / f"certs/{who}.pem")])  # fmt: skip
         if who != "router":
@@ -332,29 +349,28 @@ sys.exit(f"connected without credentials: {through}" if through else None)
 def secure_fleet(compose: list[str], steps: int, keep: bool) -> None:
     secrets = ROOT / "runs" / f"compose-check-secrets-{os.getpid()}"
     make_secrets(secrets)
-    env = {"MODEC_RUN_ID": f"compose-check-secure-{os.getpid()}", "MODEC_STEPS": str(steps), "MODEC_SECRETS": str(secrets)}
+    env = {
+        "MODEC_RUN_ID": f"compose-check-secure-{os.getpid()}",
+        "MODEC_STEPS": str(steps),
+        "MODEC_SECRETS": str(secrets),
+    }
     fleet = Fleet(compose, "modec-check-secure", SECURE, env)
-    fleet.down()
     try:
-        fleet.up()
-        network = f"{fleet.project.replace('-', '')}_default"
-        names = run(["docker", "network", "ls", "--format", "{{.Name}}"]).stdout.split()
-        network = next((n for n in names if n.startswith(fleet.project) or n == network), network)
-        intruder = run(["docker", "run", "--rm", "--network", network, "-v", f"{secrets / 'certs'}:/certs:ro", IMAGE,
-                        "python", "-c", INTRUDER], check=False)  # fmt: skip
-        print(intruder.stdout.strip(), flush=True)
-        if intruder.returncode != 0:
-            raise CheckFailed(f"the secure profile let a container in: {intruder.stderr.strip()[-600:]}")
-        summary = fleet.finish(timeout_s=900)
-        held = assert_delivered(summary, steps, fleet.project)
-        assert_files(fleet.folder)
-        say(f"secure fleet: held {held}, 0 lost; a container without credentials was refused twice")
-    except CheckFailed:
-        print(fleet.logs(), file=sys.stderr)
-        raise
+        with fleet.running(keep):
+            network = f"{fleet.project.replace('-', '')}_default"
+            names = run(["docker", "network", "ls", "--format", "{{.Name}}"]).stdout.split()
+            network = next((n for n in names if n.startswith(fleet.project) or n == network), network)
+            intruder = run(["docker", "run", "--rm", "--network", network, "-v", f"{secrets / 'certs'}:/certs:ro", IMAGE,
+                            "python", "-c", INTRUDER], check=False)  # fmt: skip
+            print(intruder.stdout.strip(), flush=True)
+            if intruder.returncode != 0:
+                raise CheckFailed(f"the secure profile let a container in: {intruder.stderr.strip()[-600:]}")
+            summary = fleet.finish(timeout_s=900)
+            held = assert_delivered(summary, steps, fleet.project)
+            assert_files(fleet.folder)
+            say(f"secure fleet: held {held}, 0 lost; a container without credentials was refused twice")
     finally:
         if not keep:
-            fleet.down()
             shutil.rmtree(secrets, ignore_errors=True)
 
 

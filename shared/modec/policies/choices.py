@@ -16,7 +16,7 @@ import copy
 import math
 import time
 from collections.abc import Generator, Mapping
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -238,28 +238,37 @@ class DeviceFitter:
         self.rows_seen.update({k: int(v) for k, v in state["rows_seen"].items()})
 
 
-class ChoiceFitter(DeviceFitter):
-    """Fits a :class:`ChoiceLatency` from the option column ``column`` and the rows' latency."""
+class TableFitter(DeviceFitter):
+    """A fitter of a per-device latency table (``table.fit(device, values, latency_ms, quantile)``
+    sets one device's row): one quick fit, in a single slice. Subclasses give :meth:`rows_of`
+    (the ``(values, latency_ms)`` a fit reads) and, where they differ, :meth:`figures`."""
 
-    def __init__(self, table: ChoiceLatency, column: str, samples: int, quantile: float, refit_every: int) -> None:
+    def __init__(self, table: nn.Module, samples: int, quantile: float, refit_every: int) -> None:
         super().__init__(samples, quantile, refit_every)
-        self.table, self.column = table, column
+        self.table = table
 
     def target(self, device: str) -> nn.Module:
         return self.table
+
+    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
+        values, latency = samples
+        return len(latency), cast(Any, model).fit(device, values, latency, self.quantile)
+        yield  # a generator of no slice: one quick fit
+
+
+class ChoiceFitter(TableFitter):
+    """Fits a :class:`ChoiceLatency` from the option column ``column`` and the rows' latency."""
+
+    def __init__(self, table: ChoiceLatency, column: str, samples: int, quantile: float, refit_every: int) -> None:
+        super().__init__(table, samples, quantile, refit_every)
+        self.column, self.n_options = column, table.n_options
 
     def rows_of(self, replay, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         options, latency = device_samples(replay, device, self.column, self.samples)
         return (options, latency) if len(options) else None
 
-    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
-        options, latency = samples
-        assert isinstance(model, ChoiceLatency)
-        return len(options), model.fit(device, options, latency, self.quantile)
-        yield  # a generator of no slice: one quick fit
-
     def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
-        return {f"{device}_largest_bound_ms": fit[f"option{self.table.n_options - 1}_bound_ms"]}
+        return {f"{device}_largest_bound_ms": fit[f"option{self.n_options - 1}_bound_ms"]}
 
 
-__all__ = ["ChoiceFitter", "ChoiceLatency", "DeviceFitter", "FitJob", "FitSteps", "device_samples"]
+__all__ = ["ChoiceFitter", "ChoiceLatency", "DeviceFitter", "FitJob", "FitSteps", "TableFitter", "device_samples"]

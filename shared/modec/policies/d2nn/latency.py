@@ -23,7 +23,7 @@ from torch import nn
 
 from modec.emulation.devices import PROFILES, device_index
 from modec.learning.replay import device_rows
-from modec.policies.choices import DeviceFitter, FitSteps
+from modec.policies.choices import TableFitter
 
 SLACK_RANGE = (-1.0, 1.5)  # a node's slack input, in shares of every optional module's latency
 
@@ -130,25 +130,14 @@ def layer_samples(replay, device: str, samples: int, layers: int) -> tuple[np.nd
     return masks.reshape(len(masks), layers, -1).sum(-1), rows["latency_ms"]
 
 
-class LatencyFitter(DeviceFitter):
+class LatencyFitter(TableFitter):
     """The learner's side of a :class:`LayerLatency` (refit bookkeeping: :class:`DeviceFitter`)."""
 
-    def __init__(self, table: LayerLatency, samples: int, quantile: float, refit_every: int) -> None:
-        super().__init__(samples, quantile, refit_every)
-        self.table = table
-
-    def target(self, device: str) -> nn.Module:
-        return self.table
+    table: LayerLatency
 
     def rows_of(self, replay, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         counts, latency = layer_samples(replay, device, self.samples, self.table.layers)
         return (counts, latency) if len(latency) >= self.table.layers + 1 else None
-
-    def fit(self, device: str, samples, model: nn.Module) -> FitSteps:
-        counts, latency = samples
-        assert isinstance(model, LayerLatency)
-        return len(latency), model.fit(device, counts, latency, self.quantile)
-        yield  # a generator of no slice: one quick fit
 
 
 __all__ = ["LatencyFitter", "LayerBudget", "LayerLatency", "layer_samples", "nonnegative_lstsq"]

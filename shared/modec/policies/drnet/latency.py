@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from modec.emulation.devices import PROFILES, device_index
 from modec.learning.replay import device_rows
-from modec.policies.choices import DeviceFitter, FitSteps
+from modec.policies.choices import TableFitter
 
 RIDGE = 1e-3  # pull towards the earlier fit, per sample: enough to fix what the rows leave free
 
@@ -90,25 +90,14 @@ def branch_samples(replay: Any, device: str, samples: int) -> tuple[np.ndarray, 
     return counts, rows["latency_ms"].reshape(len(counts))
 
 
-class BranchLatencyFitter(DeviceFitter):
+class BranchLatencyFitter(TableFitter):
     """The learner's side of a :class:`BranchLatency` (refit bookkeeping: :class:`DeviceFitter`)."""
 
-    def __init__(self, table: BranchLatency, samples: int, quantile: float, refit_every: int) -> None:
-        super().__init__(samples, quantile, refit_every)
-        self.table = table
-
-    def target(self, device: str) -> nn.Module:
-        return self.table
+    table: BranchLatency
 
     def rows_of(self, replay: Any, device: str) -> tuple[np.ndarray, np.ndarray] | None:
         counts, latency = branch_samples(replay, device, self.samples)
         return (counts, latency) if len(latency) >= self.table.cells + 1 else None
-
-    def fit(self, device: str, samples: Any, model: nn.Module) -> FitSteps:
-        counts, latency = samples
-        assert isinstance(model, BranchLatency)
-        return len(latency), model.fit(device, counts, latency, self.quantile)
-        yield  # a generator of no slice: one quick fit
 
     def figures(self, device: str, fit: dict[str, float]) -> dict[str, float]:
         return {f"{device}_abs_error_ms": fit["abs_error_ms"], f"{device}_margin": fit["margin"]}
