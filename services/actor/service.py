@@ -53,8 +53,7 @@ class ActorService:
             obs=settings.obs,
             image_size=settings.net.image_size,
         )
-        # every task built beside the first steps (issue 24: 10 builds were 28 s of a 32 s start here)
-        self.env.build_all(background=True)
+        self.tasks_env = self.env  # its other tasks are built beside the steps, after the first (issue 24)
         self.env = observation_env(self.env, settings.encoder)  # --encoder: the policy sees latents
         self.device = get_profile(settings.device)
         builder = get_builder(settings.policy).configure(settings)
@@ -281,7 +280,11 @@ class ActorService:
                 if self.learning.dagger:  # beta: the share of steps the expert's action is executed
                     self.rollout.expert_share = self.learning.imitation.beta_at(self.rollout.env_step)
                 record = self.rollout.step(constraint, self.policy_version)
-                self.startup.mark("first_step")
+                if "first_step" not in self.startup.phases:
+                    self.startup.mark("first_step")
+                    # the other tasks' simulators now (10 builds were 28 s of a 32 s start here; started
+                    # after the first step, they do not slow the other processes' starts either)
+                    self.tasks_env.build_all(background=True)
                 self.deadline_misses += int(record.deadline_miss)
                 self.expert_steps += int(record.expert_acted)
                 self.metrics.record(record)
