@@ -34,6 +34,7 @@ from modec.envs import N_VARIATIONS, TRAINING_EVAL_SEED, MultiTaskEnv, eval_env_
 from modec.errors import ConfigError, TransportError
 from modec.policies import EnvSpec, get_builder
 from modec.reporting.telemetry import Telemetry
+from modec.runtime import Startup
 from modec.settings import TrainingEvalGroup
 from modec.stats import wilson
 from modec.wire.codec import decode_or_none, encode
@@ -46,10 +47,13 @@ from services.actor.settings import ActorSettings
 log = logging.getLogger(__name__)
 
 
-def evaluation_env(settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int) -> MultiTaskEnv:
+def evaluation_env(
+    settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int, background: bool = False
+) -> MultiTaskEnv:
     """The env of evaluation seed ``eval_seed`` of the run (``settings.seed``): the run's tasks
     (their one-hot) visiting ``task_ids``, each on its ``goals`` sampled variations in order, an
-    episode ending at its first success; every simulator built now."""
+    episode ending at its first success; every simulator built now, or on a thread from now
+    (``background``: the same envs, see :meth:`MultiTaskEnv.build_all`)."""
     env = MultiTaskEnv(
         resolve_tasks(settings.tasks),
         task_ids,
@@ -60,7 +64,7 @@ def evaluation_env(settings: ActorSettings, task_ids: list[int], eval_seed: int,
         goals=sample_goals(settings.seed, eval_seed, task_ids, goals),
         end_on_success=True,
     )
-    env.build_all()
+    env.build_all(background=background)
     return observation_env(env, settings.encoder)
 
 
@@ -226,7 +230,9 @@ class EvaluatorService:
         # --eval.episodes: the first N of the goals x tasks episodes (more goals per task if N needs them)
         self.episodes = settings.eval.episodes or settings.eval.goals * n_tasks
         self.goals = min(N_VARIATIONS, max(settings.eval.goals, math.ceil(self.episodes / n_tasks)))
-        self.env = evaluation_env(settings, list(range(n_tasks)), TRAINING_EVAL_SEED, self.goals)
+        # its simulators are built beside the run (issue 24: the ten builds held its start for 38 s);
+        # the first request comes thousands of steps later, and an episode waits for its task's build
+        self.env = evaluation_env(settings, list(range(n_tasks)), TRAINING_EVAL_SEED, self.goals, background=True)
         builder = get_builder(settings.policy).configure(settings)
         env_spec = EnvSpec.of_settings(settings)
         self.policy = builder.build_policy(env_spec, settings.net, settings.device, settings.seed)
@@ -239,6 +245,7 @@ class EvaluatorService:
         self.rejected = 0
         self.superseded = 0  # requests left for a newer one that waited with them
         self.last_steps = 0  # env steps of the last evaluation
+        self.startup = Startup()  # run_process sets the process's own
         wilson(0, 1)  # imports statsmodels (about 2 s) now rather than in the first evaluation
 
     def _evaluate(self, request: EvalRequest) -> EvalReport:
@@ -274,6 +281,7 @@ class EvaluatorService:
     def run(self, stop: threading.Event) -> dict:
         requests = self.transport.subscribe(self.keys.eval_request())
         token = self.transport.announce(self.keys.alive("evaluator", self.s.actor_id))
+        self.startup.mark("serving")  # the learner asks once it sees this announcement
         self.budget.prefetch(wait_s=2.0)
         try:
             while not stop.is_set():

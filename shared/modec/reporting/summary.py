@@ -32,21 +32,26 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     # what actors that ended by themselves never got acknowledged (a killed one's outbox died with it,
     # and what of it the learner lacks is in transitions_lost)
     summary["transitions_unacked"] = sum(a.get("transitions_unacked", 0) for a in actors if not a.get("running"))
-    summary["startup_s"] = startup_times(actors, learner, budget)
+    evaluator_path = parts / "evaluator-main.json"
+    evaluator = json.loads(evaluator_path.read_text()) if evaluator_path.exists() else None
+    summary["startup_s"] = startup_times(actors, learner, budget, evaluator)
     summary.update(extra or {})
     return summary
 
 
-def startup_times(actors: list[dict[str, Any]], learner: dict | None, budget: dict | None) -> dict[str, Any]:
+def startup_times(
+    actors: list[dict[str, Any]], learner: dict | None, budget: dict | None, evaluator: dict | None = None
+) -> dict[str, Any]:
     """Seconds from each process's creation to its first step (actors) or to serving (learner,
-    budget), and the phases on the way: one entry per actor incarnation (``nano-0``, ``nano-0.r1``);
-    the learner's and the budget's are their last incarnation's."""
+    budget, the in-training evaluator), and the phases on the way: one entry per actor incarnation
+    (``nano-0``, ``nano-0.r1``); the others' are their last incarnation's."""
     out: dict[str, Any] = {}
     for a in actors:
         name = a["actor_id"] + (f".r{a['restart']}" if a.get("restart") else "")
         out[name] = a.get("startup")
     out["learner"] = (learner or {}).get("startup")
     out["budget"] = (budget or {}).get("startup")
+    out["evaluator"] = (evaluator or {}).get("startup")
     return {k: v for k, v in out.items() if v is not None}
 
 

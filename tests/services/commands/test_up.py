@@ -155,10 +155,10 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
     assert summary["transitions_lost"] == 0
     # start-up per process: the phases in the order they happen, ending at the first step or at serving
     startup = summary["startup_s"]
-    assert {"budget", "learner", "host-0", "orin-0"} <= set(startup)
+    assert set(startup) == {"budget", "learner", "evaluator", "host-0", "orin-0"}
     for name, entry in startup.items():
         phases = entry["phases_s"]
-        last = "serving" if name in ("budget", "learner") else "first_step"
+        last = "serving" if name in ("budget", "learner", "evaluator") else "first_step"
         assert list(phases)[0] == "imported" and list(phases)[-1] == last, (name, phases)
         assert list(phases.values()) == sorted(phases.values()) and entry["ready_s"] == phases[last]
     # evaluation during training: versions evaluated on held-out goals, the best kept beside the last
