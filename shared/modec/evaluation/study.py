@@ -163,6 +163,7 @@ def analyse(runs: Sequence[RunRows], reps: int = BOOTSTRAP_REPS) -> dict[str, An
                 entry["constrained"]["retained"] = _estimate(ratio_over_runs(pooled, reference, reps))
         report["policies"][policy] = entry
     report["improvement"] = improvement(scores, constrained, reps) if MODEC in scores else {}
+    report["improvement_misses"] = misses_improvement(by_policy, constrained, reps) if MODEC in scores else {}
     report["claims"] = claims(report)
     return report
 
@@ -185,6 +186,26 @@ def improvement(
     return result
 
 
+def misses_improvement(
+    by_policy: Mapping[str, Sequence[RunRows]], constrained: Sequence[str], reps: int = BOOTSTRAP_REPS
+) -> dict[str, Any]:
+    """P(a MoDeC run meets more of the feasible steps than a baseline's run), over the constrained
+    cells: each run scored per cell by 1 - its miss rate of the feasible steps (the cells take the
+    place of rliable's tasks). Success alone cannot tell where a held action still solves the task."""
+    if not constrained:
+        return {}
+
+    def met(runs: Sequence[RunRows]) -> np.ndarray:
+        return np.array([[1.0 - float(r.by_cell[c]["miss_rate_feasible"]) for c in constrained] for r in runs])
+
+    ours = met(by_policy[MODEC])
+    return {
+        baseline: {"constrained": _estimate(improvement_probability(ours, met(runs), reps))}
+        for baseline, runs in by_policy.items()
+        if baseline != MODEC
+    }
+
+
 def claims(report: Mapping[str, Any]) -> list[dict[str, Any]]:
     """One line per claim of the seed this study can test, each with its interval and verdict."""
     lines: list[dict[str, Any]] = []
@@ -199,6 +220,19 @@ def claims(report: Mapping[str, Any]) -> list[dict[str, Any]]:
                     "constrained cells)",
                     "figure": "probability of improvement",
                     **e,
+                    "verdict": _verdict(estimate, 0.5),
+                }
+            )
+        met = report.get("improvement_misses", {}).get(baseline, {}).get("constrained")
+        if met is not None:
+            estimate = Estimate(met["value"], met["lo"], met["hi"], met["runs"])
+            lines.append(
+                {
+                    "key": f"modec-misses<{baseline}",
+                    "claim": f"MoDeC misses fewer of the feasible steps than {baseline} under constraints "
+                    f"(P(MoDeC meets more) > 0.5 over the constrained cells)",
+                    "figure": "probability of improvement of 1 - feasible miss rate",
+                    **met,
                     "verdict": _verdict(estimate, 0.5),
                 }
             )

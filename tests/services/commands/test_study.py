@@ -61,7 +61,11 @@ def test_a_study_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path) -> No
         free = entry["cells"]["orin@fixed:1000"]["mean"]["value"]  # nothing to retain of no success at all
         assert ("retained" in cell) == (free > 0)
     assert set(report["improvement"]) == {"static"}
-    assert [c["key"] for c in report["claims"]] == ["modec>static", "a12-share@fixed:8"]  # no DS-Net here
+    assert [c["key"] for c in report["claims"]] == [  # no DS-Net here
+        "modec>static",
+        "modec-misses<static",
+        "a12-share@fixed:8",
+    ]
     for seed in (0, 1):  # every run trained with the study's modec up options, its own policy and seed
         settings = json.loads((out / "runs" / f"modec-s{seed}" / "settings.json").read_text())["settings"]
         assert (settings["policy"], settings["seed"], settings["learning"], settings["steps"]) == (

@@ -115,6 +115,36 @@ def test_a_study_report_of_known_runs(tmp_path: Path) -> None:
     assert all(p.stat().st_size > 10_000 for p in written)
 
 
+def test_misses_decide_where_success_cannot() -> None:
+    def runs(policy: str, misses: list[float]) -> list[RunRows]:
+        return [
+            RunRows(
+                policy,
+                seed,
+                [
+                    _row("orin", "orin-10-2", {t: 1.0 for t in TASKS}, miss=m),
+                    _row("orin", "orin-12-2", {t: 1.0 for t in TASKS}, miss=m / 2),
+                    _row("orin", "fixed:1000", {t: 1.0 for t in TASKS}),
+                ],
+            )
+            for seed, m in enumerate(misses)
+        ]
+
+    # every run succeeds everywhere; MoDeC's runs miss 1 to 2% of the feasible steps, static's 8 to 13%
+    report = analyse(runs("modec", [0.01, 0.02, 0.015]) + runs("static", [0.12, 0.08, 0.13]), REPS)
+    verdicts = {line["key"]: line["verdict"] for line in report["claims"]}
+    assert verdicts["modec>static"] == "undecided"  # success: a tie in every cell
+    met = report["improvement_misses"]["static"]["constrained"]
+    assert (met["value"], met["lo"], met["hi"], met["runs"]) == (1.0, 1.0, 1.0, 3)
+    assert verdicts["modec-misses<static"] == "agrees"
+    # interleaved: of the 9 pairs of runs MoDeC's misses fewer in 4 (0.05 < 0.06, 0.07; 0.03 < 0.06, 0.07)
+    mixed = analyse(runs("modec", [0.05, 0.03, 0.10]) + runs("static", [0.06, 0.07, 0.02]), REPS)
+    assert mixed["improvement_misses"]["static"]["constrained"]["value"] == pytest.approx(4 / 9, abs=1e-3)
+    assert {line["key"]: line["verdict"] for line in mixed["claims"]}["modec-misses<static"] == "undecided"
+    worse = analyse(runs("modec", [0.2, 0.25, 0.3]) + runs("static", [0.01, 0.02, 0.03]), REPS)
+    assert {line["key"]: line["verdict"] for line in worse["claims"]}["modec-misses<static"] == "disagrees"
+
+
 def test_a_worse_modec_disagrees_and_cells_must_be_shared() -> None:
     report = analyse(_runs("modec", 0.3, 1.0) + _runs("drnet", 0.8, 1.0), REPS)
     (line,) = [c for c in report["claims"] if c["key"] == "modec>drnet"]
