@@ -140,6 +140,9 @@ def analyse(runs: Sequence[RunRows], reps: int = BOOTSTRAP_REPS) -> dict[str, An
                 "iqm": _estimate(iqm_over_runs(matrix, reps)),
                 "miss_rate": float(np.mean([row["miss_rate"] for row in rows])),
                 "miss_rate_feasible": float(np.mean([row["miss_rate_feasible"] for row in rows])),
+                "miss_feasible": _estimate(
+                    mean_over_runs(np.array([[row["miss_rate_feasible"]] for row in rows], dtype=float), reps)
+                ),
                 "executed_fraction": float(np.mean([row["executed_fraction"] for row in rows])),
                 "latency_p50_ms": float(np.mean([row["latency_ms"]["p50"] for row in rows])),
                 "latency_p95_ms": float(np.mean([row["latency_ms"]["p95"] for row in rows])),
@@ -349,20 +352,25 @@ def markdown(report: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
 
 
 def plots(report: Mapping[str, Any], out: Path) -> list[Path]:
-    """study_success_<device>.png and study_retained_<device>.png (a line per policy with its
-    interval band, against the constraint) and study_tasks.png (policy x task heatmap over the
-    constrained cells)."""
+    """study_success_<device>.png, study_retained_<device>.png and study_misses_<device>.png (a
+    line per policy with its interval band, against the constraint; misses of the feasible steps)
+    and study_tasks.png (policy x task heatmap over the constrained cells)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     written = []
     policies = list(report["policies"])
     devices = list(dict.fromkeys(c.partition("@")[0] for c in report["cells"]))
     for device in devices:
         cells = [c for c in report["cells"] if c.partition("@")[0] == device]
-        for metric, label, name in (("mean", "success", "success"), ("retained", "retained success", "retained")):
+        for metric, label, name in (
+            ("mean", "success", "success"),
+            ("retained", "retained success", "retained"),
+            ("miss_feasible", "misses of the feasible steps", "misses"),
+        ):
             shown = [c for c in cells if all(metric in report["policies"][p]["cells"][c] for p in policies)]
             if not shown:
                 continue
@@ -373,7 +381,17 @@ def plots(report: Mapping[str, Any], out: Path) -> list[Path]:
                 runs = len(report["policies"][p]["seeds"])
                 ax.plot(xs, [v["value"] for v in values], marker="o", label=f"{p} ({runs} runs)")
                 ax.fill_between(xs, [v["lo"] for v in values], [v["hi"] for v in values], alpha=0.2)
-            ax.set_ylim(-0.02, 1.05 if metric == "mean" else max(1.05, ax.get_ylim()[1]))
+            if metric == "miss_feasible":  # a few percent: the axis from 0 to a little above the highest
+                ax.set_ylim(
+                    0,
+                    max(
+                        0.05,
+                        1.15 * max(report["policies"][p]["cells"][c][metric]["hi"] for p in policies for c in shown),
+                    ),
+                )
+                ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+            else:
+                ax.set_ylim(-0.02, 1.05 if metric == "mean" else max(1.05, ax.get_ylim()[1]))
             specs = [c.partition("@")[2] for c in shown]
             title, path = f"{device}: {label} against the constraint", out / f"study_{name}_{device}.png"
             written.append(save_against_constraint(fig, ax, specs, f"{label} (95% CI over runs)", title, path))

@@ -77,7 +77,8 @@ def test_a_study_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path) -> No
     text = (out / "study.md").read_text()
     assert "## The seed's claims" in text and "| orin@fixed:8 |" in text
     retained = all("retained" in report["policies"][p]["cells"]["orin@fixed:8"] for p in ("static", "modec"))
-    pngs = {"study_success_orin.png", "study_tasks.png"} | ({"study_retained_orin.png"} if retained else set())
+    pngs = {"study_success_orin.png", "study_misses_orin.png", "study_tasks.png"}
+    pngs |= {"study_retained_orin.png"} if retained else set()
     assert {p.name for p in out.glob("*.png")} == pngs
 
 

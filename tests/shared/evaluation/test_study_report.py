@@ -94,6 +94,8 @@ def test_a_study_report_of_known_runs(tmp_path: Path) -> None:
     assert modec["cells"]["orin@fixed:10"]["mean"]["value"] == pytest.approx(0.9, abs=1e-3)
     assert modec["cells"]["orin@fixed:10"]["retained"]["value"] == pytest.approx(0.9, abs=1e-3)
     assert modec["cells"]["orin@fixed:10"]["miss_rate"] == pytest.approx(0.02)
+    misses = modec["cells"]["orin@fixed:10"]["miss_feasible"]  # the same in every run: so is every resample
+    assert (misses["value"], misses["lo"], misses["hi"], misses["runs"]) == pytest.approx((0.02, 0.02, 0.02, 4))
     assert modec["cells"]["orin@fixed:10"]["component_share"]["selection"] == pytest.approx(0.2)
     assert "retained" not in modec["cells"][UNCONSTRAINED]
     static = report["policies"]["static"]["constrained"]
@@ -111,7 +113,12 @@ def test_a_study_report_of_known_runs(tmp_path: Path) -> None:
     text = markdown(report, {"seeds": 4, "goals": 10})
     assert "| orin@fixed:10 | 90.0% [" in text and "**agrees**" in text and "**undecided**" in text
     written = plots(report, tmp_path)
-    assert {p.name for p in written} == {"study_success_orin.png", "study_retained_orin.png", "study_tasks.png"}
+    assert {p.name for p in written} == {
+        "study_success_orin.png",
+        "study_retained_orin.png",
+        "study_misses_orin.png",
+        "study_tasks.png",
+    }
     assert all(p.stat().st_size > 10_000 for p in written)
 
 
