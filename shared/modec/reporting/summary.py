@@ -13,9 +13,7 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     """Merge the per-process parts under ``folder/parts`` into one summary."""
     parts = folder / "parts"
     actors = [json.loads(p.read_text()) for p in sorted(parts.glob("actor-*.json"))]
-    learner_path, budget_path = parts / "learner-main.json", parts / "budget-main.json"
-    learner = json.loads(learner_path.read_text()) if learner_path.exists() else None
-    budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
+    learner, budget, evaluator = (_part(parts / f"{name}-main.json") for name in ("learner", "budget", "evaluator"))
     summary: dict[str, Any] = {
         "run_id": run_id,
         "actors": actors,
@@ -32,11 +30,14 @@ def collect(folder: Path, run_id: str, extra: dict[str, Any] | None = None) -> d
     # what actors that ended by themselves never got acknowledged (a killed one's outbox died with it,
     # and what of it the learner lacks is in transitions_lost)
     summary["transitions_unacked"] = sum(a.get("transitions_unacked", 0) for a in actors if not a.get("running"))
-    evaluator_path = parts / "evaluator-main.json"
-    evaluator = json.loads(evaluator_path.read_text()) if evaluator_path.exists() else None
     summary["startup_s"] = startup_times(actors, learner, budget, evaluator)
     summary.update(extra or {})
     return summary
+
+
+def _part(path: Path) -> dict[str, Any] | None:
+    """A service's summary part, or None where it wrote none."""
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def startup_times(
