@@ -53,6 +53,41 @@ def test_selectors_give_a_feasible_mask_for_every_budget() -> None:
         assert feasible(ims.greedy(obs, torch.full((32,), k)), torch.full((32,), k))
 
 
+def test_pi_ims_heads_in_two_parts_equal_the_heads_on_whole_inputs() -> None:
+    """heads() runs the extractor and the first layer's feature part once per observation; each
+    decision's output is the head's on its whole input, and so are the gradients."""
+    torch.manual_seed(4)
+    ims = IterativeSelector(ENV, NET)
+    obs = observations(6)
+    rows = torch.tensor([0, 0, 1, 3, 3, 3, 5, 2])
+    picked = torch.rand(len(rows), L * M) < 0.3
+    k, left = torch.randint(L, L * M + 1, (len(rows),)), torch.randint(1, L, (len(rows),))
+    split = ims.heads(ims.observe(ims.extractor(obs)), rows, picked, k, left)
+    whole = ims.inputs(obs[rows], picked, k, left)
+    for name in ("actor", "q1", "q2"):
+        assert torch.allclose(split[name], getattr(ims, name)(whole), atol=1e-6), name
+    grads = []
+    for outputs in (split["q1"], ims.q1(whole)):
+        ims.zero_grad()
+        outputs.square().sum().backward(retain_graph=True)
+        grads.append([p.grad.clone() for p in [*ims.extractor.parameters(), *ims.q1.parameters()]])
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(*grads, strict=True))
+    with pytest.raises(ValueError, match="actor, q1 and q2"):
+        ims.observe(ims.extractor(obs), ("q3",))
+    # greedy computes only the rows still picking: the same masks as every row through every step
+    ks = torch.tensor([L, 7, L * M, 9, 12, L])
+    features = ims.extractor(obs)
+    naive = torch.zeros(len(obs), L * M, dtype=torch.bool)
+    with torch.no_grad():
+        for step in range(int(ks.max())):
+            logits = ims.actor(torch.cat([features, ims._decision(naive, ks, ks - step)], 1))
+            choice = torch.nn.functional.one_hot(
+                logits.masked_fill(~ims.allowed(naive, ks - step), -torch.inf).argmax(-1), L * M
+            ).bool()
+            naive |= choice & (step < ks)[:, None]
+    assert torch.equal(ims.greedy(obs, ks), naive) and feasible(naive, ks)
+
+
 def test_distilled_pi_ms_agrees_with_pi_ims_and_beats_every_constant_mask() -> None:
     torch.manual_seed(3)
     learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), ModecConfig(distill_lr=3e-3), seed=3)

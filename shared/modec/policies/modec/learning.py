@@ -218,10 +218,9 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         before = position[rows] < steps[:, None]
         return rows, before, actions, k[rows], k[rows] - steps
 
-    def _soft_value(self, net: IterativeSelector, x: Tensor, allowed: Tensor) -> Tensor:
-        logits = net.actor(x).masked_fill(~allowed, -torch.inf)
-        log_pi = torch.log_softmax(logits, -1)
-        q = torch.minimum(net.q1(x), net.q2(x))
+    def _soft_value(self, logits: Tensor, q1: Tensor, q2: Tensor, allowed: Tensor) -> Tensor:
+        log_pi = torch.log_softmax(logits.masked_fill(~allowed, -torch.inf), -1)
+        q = torch.minimum(q1, q2)
         pi = log_pi.exp()
         return (
             (pi * (q - self.modec.selector_alpha * log_pi.masked_fill(~allowed, 0.0)))
@@ -230,36 +229,39 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         )
 
     def _selector_update(self, minibatch: dict[str, Tensor]) -> dict[str, float]:
+        """pi_ims's soft Q-learning step on each row's mask unrolled into one decision per pick
+        (the extractor and the heads' feature part run once per observation, not per decision)."""
         obs, mask = minibatch["obs"], minibatch["module_mask"].reshape(minibatch["obs"].shape[0], -1)
         r_ims = minibatch["reward"] - self.modec.miss_penalty * minibatch["deadline_miss"].float()
         rows, before, actions, k, left = self._episodes(mask)
         n = before.shape[1]
-        x = self.ims.inputs(obs[rows], before, k, left)
+        features = self.ims.extractor(obs)
         with torch.no_grad():
             after = before | F.one_hot(actions, n).bool()
             last = left == 1
-            x_next = self.ims_target.inputs(obs[rows], after, k, left - 1)
+            nxt = self.ims_target.heads(self.ims_target.observe(self.ims_target.extractor(obs)), rows, after, k, left - 1)
             allowed_next = self.ims_target.allowed(after, left - 1) | last[:, None]  # keep a valid row
-            value_next = self._soft_value(self.ims_target, x_next, allowed_next)
+            value_next = self._soft_value(nxt["actor"], nxt["q1"], nxt["q2"], allowed_next)
             target = torch.where(last, r_ims[rows], value_next)
-        q1, q2 = (
-            self.ims.q1(x).gather(1, actions[:, None]).squeeze(1),
-            self.ims.q2(x).gather(1, actions[:, None]).squeeze(1),
-        )
+        q = self.ims.heads(self.ims.observe(features, ("q1", "q2")), rows, before, k, left)
+        q1, q2 = (q[name].gather(1, actions[:, None]).squeeze(1) for name in ("q1", "q2"))
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.ims_critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.ims_critic_opt.step()
 
         allowed = self.ims.allowed(before, left)
-        x = x.detach()
-        logits = self.ims.actor(x).masked_fill(~allowed, -torch.inf)
-        log_pi = torch.log_softmax(logits, -1)
+        features = features.detach()  # the actor's loss does not train the extractor
+        logits = self.ims.heads(self.ims.observe(features, ("actor",)), rows, before, k, left)["actor"]
+        log_pi = torch.log_softmax(logits.masked_fill(~allowed, -torch.inf), -1)
         pi = log_pi.exp()
         with torch.no_grad():
-            q = torch.minimum(self.ims.q1(x), self.ims.q2(x))
+            q = self.ims.heads(self.ims.observe(features, ("q1", "q2")), rows, before, k, left)
+            q_min = torch.minimum(q["q1"], q["q2"])
         safe_log_pi = log_pi.masked_fill(~allowed, 0.0)
-        actor_loss = (pi * (self.modec.selector_alpha * safe_log_pi - q.masked_fill(~allowed, 0.0))).sum(-1).mean()
+        actor_loss = (
+            (pi * (self.modec.selector_alpha * safe_log_pi - q_min.masked_fill(~allowed, 0.0))).sum(-1).mean()
+        )
         self.ims_actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.ims_actor_opt.step()

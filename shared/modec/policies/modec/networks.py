@@ -95,7 +95,15 @@ class ModuleSelector(nn.Module):
 
 
 class IterativeSelector(nn.Module):
-    """pi_ims: the next module to pick. Inputs: obs, the picked mask (B, L*M), budget k and picks left."""
+    """pi_ims: the next module to pick. Inputs: obs, the picked mask (B, L*M), budget k and picks left.
+
+    A decision's input is ``[extractor(obs), picked, k / n, left / n]`` into each head's first fc
+    layer. A minibatch unrolls every observation into one decision per pick (about ten rows per
+    observation), so :meth:`heads` runs the extractor and the first layer's feature part once per
+    observation and gathers them per decision: the same function, a third less work.
+    """
+
+    FEATURES = 128  # the extractor's width: the first FEATURES inputs of each head's first layer
 
     def __init__(self, env, config: ModularNetConfig, hidden: int = 256) -> None:
         super().__init__()
@@ -105,16 +113,48 @@ class IterativeSelector(nn.Module):
 
         def head() -> nn.Sequential:
             return nn.Sequential(
-                nn.Linear(128 + n + 2, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, n)
+                nn.Linear(self.FEATURES + n + 2, hidden),
+                nn.SiLU(),
+                nn.Linear(hidden, hidden),
+                nn.SiLU(),
+                nn.Linear(hidden, n),
             )
 
         self.actor, self.q1, self.q2 = head(), head(), head()
 
     def inputs(self, obs: Tensor, picked: Tensor, k: Tensor, left: Tensor) -> Tensor:
+        """The heads' whole input, one row per decision (what :meth:`heads` computes in two parts)."""
+        return torch.cat([self.extractor(obs), self._decision(picked, k, left)], 1)
+
+    def _decision(self, picked: Tensor, k: Tensor, left: Tensor) -> Tensor:
         n = self.config.layers * self.config.modules
-        return torch.cat(
-            [self.extractor(obs), picked.float(), (k.float() / n)[:, None], (left.float() / n)[:, None]], 1
-        )
+        return torch.cat([picked.float(), (k.float() / n)[:, None], (left.float() / n)[:, None]], 1)
+
+    def observe(self, features: Tensor, names: tuple[str, ...] = ("actor", "q1", "q2")) -> dict[str, Tensor]:
+        """The part of each named head's first layer that reads ``features`` (``extractor(obs)``,
+        one row per observation): computed once, whatever the number of decisions on it."""
+        return {name: F.linear(features, self._head(name)[0].weight[:, : self.FEATURES]) for name in names}
+
+    def heads(
+        self, observed: dict[str, Tensor], rows: Tensor, picked: Tensor, k: Tensor, left: Tensor
+    ) -> dict[str, Tensor]:
+        """Each head of ``observed`` (from :meth:`observe`) for decision ``i`` on observation
+        ``rows[i]``: ``head(inputs(obs[rows], picked, k, left))``, computed in two parts."""
+        decision = self._decision(picked, k, left)
+        outputs = {}
+        for name, own in observed.items():
+            head = self._head(name)
+            first = cast(nn.Linear, head[0])
+            hidden = own[rows] + F.linear(decision, first.weight[:, self.FEATURES :], first.bias)
+            for layer in list(head)[1:]:
+                hidden = layer(hidden)
+            outputs[name] = hidden
+        return outputs
+
+    def _head(self, name: str) -> nn.Sequential:
+        if name not in ("actor", "q1", "q2"):
+            raise ValueError(f"pi_ims has the heads actor, q1 and q2, not {name!r}")
+        return cast(nn.Sequential, getattr(self, name))
 
     def allowed(self, picked: Tensor, left: Tensor) -> Tensor:
         """Modules that may come next: unpicked ones, and only in uncovered layers when the picks
@@ -128,17 +168,17 @@ class IterativeSelector(nn.Module):
 
     @torch.no_grad()
     def greedy(self, obs: Tensor, k: Tensor) -> Tensor:
-        """Its deterministic masks: picks the most probable allowed module until k are picked."""
+        """Its deterministic masks: picks the most probable allowed module until k are picked
+        (each step computes only the rows whose budget is not yet spent)."""
         n = self.config.layers * self.config.modules
         picked = torch.zeros(obs.shape[0], n, dtype=torch.bool)
-        features = self.extractor(obs)
+        observed = self.observe(self.extractor(obs), ("actor",))
         for step in range(int(k.max())):
-            active = step < k
-            left = k - step
-            x = torch.cat([features, picked.float(), (k.float() / n)[:, None], (left.float() / n)[:, None]], 1)
-            logits = self.actor(x).masked_fill(~self.allowed(picked, left), -torch.inf)
-            choice = F.one_hot(logits.argmax(-1), n).bool()
-            picked |= choice & active[:, None]
+            rows = (step < k).nonzero().squeeze(1)
+            left = k[rows] - step
+            logits = self.heads(observed, rows, picked[rows], k[rows], left)["actor"]
+            logits = logits.masked_fill(~self.allowed(picked[rows], left), -torch.inf)
+            picked[rows] |= F.one_hot(logits.argmax(-1), n).bool()
         return picked
 
 
