@@ -52,7 +52,7 @@ class ImitationConfig(BaseModel):
     beta_final: float = Field(default=0.0, ge=0, le=1, description="dagger: the share once decayed")
     beta_decay_steps: int = Field(default=1_000, ge=0, description="dagger: an actor's env steps to decay beta over")
     ratio: float = Field(default=0.25, gt=0, description="dagger: regression updates per env step received")
-    batch_size: int = Field(default=256, ge=1, description="dagger: minibatch of each regression update")
+    batch_size: int = Field(default=128, ge=1, description="dagger: minibatch of each regression update")
     lr: float = Field(default=1e-3, gt=0, description="dagger: Adam learning rate of the acting network at first")
     lr_final: float | None = Field(
         default=None, gt=0, description="dagger: the learning rate once decayed (null: lr, no decay)"

@@ -314,5 +314,5 @@ def test_the_default_run_learns_from_the_experts_on_normalised_inputs(tmp_path: 
     # 500 steps (uncut, a 400-step run would end none)
     assert actor["episodes"] >= 2
     learner = summary["learner"]
-    assert learner["schedules"]["sac"]["batch_size"] == 256  # --imitation.batch-size: the regression's
+    assert learner["schedules"]["sac"]["batch_size"] == 128  # --imitation.batch-size: the regression's
     assert learner["updates"] >= 0.25 * (steps - 100) * 0.9  # --imitation.ratio 0.25 once 100 rows are in

@@ -239,7 +239,9 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         with torch.no_grad():
             after = before | F.one_hot(actions, n).bool()
             last = left == 1
-            nxt = self.ims_target.heads(self.ims_target.observe(self.ims_target.extractor(obs)), rows, after, k, left - 1)
+            nxt = self.ims_target.heads(
+                self.ims_target.observe(self.ims_target.extractor(obs)), rows, after, k, left - 1
+            )
             allowed_next = self.ims_target.allowed(after, left - 1) | last[:, None]  # keep a valid row
             value_next = self._soft_value(nxt["actor"], nxt["q1"], nxt["q2"], allowed_next)
             target = torch.where(last, r_ims[rows], value_next)
@@ -259,9 +261,7 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
             q = self.ims.heads(self.ims.observe(features, ("q1", "q2")), rows, before, k, left)
             q_min = torch.minimum(q["q1"], q["q2"])
         safe_log_pi = log_pi.masked_fill(~allowed, 0.0)
-        actor_loss = (
-            (pi * (self.modec.selector_alpha * safe_log_pi - q_min.masked_fill(~allowed, 0.0))).sum(-1).mean()
-        )
+        actor_loss = (pi * (self.modec.selector_alpha * safe_log_pi - q_min.masked_fill(~allowed, 0.0))).sum(-1).mean()
         self.ims_actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.ims_actor_opt.step()
