@@ -133,7 +133,7 @@ class IterativeSelector(nn.Module):
     def observe(self, features: Tensor, names: tuple[str, ...] = ("actor", "q1", "q2")) -> dict[str, Tensor]:
         """The part of each named head's first layer that reads ``features`` (``extractor(obs)``,
         one row per observation): computed once, whatever the number of decisions on it."""
-        return {name: F.linear(features, self._head(name)[0].weight[:, : self.FEATURES]) for name in names}
+        return {name: F.linear(features, self._first(name).weight[:, : self.FEATURES]) for name in names}
 
     def heads(
         self, observed: dict[str, Tensor], rows: Tensor, picked: Tensor, k: Tensor, left: Tensor
@@ -143,10 +143,9 @@ class IterativeSelector(nn.Module):
         decision = self._decision(picked, k, left)
         outputs = {}
         for name, own in observed.items():
-            head = self._head(name)
-            first = cast(nn.Linear, head[0])
+            first = self._first(name)
             hidden = own[rows] + F.linear(decision, first.weight[:, self.FEATURES :], first.bias)
-            for layer in list(head)[1:]:
+            for layer in list(self._head(name))[1:]:
                 hidden = layer(hidden)
             outputs[name] = hidden
         return outputs
@@ -155,6 +154,9 @@ class IterativeSelector(nn.Module):
         if name not in ("actor", "q1", "q2"):
             raise ValueError(f"pi_ims has the heads actor, q1 and q2, not {name!r}")
         return cast(nn.Sequential, getattr(self, name))
+
+    def _first(self, name: str) -> nn.Linear:
+        return cast(nn.Linear, self._head(name)[0])
 
     def allowed(self, picked: Tensor, left: Tensor) -> Tensor:
         """Modules that may come next: unpicked ones, and only in uncovered layers when the picks
