@@ -63,7 +63,7 @@ def test_pi_ims_heads_in_two_parts_equal_the_heads_on_whole_inputs() -> None:
     picked = torch.rand(len(rows), L * M) < 0.3
     k, left = torch.randint(L, L * M + 1, (len(rows),)), torch.randint(1, L, (len(rows),))
     split = ims.heads(ims.observe(ims.extractor(obs)), rows, picked, k, left)
-    whole = ims.inputs(obs[rows], picked, k, left)
+    whole = torch.cat([ims.extractor(obs[rows]), ims._decision(picked, k, left)], 1)
     for name in ("actor", "q1", "q2"):
         assert torch.allclose(split[name], getattr(ims, name)(whole), atol=1e-6), name
     grads = []

@@ -122,10 +122,6 @@ class IterativeSelector(nn.Module):
 
         self.actor, self.q1, self.q2 = head(), head(), head()
 
-    def inputs(self, obs: Tensor, picked: Tensor, k: Tensor, left: Tensor) -> Tensor:
-        """The heads' whole input, one row per decision (what :meth:`heads` computes in two parts)."""
-        return torch.cat([self.extractor(obs), self._decision(picked, k, left)], 1)
-
     def _decision(self, picked: Tensor, k: Tensor, left: Tensor) -> Tensor:
         n = self.config.layers * self.config.modules
         return torch.cat([picked.float(), (k.float() / n)[:, None], (left.float() / n)[:, None]], 1)
@@ -139,15 +135,13 @@ class IterativeSelector(nn.Module):
         self, observed: dict[str, Tensor], rows: Tensor, picked: Tensor, k: Tensor, left: Tensor
     ) -> dict[str, Tensor]:
         """Each head of ``observed`` (from :meth:`observe`) for decision ``i`` on observation
-        ``rows[i]``: ``head(inputs(obs[rows], picked, k, left))``, computed in two parts."""
+        ``rows[i]``: ``head(cat(extractor(obs)[rows], picked, k / n, left / n))``, computed in two parts."""
         decision = self._decision(picked, k, left)
         outputs = {}
         for name, own in observed.items():
             first = self._first(name)
             hidden = own[rows] + F.linear(decision, first.weight[:, self.FEATURES :], first.bias)
-            for layer in list(self._head(name))[1:]:
-                hidden = layer(hidden)
-            outputs[name] = hidden
+            outputs[name] = self._head(name)[1:](hidden)
         return outputs
 
     def _head(self, name: str) -> nn.Sequential:
@@ -177,9 +171,9 @@ class IterativeSelector(nn.Module):
         observed = self.observe(self.extractor(obs), ("actor",))
         for step in range(int(k.max())):
             rows = (step < k).nonzero().squeeze(1)
-            left = k[rows] - step
-            logits = self.heads(observed, rows, picked[rows], k[rows], left)["actor"]
-            logits = logits.masked_fill(~self.allowed(picked[rows], left), -torch.inf)
+            left, before = k[rows] - step, picked[rows]
+            logits = self.heads(observed, rows, before, k[rows], left)["actor"]
+            logits = logits.masked_fill(~self.allowed(before, left), -torch.inf)
             picked[rows] |= F.one_hot(logits.argmax(-1), n).bool()
         return picked
 
