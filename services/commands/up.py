@@ -144,7 +144,14 @@ class UpSettings(
     max_restarts: int = Field(
         default=5,
         ge=0,
-        description="restarts allowed per process (back-off 0.5 s doubling to 10 s); then the run fails",
+        description="restarts allowed per process (after --restart-backoff-s, doubling to 10 s); then the run fails",
+    )
+    restart_backoff_s: float = Field(
+        default=0.5,
+        gt=0,
+        le=600,
+        description="wait before a process's first restart; each further restart of it waits twice as long, "
+        "at most 10 s (or this, if longer)",
     )
     fork_server: bool = Field(
         default=True,
@@ -389,7 +396,7 @@ class Fleet:
             if self.restarts[name] >= self.s.max_restarts:
                 return child
             self.restarts[name] += 1
-            delay = backoff_s(self.restarts[name])
+            delay = backoff_s(self.restarts[name], self.s.restart_backoff_s, max(10.0, self.s.restart_backoff_s))
             self.pending[name] = now + delay
             print(
                 f"\nmodec up: {name} exited with code {code}; restart {self.restarts[name]} of "

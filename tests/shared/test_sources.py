@@ -77,6 +77,9 @@ def test_bad_values_name_the_setting_and_where_it_came_from(tmp_path: Path) -> N
     assert info.value.problems[0][0] == "steps" and info.value.problems[0][2] == "env:MODEC_UP_STEPS"
     with pytest.raises(ConfigError, match=r"sac.batch_size = 0: must be >= 1 \(from config:"):
         load(UpSettings, ["--config", str(write(tmp_path, "[sac]\nbatch-size = 0\n"))], environ={})
+    with pytest.raises(BadSettings) as info:
+        load(UpSettings, ["--restart-backoff-s", "0"], environ={})
+    assert info.value.problems[0][0] == "restart_backoff_s"
     with pytest.raises(ConfigError, match="unknown setting 'stepz'"):
         load(UpSettings, ["--config", str(write(tmp_path, "stepz = 1\n"))], environ={})
     with pytest.raises(ConfigError, match="no such file"):

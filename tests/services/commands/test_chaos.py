@@ -59,17 +59,22 @@ def check_nothing_lost(summary: dict) -> None:
     assert learner["replay_log"]["audited_rows"] == learner["transitions_received"]
 
 
-def check_served_again(summary: dict) -> None:
+def check_served_again(summary: dict, backoff_s: float = 0.5) -> None:
     """Every process killed came back: a restart of it served (its liveliness token was seen),
     after the back-off of its first restart. How long that takes is the machine's speed; a process
     that never came back would leave the run unfinished."""
     for event in summary["chaos"]:
-        assert event["killed"] and event.get("recovered_after_s", 0.0) >= 0.5, summary["chaos"]
+        assert event["killed"] and event.get("recovered_after_s", 0.0) >= backoff_s, summary["chaos"]
 
 
 # points of the run, not seconds (on a slow machine the actors may not step 10 s in): xavier-0 600 of
 # its steps in, the learner and the budget service at 1800 and 2400 of the fleet's 6000
 KILLS = ["kill:xavier-0@600steps", "kill:learner@1800steps", "kill:budget@2400steps"]
+# the learner stays down longer than the actors' --actor.learner-timeout-s 2: they notice, step on
+# offline and hold what it did not acknowledge. With the default 0.5 s a forked learner can serve
+# again before an actor that was waiting for credits noticed, with nothing of it unacknowledged:
+# then it rightly resends nothing, and the resend would go untested.
+BACKOFF_S = 3.0
 
 
 def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_path: Path) -> None:
@@ -84,6 +89,8 @@ def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_p
         ",".join(KILLS),
         "--sac.buffer-size",
         "10000",  # every transition stays in the replay (tiny's 5000 would overwrite some)
+        "--restart-backoff-s",
+        str(BACKOFF_S),
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert summary["status"] == "finished"
@@ -91,7 +98,7 @@ def test_killed_actor_learner_and_budget_are_restarted_and_nothing_is_lost(tmp_p
     assert [e["event"] for e in summary["chaos"]] == KILLS
     # each when due: the fleet's steps (up's count when it killed) at least the event's
     assert all(e["env_steps"] >= at for e, at in zip(summary["chaos"], (600, 1800, 2400), strict=True))
-    check_served_again(summary)
+    check_served_again(summary, BACKOFF_S)
     check_nothing_lost(summary)
     # the killed actor's first process (600 steps in: its part is rewritten every 2 s) stays in the
     # summary beside its second, and what it sent before the kill is in the learner
