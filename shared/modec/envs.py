@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from modec import global_rng
 from modec.errors import ConfigError, ModecError
 
 __all__ = [
@@ -365,7 +366,6 @@ class MultiTaskEnv:
         self.action_dim = ACTION_DIM
         self._envs: dict[int, Any] = {}
         self._experts: dict[int, Any] = {}
-        self._build_lock = threading.Lock()  # one build at a time (build_all's thread, or an episode's)
         self._builder: threading.Thread | None = None
         self._waiting = 0  # episodes waiting for a build (the builder yields to them)
         self.aim_fingertips = aim_fingertips  # False: Meta-World's experts as they are (the hand to the goal)
@@ -392,8 +392,9 @@ class MultiTaskEnv:
 
         ``background``: on a thread of its own, in episode order, while this env is used (a
         process takes its first step after one task's build, not ten; MuJoCo releases the GIL
-        while it simulates). Builds never run two at a time (Meta-World seeds NumPy's global
-        generator while it samples goals), so the envs are the same either way; an episode whose
+        while it simulates). Builds never run two at a time in the process, this env's or
+        another's (Meta-World seeds NumPy's global generator while it samples goals: see
+        :mod:`modec.global_rng`), so the envs are the same either way; an episode whose
         task is not built yet builds it, or waits for the thread that is building it. Pixels
         build here and now whatever ``background`` says (their GL context belongs to a thread).
         """
@@ -410,7 +411,7 @@ class MultiTaskEnv:
                     time.sleep(0.01)
                 if self._closed:
                     return
-                with self._build_lock:
+                with global_rng.LOCK:  # one build at a time in the process
                     self._build(task_id)
 
         self._builder = threading.Thread(target=build, name="env-builder", daemon=True)
@@ -422,7 +423,7 @@ class MultiTaskEnv:
             return env
         self._waiting += 1  # only this thread counts; build_all's thread lets it go first
         try:
-            with self._build_lock:  # after the build in hand, if the builder has one
+            with global_rng.LOCK:  # after the build in hand, if a builder has one
                 return self._build(task_id)
         finally:
             self._waiting -= 1

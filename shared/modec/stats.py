@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from modec import global_rng
+
 CONFIDENCE = 0.95
 BOOTSTRAP_REPS = 2000
 BOOTSTRAP_SEED = 0
@@ -88,19 +90,17 @@ def proportion(outcomes: Sequence[bool | int | float]) -> Estimate:
 def _bootstrap(scores: Any, func: Any, reps: int, seed: int) -> tuple[float, float, float]:
     from rliable import library as rly
 
-    state = np.random.get_state()
-    np.random.seed(seed)  # rliable's resampling indices come from the global generator
     absl = logging.getLogger("absl")  # rliable logs "Calculating estimates for ..." at INFO every call
     level = absl.level
     absl.setLevel(logging.WARNING)
     try:
-        with warnings.catch_warnings():
+        # rliable's resampling indices come from the global generator
+        with global_rng.seeded(seed), warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # arch's notice about random_state, not passed here
             points, intervals = rly.get_interval_estimates(
                 {"x": scores}, func, reps=reps, confidence_interval_size=CONFIDENCE
             )
     finally:
-        np.random.set_state(state)
         absl.setLevel(level)
     lo, hi = np.asarray(intervals["x"], dtype=np.float64).reshape(2)
     return float(np.asarray(points["x"]).reshape(-1)[0]), float(lo), float(hi)

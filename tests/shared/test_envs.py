@@ -19,6 +19,7 @@ from modec.envs import (
     TRAINING_EVAL_SEED,
     MultiTaskEnv,
     StepResult,
+    _task_select,
     assign_tasks,
     eval_env_seed,
     resolve_tasks,
@@ -26,6 +27,7 @@ from modec.envs import (
     task_seed,
 )
 from modec.errors import ConfigError, ModecError
+from modec.stats import mean_over_cells
 
 REACH = SEED_TASKS.index("reach-v3")
 DRAWER_CLOSE = SEED_TASKS.index("drawer-close-v3")
@@ -221,6 +223,35 @@ def test_envs_built_in_the_background_are_the_ones_built_in_line() -> None:
     for x, y in zip(firsts_a, firsts_b, strict=True):
         np.testing.assert_array_equal(x, y)
     assert rewards_a == rewards_b
+
+
+def test_envs_building_at_once_in_one_process_draw_the_goals_each_draws_alone() -> None:
+    """Meta-World draws a task's 50 goals from NumPy's global generator, which is one per process:
+    two envs building at once (an evaluator's next env while the last one's builder runs, services
+    in one test process) and a bootstrap beside them must not interleave their draws (CI saw
+    "Only generated 3 unique goals, not 50" in a builder thread; a quieter overlap gives other goals)."""
+    ids = (REACH, DRAWER_CLOSE)
+
+    def variations(env: MultiTaskEnv) -> dict[int, list[bytes]]:
+        return {t: [task.data for task in _task_select(env._envs[t]).tasks] for t in ids}
+
+    alone = {}
+    for seed in (5, 6):
+        with MultiTaskEnv(SEED_TASKS, ids, seed=seed) as env:
+            env.build_all()
+            alone[seed] = variations(env)
+    envs = {seed: MultiTaskEnv(SEED_TASKS, ids, seed=seed) for seed in (5, 6)}
+    try:
+        for env in envs.values():
+            env.build_all(background=True)
+        while any(env._builder is not None and env._builder.is_alive() for env in envs.values()):
+            mean_over_cells([[1, 0, 1], [0, 1]], reps=200)  # seeds the global generator too
+        for seed, env in envs.items():
+            assert sorted(env._envs) == sorted(ids)  # no build failed
+            assert variations(env) == alone[seed]
+    finally:
+        for env in envs.values():
+            env.close()
 
 
 def test_truncation_and_step_misuse() -> None:

@@ -371,6 +371,9 @@ def eval_request(network: torch.nn.Module, version: int) -> EvalRequest:
 
 def test_evaluator_drops_hostile_eval_requests(folder: Path, budget: BudgetService, caplog) -> None:
     evaluator, transport = evaluator_service(folder, budget)
+    # its simulators first: Hypothesis seeds NumPy's global generator for every example, outside
+    # modec.global_rng.LOCK, and Meta-World draws a task's goals from that generator while it builds
+    evaluator.env.build_all()
     reports = transport.subscribe(KEYS.eval_report())
     running = Running(evaluator)
     cases = hostile(eval_request(evaluator.policy.network, 5), KEYS.eval_request(), families(), MAX_DEPTH)
