@@ -18,6 +18,7 @@ import logging
 import multiprocessing
 import multiprocessing.process
 import os
+import random
 import runpy
 import signal
 import socket
@@ -36,18 +37,50 @@ from modec.sources import to_argv
 log = logging.getLogger("modec.process")
 
 
-def free_ports(host: str, n: int) -> list[int]:
-    """``n`` distinct TCP ports free on ``host`` right now."""
-    sockets = []
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+LISTEN_FLOOR = 10_000  # below: the ports services are configured on by convention
+
+
+def listen_port_range(ephemeral_file: Path = EPHEMERAL_RANGE_FILE) -> range:
+    """Where :func:`free_ports` picks: below the kernel's ephemeral range (Linux's, else 49152 to
+    65535, the IANA one), from :data:`LISTEN_FLOOR`. The kernel gives every outgoing connection a
+    local port from the ephemeral range, so a port picked there that is free now may be a Zenoh
+    connection's before the child that is to listen on it starts (two ``modec up`` runs at once, as
+    ``--jobs 2`` runs them, met "Address already in use" on every restart of their learner)."""
     try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind((host, 0))
-            sockets.append(s)
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
+        low = int(ephemeral_file.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 49152
+    if low - LISTEN_FLOOR < 1000:
+        raise OSError(
+            f"the ephemeral port range starts at {low} ({ephemeral_file}): no room below it from "
+            f"{LISTEN_FLOOR} to pick listening ports from; raise its first number"
+        )
+    return range(LISTEN_FLOOR, low)
+
+
+def free_ports(host: str, n: int, ports: range | None = None) -> list[int]:
+    """``n`` distinct TCP ports free on ``host`` right now, drawn at random from ``ports``
+    (:func:`listen_port_range` by default): a port that stays free until its listener starts,
+    unless another program picks the same one meanwhile (1 in 22,000 a port here)."""
+    ports = listen_port_range() if ports is None else ports
+    draw = random.SystemRandom()
+    picked: list[int] = []
+    for _ in range(max(100, 20 * n)):
+        if len(picked) == n:
+            return picked
+        port = draw.choice(ports)
+        if port in picked:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue  # in use: another one
+        picked.append(port)
+    if len(picked) == n:
+        return picked
+    raise OSError(f"found only {len(picked)} of {n} free TCP ports on {host} in {ports.start} to {ports.stop - 1}")
 
 
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ from conftest import wait_until
 
 from services.commands.router import RouterSettings
 from services.commands.summarize import SummarizeSettings
-from services.process import free_ports, spawn
+from services.process import LISTEN_FLOOR, free_ports, listen_port_range, spawn
 
 
 @pytest.mark.parametrize("fork", [True, False])
@@ -49,3 +50,30 @@ def test_a_forked_service_runs_in_its_own_session_and_stops_on_sigterm_or_sigkil
     assert routers[0].process.wait(60) == 0  # its own SIGTERM handler: a clean stop
     routers[1].process.kill()
     assert routers[1].process.wait(60) == -signal.SIGKILL
+
+
+def test_listening_ports_are_picked_below_the_kernels_ephemeral_range(tmp_path: Path) -> None:
+    """Outgoing connections take their local ports from the ephemeral range: a listening port
+    picked there may be taken by one before its listener starts."""
+    ephemeral = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = free_ports("127.0.0.1", 50)
+    assert len(set(ports)) == 50 and all(LISTEN_FLOOR <= p < ephemeral for p in ports)
+    for port in ports[:5]:  # free: each can be listened on
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
+            s.listen()
+    (tmp_path / "range").write_text("20000\t60999\n")
+    assert listen_port_range(tmp_path / "range") == range(LISTEN_FLOOR, 20000)
+    assert listen_port_range(tmp_path / "missing") == range(LISTEN_FLOOR, 49152)  # IANA's, where there is no file
+    (tmp_path / "range").write_text("10500 60999\n")
+    with pytest.raises(OSError, match="raise its first number"):
+        listen_port_range(tmp_path / "range")
+
+
+def test_a_port_in_use_is_never_picked() -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", free_ports("127.0.0.1", 1)[0]))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(OSError, match=f"found only 0 of 1 free TCP ports on 127.0.0.1 in {port} to {port}"):
+            free_ports("127.0.0.1", 1, range(port, port + 1))

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import queue
-import socket
 import time
 from collections.abc import Callable, Iterator
 from typing import TypeVar
 
 import pytest
+from conftest import free_ports
 
 from modec.errors import ConfigError, TransportError
 from modec.wire.transport import (
@@ -199,9 +199,7 @@ def test_zenoh_config_builds_for_every_mode() -> None:
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
 
 
 @pytest.fixture
