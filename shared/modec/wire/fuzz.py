@@ -23,6 +23,7 @@ from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
 from hypothesis.strategies import SearchStrategy
 
+from modec import global_rng
 from modec.transitions import TransitionSpec
 from modec.wire.arrays import ALLOWED_DTYPES
 from modec.wire.codec import encode
@@ -420,7 +421,8 @@ def draw_examples(strategy: SearchStrategy[Any], n: int, seed: int = 0) -> list[
     def collect(example: Any) -> None:
         drawn.append(example)
 
-    collect()
+    with global_rng.LOCK:  # Hypothesis seeds NumPy's global generator: not while a Meta-World env draws its goals
+        collect()
     return [drawn[i % len(drawn)] for i in range(n)] if drawn else []
 
 
