@@ -42,21 +42,28 @@ LISTEN_FLOOR = 10_000  # below: the ports services are configured on by conventi
 
 
 def listen_port_range(ephemeral_file: Path = EPHEMERAL_RANGE_FILE) -> range:
-    """Where :func:`free_ports` picks: below the kernel's ephemeral range (Linux's, else 49152 to
-    65535, the IANA one), from :data:`LISTEN_FLOOR`. The kernel gives every outgoing connection a
-    local port from the ephemeral range, so a port picked there that is free now may be a Zenoh
-    connection's before the child that is to listen on it starts (two ``modec up`` runs at once, as
-    ``--jobs 2`` runs them, met "Address already in use" on every restart of their learner)."""
+    """Where :func:`free_ports` picks: outside the kernel's ephemeral range (Linux's, else 49152 to
+    65535, the IANA one), below it from :data:`LISTEN_FLOOR`, else above it; an empty range where
+    neither leaves 1,000 ports (the kernel then chooses, inside it). The kernel gives every outgoing
+    connection a local port from the ephemeral range, so a port picked there that is free now may be
+    a Zenoh connection's before the child that is to listen on it starts (two ``modec up`` runs at
+    once, as ``--jobs 2`` runs them, met "Address already in use" on every restart of a learner)."""
     try:
-        low = int(ephemeral_file.read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 49152
-    if low - LISTEN_FLOOR < 1000:
-        raise OSError(
-            f"the ephemeral port range starts at {low} ({ephemeral_file}): no room below it from "
-            f"{LISTEN_FLOOR} to pick listening ports from; raise its first number"
-        )
-    return range(LISTEN_FLOOR, low)
+        low, high = (int(x) for x in ephemeral_file.read_text().split()[:2])
+    except (OSError, ValueError):
+        low, high = 49152, 65535
+    if low - LISTEN_FLOOR >= 1000:
+        return range(LISTEN_FLOOR, low)
+    if 65535 - high >= 1000:
+        return range(high + 1, 65536)
+    log.warning(
+        "the ephemeral port range %d to %d (%s) leaves no room for listening ports: the kernel picks them, "
+        "and two runs at once may meet 'Address already in use'",
+        low,
+        high,
+        ephemeral_file,
+    )
+    return range(0)
 
 
 def free_ports(host: str, n: int, ports: range | None = None) -> list[int]:
@@ -64,6 +71,8 @@ def free_ports(host: str, n: int, ports: range | None = None) -> list[int]:
     (:func:`listen_port_range` by default): a port that stays free until its listener starts,
     unless another program picks the same one meanwhile (1 in 22,000 a port here)."""
     ports = listen_port_range() if ports is None else ports
+    if not ports:
+        return _kernel_ports(host, n)
     draw = random.SystemRandom()
     picked: list[int] = []
     for _ in range(max(100, 20 * n)):
@@ -81,6 +90,19 @@ def free_ports(host: str, n: int, ports: range | None = None) -> list[int]:
     if len(picked) == n:
         return picked
     raise OSError(f"found only {len(picked)} of {n} free TCP ports on {host} in {ports.start} to {ports.stop - 1}")
+
+
+def _kernel_ports(host: str, n: int) -> list[int]:
+    sockets = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            sockets.append(s)
+            s.bind((host, 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
 
 
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it

@@ -65,9 +65,11 @@ def test_listening_ports_are_picked_below_the_kernels_ephemeral_range(tmp_path: 
     (tmp_path / "range").write_text("20000\t60999\n")
     assert listen_port_range(tmp_path / "range") == range(LISTEN_FLOOR, 20000)
     assert listen_port_range(tmp_path / "missing") == range(LISTEN_FLOOR, 49152)  # IANA's, where there is no file
-    (tmp_path / "range").write_text("10500 60999\n")
-    with pytest.raises(OSError, match="raise its first number"):
-        listen_port_range(tmp_path / "range")
+    (tmp_path / "range").write_text("10500 60999\n")  # no room below: above
+    assert listen_port_range(tmp_path / "range") == range(61000, 65536)
+    (tmp_path / "range").write_text("1024 65000\n")  # none either side: the kernel picks
+    assert listen_port_range(tmp_path / "range") == range(0)
+    assert len(set(free_ports("127.0.0.1", 3, range(0)))) == 3
 
 
 def test_a_port_in_use_is_never_picked() -> None:
