@@ -77,19 +77,22 @@ def free_ports(host: str, n: int, ports: range | None = None) -> list[int]:
     picked: list[int] = []
     for _ in range(max(100, 20 * n)):
         if len(picked) == n:
-            return picked
+            break
         port = draw.choice(ports)
-        if port in picked:
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue  # in use: another one
-        picked.append(port)
-    if len(picked) == n:
-        return picked
-    raise OSError(f"found only {len(picked)} of {n} free TCP ports on {host} in {ports.start} to {ports.stop - 1}")
+        if port not in picked and _bindable(host, port):
+            picked.append(port)
+    if len(picked) < n:
+        raise OSError(f"found only {len(picked)} of {n} free TCP ports on {host} in {ports.start} to {ports.stop - 1}")
+    return picked
+
+
+def _bindable(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False  # in use
+    return True
 
 
 def _kernel_ports(host: str, n: int) -> list[int]:

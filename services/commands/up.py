@@ -396,7 +396,7 @@ class Fleet:
             if self.restarts[name] >= self.s.max_restarts:
                 return child
             self.restarts[name] += 1
-            delay = backoff_s(self.restarts[name], self.s.restart_backoff_s, max(10.0, self.s.restart_backoff_s))
+            delay = backoff_s(self.restarts[name], self.s.restart_backoff_s)
             self.pending[name] = now + delay
             print(
                 f"\nmodec up: {name} exited with code {code}; restart {self.restarts[name]} of "

@@ -76,5 +76,6 @@ def parse_chaos(spec: str, processes: Iterable[str]) -> list[ChaosEvent]:
 
 
 def backoff_s(restart: int, first_s: float = 0.5, cap_s: float = 10.0) -> float:
-    """Wait before restart number ``restart`` (1-based): doubling from ``first_s``, at most ``cap_s``."""
-    return min(cap_s, first_s * 2 ** (restart - 1))
+    """Wait before restart number ``restart`` (1-based): doubling from ``first_s``, at most ``cap_s``
+    (or ``first_s``, if that is longer)."""
+    return min(max(cap_s, first_s), first_s * 2 ** (restart - 1))

@@ -91,3 +91,5 @@ def test_up_counts_an_actors_steps_over_its_processes_and_the_runs_over_its_acto
 
 def test_backoff_doubles_up_to_its_cap() -> None:
     assert [backoff_s(n) for n in (1, 2, 3, 6, 10)] == [0.5, 1.0, 2.0, 10.0, 10.0]
+    assert [backoff_s(n, 3.0) for n in (1, 2, 3)] == [3.0, 6.0, 10.0]
+    assert [backoff_s(n, 20.0) for n in (1, 2)] == [20.0, 20.0]  # a first wait past the cap is the cap

@@ -198,13 +198,9 @@ def test_zenoh_config_builds_for_every_mode() -> None:
 # --- ZenohTransport: two real peers on loopback -------------------------------------------------
 
 
-def free_port() -> int:
-    return free_ports(1)[0]
-
-
 @pytest.fixture
 def zenoh_pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     first = ZenohTransport(zenoh_config("peer", listen=[endpoint]))
     try:
         second = ZenohTransport(zenoh_config("peer", connect=[endpoint]))
@@ -299,7 +295,7 @@ def test_zenoh_liveliness_token_visible_then_gone(zenoh_pair) -> None:
 
 
 def test_zenoh_liveliness_token_gone_after_session_close() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     watcher = ZenohTransport(zenoh_config("peer", listen=[endpoint]))
     try:
         with ZenohTransport(zenoh_config("peer", connect=[endpoint])) as actor:
