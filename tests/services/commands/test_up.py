@@ -133,6 +133,7 @@ def test_up_runs_to_completion_and_writes_the_run_folder(tmp_path: Path) -> None
         timeout=900,
     )
     assert result.returncode == 0, result.stdout + result.stderr
+    assert "found in sys.modules" not in result.stderr, result.stderr  # no runpy warning per forked service
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run_id"] == "up-test"
     assert summary["status"] == "finished"
