@@ -36,6 +36,11 @@ from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
 
+# At the stop, the most the learner spends finishing a device fit under way before its last
+# checkpoint: modec up gives a stopping child 60 s before it kills it, and a killed learner writes
+# no checkpoint at all (an adapter fit takes 10 to 25 s of one core here).
+FINISH_FIT_S = 20.0
+
 
 def checkpoint_log_records(directory: Path) -> int | None:
     """The replay log position recorded by the checkpoint in ``directory`` (None: none there)."""
@@ -328,10 +333,14 @@ class LearnerService:
         if self.config.checkpoint_every and self.updates % self.config.checkpoint_every == 0:
             self._checkpoint()
 
-    def _maintain(self) -> None:
-        """The learner's own upkeep between updates (MoDeC fits device adapters here)."""
+    def _maintain(self, finish: bool = False) -> bool:
+        """The learner's own upkeep between updates (MoDeC fits device adapters here); ``finish``:
+        the fit under way run to its end instead (at the stop, before the last checkpoint)."""
         # a fit runs in slices of at most 50 ms a call (background), between the loop's updates
-        figures = self.learner.maintain(self.replay, dict(self.ingest.received_by_device), background=True)
+        if finish:
+            figures = self.learner.finish_fit(FINISH_FIT_S)
+        else:
+            figures = self.learner.maintain(self.replay, dict(self.ingest.received_by_device), background=True)
         if figures:
             times = {"learner_step": self.updates, "policy_version": self.version}
             plots = self.figures.get("adapter", {})
@@ -340,6 +349,7 @@ class LearnerService:
                 self.telemetry.scalar(learner_figure_path("adapter", plot, name), value, times)
             self.version += 1  # the adapters are part of what the actors run
             self._publish_weights()
+        return bool(figures)
 
     def _evaluations(self, reports: Subscription) -> None:
         """Ask for an evaluation when one is due; keep what came back, and the best weights."""
@@ -456,6 +466,14 @@ class LearnerService:
                         self._take(sample)
             self._take_stats(actor_stats)
             self._take_transitions(transitions)
+            if (fit := self.learner.fitting()) is not None:
+                log.info("stopping: finishing the fit of %s (%.0f%% done)", fit["device"], 100 * fit["progress"])
+                if not self._maintain(finish=True):
+                    log.warning(
+                        "stopping: the fit of %s did not end within %.0f s: dropped (a resumed learner fits it again)",
+                        fit["device"],
+                        FINISH_FIT_S,
+                    )
             log.info(
                 "stopping: %d updates, %d transitions; writing the checkpoint",
                 self.updates,

@@ -101,6 +101,11 @@ class ScheduledLearner(Generic[N]):
         and a later call applies it (the learner service's loop never waits for one)."""
         return {} if self.fitter is None else self.fitter.maintain(replay, received_by_device, background)
 
+    def finish_fit(self, limit_s: float | None = None) -> dict[str, float]:
+        """The fit under way run to its end (for at most ``limit_s``) and applied: the learner's
+        stop, before its last checkpoint; the figures of what changed the acting network."""
+        return {} if self.fitter is None else self.fitter.finish(limit_s)
+
     def sampling(self) -> list[str]:
         """Devices still sampling their latencies, e.g. ``["orin 420/1000"]``, and the fit running."""
         return [] if self.fitter is None else self.fitter.sampling()

@@ -171,6 +171,12 @@ class PolicyLearner(Protocol):
         """The fit running in the background (device, share done, seconds), or None."""
         return None
 
+    def finish_fit(self, limit_s: float | None = None) -> dict[str, float]:
+        """Run the background fit under way to its end (for at most ``limit_s``) and apply it,
+        before the last checkpoint; the figures of what changed the acting network. Default:
+        nothing to finish."""
+        return {}
+
     def phase(self, received: int) -> str:
         """What is being learned now, for the progress line."""
         return "train"

@@ -202,6 +202,18 @@ class DeviceFitter:
             break  # one fit a call
         return figures
 
+    def finish(self, limit_s: float | None = None) -> dict[str, float]:
+        """Run the fit under way (background) to its end, for at most ``limit_s`` (None: no
+        limit), and apply it; its figures (empty: none was under way, or it did not end within
+        the limit and is dropped: a resumed learner finds the device due and fits it again). The
+        learner calls it before its last checkpoint: a fit dropped there left the device unfitted
+        in the published weights (a run under load stopped with Xavier's adapter fit at 80%, and
+        every evaluation on Xavier drew its budgets at random)."""
+        job, self.job = self.job, None
+        if job is None or not job.advance(limit_s):
+            return {}
+        return self._apply(job)
+
     def _apply(self, job: FitJob) -> dict[str, float]:
         assert job.result is not None
         self.target(job.device).load_state_dict(job.model.state_dict())

@@ -148,6 +148,29 @@ def test_a_device_adapter_is_fitted_from_that_devices_own_rows() -> None:
     assert learner.maintain(replay, {"orin": 120}) == {}  # no refit before adapter_refit_every new rows
 
 
+def test_a_fit_under_way_when_the_learner_stops_is_finished_not_dropped() -> None:
+    torch.manual_seed(0)
+    modec = ModecConfig(adapter_samples=64, adapter_epochs=200)  # far more than one 50 ms slice
+    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), modec, seed=0)
+    spec = get_builder("modec").spec(ENV, NET)
+    replay = ReplayBuffer(spec, capacity=500, seed=0)
+    rows = spec.allocate(100, spec.replay)
+    rows["module_mask"][:] = True
+    rows["base_ms"][:] = 11.64
+    rows["device_id"][:] = device_index("xavier")
+    replay.add(rows)
+    assert learner.finish_fit() == {}  # nothing under way
+    assert learner.maintain(replay, {"xavier": 100}, background=True) == {}  # one slice of it
+    assert learner.fitting() is not None and not bool(learner.network.adapters["xavier"].fitted)
+    assert learner.finish_fit(limit_s=0.0) == {} and learner.fitting() is None  # not done in time: dropped
+    assert not bool(learner.network.adapters["xavier"].fitted)
+    assert learner.maintain(replay, {"xavier": 100}, background=True) == {}  # due again: started again
+    figures = learner.finish_fit()
+    assert set(figures) == {"xavier_abs_error_ms", "xavier_margin"}
+    assert bool(learner.network.adapters["xavier"].fitted) and learner.fitting() is None
+    assert learner.maintain(replay, {"xavier": 100}, background=True) == {}  # fitted: not due again
+
+
 def test_the_largest_budget_whose_bound_fits_runs_and_the_rest_is_really_skipped() -> None:
     torch.manual_seed(0)
     policy = get_builder("modec").make_policy(ENV, NET, device="orin", seed=0)
