@@ -129,17 +129,23 @@ def test_the_adapter_learns_a_known_latency_curve_from_samples() -> None:
     assert 0.95 <= covered <= 0.99  # its bound holds for ~97% of the samples (adapter_quantile)
 
 
-def test_a_device_adapter_is_fitted_from_that_devices_own_rows() -> None:
-    torch.manual_seed(0)
-    modec = ModecConfig(adapter_samples=64, adapter_epochs=5)
-    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), modec, seed=0)
+def full_network_rows(device: str) -> ReplayBuffer:
+    """A replay of 100 rows of ``device`` that ran the whole network (11.64 ms of base each)."""
     spec = get_builder("modec").spec(ENV, NET)
     replay = ReplayBuffer(spec, capacity=500, seed=0)
     rows = spec.allocate(100, spec.replay)
     rows["module_mask"][:] = True
     rows["base_ms"][:] = 11.64
-    rows["device_id"][:] = device_index("orin")
+    rows["device_id"][:] = device_index(device)
     replay.add(rows)
+    return replay
+
+
+def test_a_device_adapter_is_fitted_from_that_devices_own_rows() -> None:
+    torch.manual_seed(0)
+    modec = ModecConfig(adapter_samples=64, adapter_epochs=5)
+    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), modec, seed=0)
+    replay = full_network_rows("orin")
     assert learner.maintain(replay, {"orin": 40}) == {}  # still sampling
     assert "adapter sampling orin 40/64" in learner.phase(40)
     figures = learner.maintain(replay, {"orin": 100})
@@ -152,13 +158,7 @@ def test_a_fit_under_way_when_the_learner_stops_is_finished_not_dropped() -> Non
     torch.manual_seed(0)
     modec = ModecConfig(adapter_samples=64, adapter_epochs=200)  # far more than one 50 ms slice
     learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), modec, seed=0)
-    spec = get_builder("modec").spec(ENV, NET)
-    replay = ReplayBuffer(spec, capacity=500, seed=0)
-    rows = spec.allocate(100, spec.replay)
-    rows["module_mask"][:] = True
-    rows["base_ms"][:] = 11.64
-    rows["device_id"][:] = device_index("xavier")
-    replay.add(rows)
+    replay = full_network_rows("xavier")
     assert learner.finish_fit() == {}  # nothing under way
     assert learner.maintain(replay, {"xavier": 100}, background=True) == {}  # one slice of it
     assert learner.fitting() is not None and not bool(learner.network.adapters["xavier"].fitted)
