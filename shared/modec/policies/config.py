@@ -42,7 +42,7 @@ class LatencyTableConfig(PolicyConfig):
         default=1_000, ge=16, description="a device's latency samples before its options' bounds are fitted"
     )
     latency_quantile: float = Field(
-        default=0.99, gt=0.5, lt=1, description="each option's bound keeps this share of its samples within it"
+        default=0.97, gt=0.5, lt=1, description="each option's bound keeps this share of its samples within it"
     )
     latency_refit_every: int = Field(
         default=5_000, ge=0, description="refit a device's bounds after this many of its new steps; 0 = never"

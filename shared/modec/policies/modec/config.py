@@ -54,7 +54,7 @@ class ModecConfig(PolicyConfig):
     adapter_lr: float = Field(default=1e-3, gt=0, description="adapter learning rate (seed: 1e-3)")
     adapter_hidden: int = Field(default=32, ge=4, description="adapter MLP width")
     adapter_quantile: float = Field(
-        default=0.99, gt=0.5, lt=1, description="the adapter keeps this share of its samples' latency within its bound"
+        default=0.97, gt=0.5, lt=1, description="the adapter keeps this share of its samples' latency within its bound"
     )
     adapter_refit_every: int = Field(
         default=5_000, ge=0, description="refit a device's adapter after this many of its new steps; 0 = never"
