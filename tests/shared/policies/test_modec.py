@@ -293,3 +293,26 @@ def test_a_share_of_base_rows_trains_under_random_masks_of_every_budget() -> Non
         )["module_mask"]
         is executed
     )
+
+
+def test_the_sandwich_rule_trains_rows_at_the_largest_smallest_and_uniform_budgets_under_pi_ms_masks() -> None:
+    modec = ModecConfig(base_mask_mix=0.6, base_mask_rule="sandwich")
+    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), modec, seed=0)
+    rows = 6000
+    obs = torch.randn(rows, ENV.obs_dim)
+    executed = torch.zeros(rows, L, M, dtype=torch.bool)
+    executed[:, :, 0] = True
+    executed[:, 0, 1] = True  # every row ran k = L + 1: a budget the rule's largest and smallest never draw
+    mixed = learner._mix_masks({"obs": obs, "module_mask": executed})["module_mask"].flatten(1)
+    k = mixed.sum(1)
+    changed = (mixed != executed.flatten(1)).any(1)
+    assert 0.55 < changed.float().mean() < 0.65  # the mixed share (a uniform draw may give the executed mask)
+    assert feasible(mixed, k)
+    # the sandwich: a third of the mixed rows at the largest budget, a third at the smallest, a third uniform
+    share = 0.6 / 3
+    assert abs(float((k == L * M).float().mean()) - share * (1 + 1 / len(budgets(NET)))) < 0.03
+    assert abs(float((k == L).float().mean()) - share * (1 + 1 / len(budgets(NET)))) < 0.03
+    # every mixed row's mask is the one pi_ms gives for its observation at that budget
+    every = learner.network.selector.masks(obs[changed])
+    assert torch.equal(mixed[changed], every[torch.arange(int(changed.sum())), k[changed] - L])
+    assert not torch.equal(every[:, 0], every[:1, 0].expand_as(every[:, 0]))  # the masks follow the observation

@@ -33,6 +33,14 @@ class ModecConfig(PolicyConfig):
             "(0.5 learned far worse in 20,000 steps per actor: see the README)"
         ),
     )
+    base_mask_rule: Literal["random", "sandwich"] = Field(
+        default="random",
+        description=(
+            "the masks of the base_mask_mix rows: random = a random feasible mask of a uniformly drawn budget; "
+            "sandwich = DS-Net's sandwich rule over budgets (the largest, the smallest or a uniform one, a third "
+            "each) with pi_ms's mask for the row's observation at that budget, the mask the device would run"
+        ),
+    )
     selector_hidden: int = Field(default=256, ge=8, description="width of the selectors' two fc layers (Table A.3)")
     selector_ratio: float = Field(default=1 / 50, gt=0, description="pi_ims updates per env step (seed: 1/300)")
     selector_batch: int = Field(default=300, ge=1, description="pi_ims minibatch (seed: 300)")

@@ -177,9 +177,11 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         return schedules  # none (adapters only): the skeleton's idle schedule keeps flow control sane
 
     def _mix_masks(self, minibatch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Replace a share of the rows' masks by random feasible ones of every budget, so the base
-        network learns to act at every budget the adapter may allow, not only the ones it was run at.
-        (The critic scores (state, action) whatever ran: training the actor under another mask is sound.)"""
+        """Replace a share of the rows' masks by masks of other budgets, so the base network learns
+        to act at every budget the adapter may allow, not only the ones it was run at: random
+        feasible masks of uniform budgets (``base_mask_rule`` random), or the sandwich rule's budgets
+        under pi_ms's masks for each row's observation (sandwich). (The critic scores (state, action)
+        whatever ran: training the actor under another mask is sound.)"""
         share = self.modec.base_mask_mix
         mask = minibatch["module_mask"]
         if share <= 0:
@@ -188,15 +190,18 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         n = int(rows.sum())
         if n == 0:
             return minibatch
-        k = torch.randint(self.net.layers, self.net.layers * self.net.modules + 1, (n,), generator=self.generator)
-        random = project(
-            torch.rand(n, self.net.layers * self.net.modules, generator=self.generator),
-            k,
-            self.net.layers,
-            self.net.modules,
-        )
+        layers, modules = self.net.layers, self.net.modules
+        k = torch.randint(layers, layers * modules + 1, (n,), generator=self.generator)
+        if self.modec.base_mask_rule == "sandwich":
+            rule = torch.randint(0, 3, (n,), generator=self.generator)  # largest, smallest, uniform
+            k = torch.where(rule == 0, layers * modules, torch.where(rule == 1, layers, k))
+            with torch.no_grad():
+                every = self.network.selector.masks(minibatch["obs"][rows])  # (n, K, L*M), budgets L..L*M
+            drawn = every[torch.arange(n), k - layers]
+        else:
+            drawn = project(torch.rand(n, layers * modules, generator=self.generator), k, layers, modules)
         mixed = mask.clone()
-        mixed[rows] = random.reshape(n, self.net.layers, self.net.modules)
+        mixed[rows] = drawn.reshape(n, layers, modules)
         return {**minibatch, "module_mask": mixed}
 
     # ---------------------------------------------------------------- pi_ims
