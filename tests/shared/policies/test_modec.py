@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from modec.emulation.devices import device_index, get_profile
+from modec.imitation.config import LearningPlan
 from modec.learning.checkpoint import flatten_state, unflatten_state
 from modec.learning.replay import ReplayBuffer
 from modec.policies import EnvSpec, get_builder
 from modec.policies.modec.config import ModecConfig
-from modec.policies.modec.learning import ModecLearner
+from modec.policies.modec.learning import ModecLearner, mask_mix
 from modec.policies.modec.networks import IterativeSelector, ModuleSelector, budgets, layer_counts, project
 from modec.policies.networks import STATE_DIM, SoftModularActor
 from modec.sac.config import SACConfig
@@ -278,7 +279,9 @@ def test_every_schedule_updates_and_the_checkpoint_restores_every_part() -> None
 
 
 def test_a_share_of_base_rows_trains_under_random_masks_of_every_budget() -> None:
-    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), ModecConfig(base_mask_mix=0.5), seed=0)
+    learner = ModecLearner(
+        ENV, NET, SACConfig.preset("tiny"), ModecConfig(base_mask_mix=0.5, base_mask_rule="random"), seed=0
+    )
     executed = torch.zeros(4000, L, M, dtype=torch.bool)
     executed[:, :, 0] = True  # every row ran one module per layer
     mixed = learner._mix_masks({"module_mask": executed})["module_mask"]
@@ -293,6 +296,16 @@ def test_a_share_of_base_rows_trains_under_random_masks_of_every_budget() -> Non
         )["module_mask"]
         is executed
     )
+
+
+def test_the_mask_mix_defaults_to_half_the_rows_under_dagger_and_none_under_sac() -> None:
+    assert mask_mix(ModecConfig(), LearningPlan("dagger")) == 0.5
+    assert mask_mix(ModecConfig(), LearningPlan("sac")) == mask_mix(ModecConfig(), LearningPlan("sac-bc")) == 0.0
+    assert mask_mix(ModecConfig(base_mask_mix=0.2), LearningPlan("sac")) == 0.2
+    assert mask_mix(ModecConfig(base_mask_mix=0.0), LearningPlan("dagger")) == 0.0
+    assert ModecConfig().base_mask_rule == "sandwich" and ModecConfig.preset("paper").base_mask_mix == 0.0
+    learner = ModecLearner(ENV, NET, SACConfig.preset("tiny"), ModecConfig(), seed=0, learning=LearningPlan("dagger"))
+    assert learner.describe()["base_masks"] == "executed, 0.5 of rows by the sandwich rule"
 
 
 def test_the_sandwich_rule_trains_rows_at_the_largest_smallest_and_uniform_budgets_under_pi_ms_masks() -> None:

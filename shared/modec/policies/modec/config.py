@@ -24,17 +24,19 @@ class ModecConfig(PolicyConfig):
             "device's CPU, the adapter in the same call (0.52 ms for both on Orin)"
         ),
     )
-    base_mask_mix: float = Field(
-        default=0.0,
+    base_mask_mix: float | None = Field(
+        default=None,
         ge=0,
         le=1,
         description=(
-            "share of base-network rows trained under a random mask of any budget instead of the executed one "
-            "(0.5 learned far worse in 20,000 steps per actor: see the README)"
+            "share of base-network rows trained under the mask of another budget instead of the executed one; "
+            "none: 0.5 under --learning dagger (with the sandwich rule orin@fixed:8 held 99.7% success over "
+            "three runs, against 91.3% without), 0 under sac and sac-bc (0.5 of random masks learned far worse "
+            "there: see the README)"
         ),
     )
     base_mask_rule: Literal["random", "sandwich"] = Field(
-        default="random",
+        default="sandwich",
         description=(
             "the masks of the base_mask_mix rows: random = a random feasible mask of a uniformly drawn budget; "
             "sandwich = DS-Net's sandwich rule over budgets (the largest, the smallest or a uniform one, a third "
@@ -78,6 +80,7 @@ MODEC_PRESETS: dict[str, ModecConfig] = {
     # Table A.4: pi_ims every 300 steps at batch 300 for 1e7 steps, then pi_ms for 1e6; lr 1e-4
     "paper": ModecConfig(
         selector="a3",
+        base_mask_mix=0.0,  # the seed trains the base under the executed masks only
         selector_ratio=1 / 300,
         selector_batch=300,
         selector_lr=1e-4,

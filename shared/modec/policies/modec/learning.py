@@ -3,12 +3,15 @@ actor-critic, pi_ms by distillation, and one device adapter per device from its 
 
 Schedules (rates per env step received, Table A.4's alternation):
 
-* ``base``: SAC on obs, action, reward, next_obs, terminated, and each row's executed module
-  mask (the actor is trained as the device ran it). Optionally a share ``base_mask_mix`` of the
-  rows trains under a random feasible mask of any budget instead, for budgets the devices rarely
-  run at; it is off by default: at the default length, one set of weights that must also act
-  under random masks learned far worse (1.7% success over the seed10 tasks against 20 to 40%
-  without the mix, one training run each). Rate and minibatch: ``--sac.*``.
+* ``base``: SAC (or DAgger's regression) on each row under its executed module mask (the actor
+  is trained as the device ran it), and a share ``base_mask_mix`` of the rows under the mask of
+  another budget, for budgets the devices rarely run at: by ``base_mask_rule`` sandwich (the
+  default) DS-Net's sandwich rule over budgets, the largest, the smallest or a uniform one, under
+  pi_ms's mask for the row's observation at that budget (the mask the device would run), or a
+  random feasible mask of a uniform budget. The share is 0.5 under DAgger by default (the tightest
+  budgets learned no longer only from the few rows that ran there) and 0 under SAC, where 0.5 of
+  random masks learned far worse (1.7% success over the seed10 tasks against 20 to 40% without,
+  one training run each). Rate and minibatch: ``--sac.*`` or ``--imitation.*``.
 * ``selector``: pi_ims, an iterative choice of modules, one per step of a decision that ends
   when k modules are picked. The executed mask of a transition is replayed as one such episode
   (its modules in a random order; every order of a feasible mask obeys the picking rule). The
@@ -72,6 +75,14 @@ ADAPTER_FIGURES: dict[str, tuple[str, str]] = {
 }
 
 
+def mask_mix(modec: ModecConfig, learning: LearningPlan) -> float:
+    """The share of base rows trained under another budget's mask: ``base_mask_mix``, or by
+    default 0.5 under DAgger's regression and none under SAC (see :class:`ModecConfig`)."""
+    if modec.base_mask_mix is not None:
+        return modec.base_mask_mix
+    return 0.5 if learning.dagger else 0.0
+
+
 class AdapterFitter(DeviceFitter):
     """When each device's adapter is (re)fitted, and the log of its fits (:class:`DeviceFitter`).
     A fit trains a copy of the device's adapter (100 epochs by default: tens of seconds on a slow
@@ -117,6 +128,7 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         learning: LearningPlan | None = None,
     ) -> None:
         self.env, self.net, self.modec, self.learning = env, net, modec, learning or LearningPlan()
+        self.mask_mix = mask_mix(modec, self.learning)
         network = ModecNetwork(env, net, modec.selector_hidden, modec.adapter_hidden)
         self.sac = SAC(
             network.base,
@@ -182,7 +194,7 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         feasible masks of uniform budgets (``base_mask_rule`` random), or the sandwich rule's budgets
         under pi_ms's masks for each row's observation (sandwich). (The critic scores (state, action)
         whatever ran: training the actor under another mask is sound.)"""
-        share = self.modec.base_mask_mix
+        share = self.mask_mix
         mask = minibatch["module_mask"]
         if share <= 0:
             return minibatch
@@ -413,6 +425,11 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
             **describe_learning(self.learning),
             "adapters": {d: dict(v) for d, v in self.fitter.log.items()},
             "r_ims": f"task reward - {self.modec.miss_penalty} * deadline_miss",
+            "base_masks": (
+                f"executed, {self.mask_mix:g} of rows by the {self.modec.base_mask_rule} rule"
+                if self.mask_mix > 0
+                else "executed"
+            ),
         }
 
 
