@@ -207,11 +207,11 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         if self.modec.base_mask_rule == "sandwich":
             rule = torch.randint(0, 3, (n,), generator=self.generator)  # largest, smallest, uniform
             k = torch.where(rule == 0, layers * modules, torch.where(rule == 1, layers, k))
-            with torch.no_grad():
-                every = self.network.selector.masks(minibatch["obs"][rows])  # (n, K, L*M), budgets L..L*M
-            drawn = every[torch.arange(n), k - layers]
+            with torch.no_grad():  # pi_ms's logits for each row's own budget (budget j is L + j)
+                logits = self.network.selector(minibatch["obs"][rows])[torch.arange(n), k - layers]
         else:
-            drawn = project(torch.rand(n, layers * modules, generator=self.generator), k, layers, modules)
+            logits = torch.rand(n, layers * modules, generator=self.generator)
+        drawn = project(logits, k, layers, modules)
         mixed = mask.clone()
         mixed[rows] = drawn.reshape(n, layers, modules)
         return {**minibatch, "module_mask": mixed}
