@@ -31,7 +31,7 @@ class Regression:
     def __init__(self, parameters: Iterable[nn.Parameter], lr: float, distance: str = "l2") -> None:
         self.distance = distance
         self.parameters = [p for p in parameters if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.parameters, lr=lr)
+        self.optimizer = torch.optim.Adam(self.parameters, lr=lr, fused=True)
 
     def update(
         self, minibatch: dict[str, Tensor], means: Callable[[dict[str, Tensor]], Tensor], lr: float | None = None

@@ -97,7 +97,7 @@ class DRNetLearner(ScheduledLearner[DRNetNetwork]):
             self.network.latency, config.latency_samples, config.latency_quantile, config.latency_refit_every
         )
         # DAgger: the routers, the head and the trunk (no critic trains it then) regress on the labels
-        self.regression = torch.optim.Adam(self.network.parameters(), lr=self.learning.imitation.lr)
+        self.regression = torch.optim.Adam(self.network.parameters(), lr=self.learning.imitation.lr, fused=True)
         columns = ("constraint_ms", "device_id", "branch_mask")
         if self.learning.dagger:
             schedule = acting_schedule(

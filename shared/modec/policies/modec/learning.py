@@ -145,9 +145,10 @@ class ModecLearner(ScheduledLearner[ModecNetwork]):
         self.ims_critic_opt = torch.optim.Adam(
             [*self.ims.extractor.parameters(), *self.ims.q1.parameters(), *self.ims.q2.parameters()],
             lr=modec.selector_lr,
+            fused=True,
         )
-        self.ims_actor_opt = torch.optim.Adam(self.ims.actor.parameters(), lr=modec.selector_lr)
-        self.distill_opt = torch.optim.Adam(network.selector.parameters(), lr=modec.distill_lr)
+        self.ims_actor_opt = torch.optim.Adam(self.ims.actor.parameters(), lr=modec.selector_lr, fused=True)
+        self.distill_opt = torch.optim.Adam(network.selector.parameters(), lr=modec.distill_lr, fused=True)
         self.seed = seed
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.rng = np.random.default_rng([seed, 0x1E5])

@@ -118,11 +118,11 @@ class RLAALearner(ScheduledLearner[RLAANetwork]):
         self.high_target = copy.deepcopy(nn.ModuleDict({"extractor": high.extractor, "critic": self.high_critic}))
         self.high_target.requires_grad_(False)
         self.high_critic_opt = torch.optim.Adam(
-            [*high.extractor.parameters(), *self.high_critic.parameters()], lr=rlaa.high_lr
+            [*high.extractor.parameters(), *self.high_critic.parameters()], lr=rlaa.high_lr, fused=True
         )
-        self.high_actor_opt = torch.optim.Adam(high.actor.parameters(), lr=rlaa.high_lr)
+        self.high_actor_opt = torch.optim.Adam(high.actor.parameters(), lr=rlaa.high_lr, fused=True)
         self.high_log_alpha = torch.tensor(math.log(rlaa.high_init_alpha), requires_grad=True)
-        self.high_alpha_opt = torch.optim.Adam([self.high_log_alpha], lr=rlaa.high_lr)
+        self.high_alpha_opt = torch.optim.Adam([self.high_log_alpha], lr=rlaa.high_lr, fused=True)
         self.gamma = sac.gamma
         self.fitter = ChoiceFitter(
             network.latency, "depth_option", rlaa.latency_samples, rlaa.latency_quantile, rlaa.latency_refit_every
