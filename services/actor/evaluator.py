@@ -3,8 +3,11 @@ a training run. Both run deterministic episodes (the mean action, no learning) o
 
 Goals: for evaluation seed ``e`` of a run seeded ``s``, every task runs the variations
 ``modec.envs.sample_goals(s, e, tasks, goals)`` of the env seeded ``modec.envs.eval_env_seed(s, e)``
-(apart from every training actor's), visiting the tasks round-robin (each task's first goal, then
-each one's second, ...); an episode stops at its first success. ``modec eval``'s cells use
+(apart from every training actor's), in order; an episode stops at its first success. The
+training run's evaluator visits the tasks round-robin in one env; ``modec eval``'s actor runs
+every task in a lane of its own, the lanes in lockstep (:mod:`modec.acting.lockstep`: one policy
+call decides every running lane's step), and lists a cell's episodes in the same order (each
+task's first goal, then each one's second, ...). ``modec eval``'s cells use
 evaluation seeds 0, 1, ...; the evaluator during training uses ``TRAINING_EVAL_SEED``, so the
 goals the best checkpoint is picked on are not those ``modec eval`` scores it on.
 
@@ -27,9 +30,10 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from modec.acting.budget_client import BudgetClient
+from modec.acting.lockstep import LockstepRollout
 from modec.acting.rollout import Rollout, full_latency_ms
 from modec.emulation.devices import COMPONENTS, get_profile
-from modec.encoders.frozen import encoding_ms, observation_env
+from modec.encoders.frozen import EncodedEnv, encoding_ms, observation_env
 from modec.envs import N_VARIATIONS, TRAINING_EVAL_SEED, MultiTaskEnv, eval_env_seed, resolve_tasks, sample_goals
 from modec.errors import ConfigError, TransportError
 from modec.policies import EnvSpec, get_builder
@@ -68,6 +72,30 @@ def evaluation_env(
     return observation_env(env, settings.encoder)
 
 
+def evaluation_lanes(
+    settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int
+) -> list[MultiTaskEnv | EncodedEnv]:
+    """:func:`evaluation_env`'s episodes, one env per task (a lane each, for lockstep): task
+    ``t``'s lane runs its ``goals`` sampled variations in order on the same simulator (seeded by
+    ``task_seed(eval_env_seed(...), t)``) as the one env would; every simulator built now."""
+    picked = sample_goals(settings.seed, eval_seed, task_ids, goals)
+    lanes = []
+    for task_id in task_ids:
+        env = MultiTaskEnv(
+            resolve_tasks(settings.tasks),
+            [task_id],
+            seed=eval_env_seed(settings.seed, eval_seed),
+            max_episode_steps=settings.max_episode_steps,
+            obs=settings.obs,
+            image_size=settings.net.image_size,
+            goals={task_id: picked[task_id]},
+            end_on_success=True,
+        )
+        env.build_all()
+        lanes.append(observation_env(env, settings.encoder))
+    return lanes
+
+
 class EvalCell(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -98,7 +126,6 @@ class EvalActorService:
         if missing:
             raise ConfigError(f"tasks {missing} are not among the run's tasks {list(self.task_names)}")
         self.task_ids = [self.task_names.index(t) for t in visit]
-        self.episodes = settings.goals * len(self.task_ids)  # per cell and seed
         self.rejected = 0
         self.env_spec = EnvSpec.of_settings(settings)
         self.builder = get_builder(settings.policy).configure(settings)
@@ -117,15 +144,27 @@ class EvalActorService:
             if self.weights.version < 0 and time.monotonic() > deadline:
                 raise TransportError(f"no weights on {self.keys.weights()} within {self.s.weights_timeout_s:g} s")
 
-    def _cell(self, cell: EvalCell, env: MultiTaskEnv, stop: threading.Event) -> dict:
-        env.rewind()  # every cell of one seed runs its goals from the first, as on a fresh env
-        rollout = Rollout(env, self.policy, self.device, seed=eval_env_seed(self.s.seed, cell.seed), deterministic=True)
-        full = full_latency_ms(self.policy, self.device, rollout.obs, np.random.default_rng(0))
-        full += encoding_ms(env, self.device)
-        smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units) + encoding_ms(
-            env, self.device
+    def _cell(self, cell: EvalCell, lanes: list[MultiTaskEnv | EncodedEnv], stop: threading.Event) -> dict:
+        for env in lanes:
+            env.rewind()  # every cell of one seed runs its goals from the first, as on fresh envs
+        rollout = LockstepRollout(
+            lanes,
+            self.policy,
+            self.device,
+            episodes=[self.s.goals] * len(lanes),
+            seed=eval_env_seed(self.s.seed, cell.seed),
+            deterministic=True,
         )
-        budget = BudgetClient(self.transport, self.keys, cell.stream, self.s.device, full, default_ms=full)
+        first = rollout.lanes[0].obs
+        full = full_latency_ms(self.policy, self.device, first, np.random.default_rng(0))
+        full += encoding_ms(lanes[0], self.device)
+        smallest = self.device.nominal_ms(self.policy.smallest_units(), self.policy.units) + encoding_ms(
+            lanes[0], self.device
+        )
+        # a tick takes one constraint per running lane: ask for enough that a chunk outlasts a reply
+        budget = BudgetClient(
+            self.transport, self.keys, cell.stream, self.s.device, full, default_ms=full, chunk=256 * len(lanes)
+        )
         if not budget.prefetch(wait_s=10.0):
             raise TransportError(f"no constraints for {cell.stream} from the budget service")
         record = {
@@ -145,37 +184,37 @@ class EvalActorService:
             "max_episode_steps": self.s.max_episode_steps,
             "budget_default_steps": 0,
         }
-        goal, steps = env.goal, 0
-        while rollout.stats.episodes < self.episodes and not stop.is_set():
-            constraint = budget.next(rollout.episode_started)
-            r = rollout.step(constraint, self.weights.version)
-            steps += 1
-            feasible = constraint >= smallest
-            record["steps"] += 1
-            record["misses"] += int(r.deadline_miss)
-            record["feasible_steps"] += int(feasible)
-            record["feasible_misses"] += int(r.deadline_miss and feasible)
-            record["executed_fraction_sum"] += r.executed_fraction
-            for c, v in r.latency.as_dict().items():
-                if c in record["components_ms_sum"]:
-                    record["components_ms_sum"][c] += v
-            record["latency_ms"].append(round(r.latency.total_ms, 4))
-            if r.terminated or r.truncated:
-                record["episodes"].append(
-                    {
-                        **goal.as_dict(),
-                        "success": bool(rollout.stats.last_success),
-                        "steps": steps,  # an episode stops at its first success: its steps to success
-                        "return": round(rollout.stats.last_return, 3),
+        episodes: list[tuple[int, int, dict]] = []  # (goal index, lane, episode)
+        components = record["components_ms_sum"]
+        while (active := rollout.active) and not stop.is_set():
+            constraints = [budget.next(rollout.episode_started(lane), lane) for lane in active]
+            for r in rollout.step(active, constraints):
+                feasible = r.constraint_ms >= smallest
+                record["steps"] += 1
+                record["misses"] += int(r.deadline_miss)
+                record["feasible_steps"] += int(feasible)
+                record["feasible_misses"] += int(r.deadline_miss and feasible)
+                record["executed_fraction_sum"] += r.executed_fraction
+                for c, v in r.latency.as_dict().items():
+                    if c in components:
+                        components[c] += v
+                record["latency_ms"].append(round(r.latency.total_ms, 4))
+                if r.done:
+                    episode = {
+                        **r.goal.as_dict(),
+                        "success": bool(r.success),
+                        "steps": r.episode_steps,  # an episode stops at its first success: its steps to success
+                        "return": round(r.episode_return, 3),
                     }
-                )
-                goal, steps = env.goal, 0  # the env has started the next episode
+                    episodes.append((r.episode, r.lane, episode))
+        # in the order one env visiting the tasks round-robin would run them
+        record["episodes"] = [e for _, _, e in sorted(episodes, key=lambda item: item[:2])]
         record["budget_default_steps"] = budget.default_steps
         return record
 
     def run(self, stop: threading.Event) -> dict:
         token = self.transport.announce(self.keys.alive("actor", self.s.actor_id))
-        env: MultiTaskEnv | None = None
+        lanes: list[MultiTaskEnv | EncodedEnv] = []
         try:
             self._fetch_weights(stop)
             log.info(
@@ -190,16 +229,16 @@ class EvalActorService:
             for cell in sorted(self.s.cells, key=lambda c: c.seed):
                 if stop.is_set():
                     break
-                if env is None or cells[-1]["seed"] != cell.seed:
-                    if env is not None:
+                if not lanes or cells[-1]["seed"] != cell.seed:
+                    for env in lanes:
                         env.close()
-                    env = evaluation_env(self.s, self.task_ids, cell.seed, self.s.goals)
+                    lanes = evaluation_lanes(self.s, self.task_ids, cell.seed, self.s.goals)
                 started = time.monotonic()
-                cells.append(self._cell(cell, env, stop))
+                cells.append(self._cell(cell, lanes, stop))
                 log.info("cell %s (%s): %.1f s", cell.stream, cell.constraint, time.monotonic() - started)
         finally:
             token.close()
-            if env is not None:
+            for env in lanes:
                 env.close()
         return {
             "actor_id": self.s.actor_id,

@@ -47,8 +47,7 @@ class BudgetClient:
         self.rejected = 0
         self.stale = 0  # answers to a request already answered (retries)
         self.default_steps = 0
-        self._current: float | None = None
-        self._current_is_default = False
+        self._current: dict[int, tuple[float, bool]] = {}  # per lane: the episode's constraint, a default?
 
     def prefetch(self, wait_s: float = 0.0) -> bool:
         """Ask for samples now; wait up to ``wait_s`` for them. True if samples are available."""
@@ -62,12 +61,13 @@ class BudgetClient:
         with self._lock:
             return bool(self._samples)
 
-    def next(self, episode_start: bool) -> float:
-        """The constraint (ms) for the coming step."""
-        if self.resample == "episode" and not episode_start and self._current is not None:
-            current = self._current
-            self.default_steps += int(self._current_is_default)
-            return current
+    def next(self, episode_start: bool, lane: int = 0) -> float:
+        """The constraint (ms) for the coming step (of ``lane``: episodes run side by side, each
+        holding its own constraint when the spec draws one per episode)."""
+        current = self._current.get(lane)
+        if self.resample == "episode" and not episode_start and current is not None:
+            self.default_steps += int(current[1])
+            return current[0]
         with self._lock:
             value = self._samples.popleft() if self._samples else None
             low = len(self._samples) < self.chunk // 2
@@ -75,9 +75,9 @@ class BudgetClient:
             self._request()
         if value is None:
             self.default_steps += 1
-            self._current, self._current_is_default = self.default_ms, True
+            self._current[lane] = (self.default_ms, True)
             return self.default_ms
-        self._current, self._current_is_default = value, False
+        self._current[lane] = (value, False)
         return value
 
     def _request(self) -> None:

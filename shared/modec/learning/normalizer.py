@@ -40,10 +40,12 @@ class ObsNormalizer(nn.Module):
         return torch.cat([state, obs[..., self.state_dim :]], dim=-1)
 
     def normalise_one(self, obs: np.ndarray) -> np.ndarray:
-        """The same for one float32 observation (the actor's batch-1 path)."""
+        """The same for one float32 observation (the actor's batch-1 path), or for a batch of
+        them, (B, obs_dim)."""
         out = obs.copy()
         mean, std = self.mean.numpy(), self.std.numpy()
-        np.clip((obs[: self.state_dim] - mean) / std, -CLIP, CLIP, out=out[: self.state_dim])
+        d = self.state_dim
+        np.clip((obs[..., :d] - mean) / std, -CLIP, CLIP, out=out[..., :d])
         return out
 
 

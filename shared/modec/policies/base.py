@@ -132,6 +132,27 @@ class ActingPolicy(Protocol):
         """Units of the cheapest decision it can make (what no constraint below can be met with)."""
 
 
+def act_batch(
+    policy: ActingPolicy,
+    obs: np.ndarray,
+    constraints_ms: np.ndarray,
+    deterministic: bool = False,
+    mean_action: bool = False,
+) -> list[PolicyOutput]:
+    """One decision for each row of ``obs`` (B, obs_dim) under its own constraint (B,), as ``act``
+    would make it for that row alone (the same choices and actions, up to float rounding; the
+    exploration noise is drawn for all rows at once, so a stochastic action differs from the
+    one-at-a-time draw).
+
+    A policy may give ``act_batch(obs, constraints_ms, deterministic, mean_action)`` itself (one
+    forward for every row: what lockstep evaluation runs on); otherwise its ``act`` decides row by
+    row. Each output's trace reports its share of the batch's wall time."""
+    own = getattr(policy, "act_batch", None)
+    if own is not None:
+        return cast(list[PolicyOutput], own(obs, constraints_ms, deterministic, mean_action))
+    return [policy.act(o, float(c), deterministic, mean_action) for o, c in zip(obs, constraints_ms, strict=True)]
+
+
 class PolicyLearner(Protocol):
     """A policy's learning side: the networks it owns, their optimisers and schedules.
 

@@ -134,3 +134,19 @@ def draw_action(
         mean, log_std = network(torch.from_numpy(obs).unsqueeze(0), *extra)
         action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
     return action.squeeze(0).numpy()
+
+
+def draw_actions(
+    network: torch.nn.Module,
+    obs: np.ndarray,
+    rng: np.random.Generator,
+    deterministic: bool = False,
+    masks: torch.Tensor | None = None,
+) -> np.ndarray:
+    """:func:`draw_action` for a batch: (B, obs_dim) -> float32 (B, action_dim), one torch
+    forward for every row (at a batch of ten it costs about what one row does), the noise drawn
+    from ``rng`` for all rows at once. ``masks``: each row's bool (L, M) modules, (B, L, M)."""
+    with torch.inference_mode():
+        extra = () if masks is None else (masks,)
+        mean, log_std = network(torch.from_numpy(np.ascontiguousarray(obs)), *extra)
+    return tanh_gaussian_action(mean.numpy(), log_std.numpy(), rng, deterministic)

@@ -8,7 +8,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from modec.learning.normalizer import ObsNormalizer
-from modec.policies.base import ActingPolicy, PolicyOutput
+from modec.policies.base import ActingPolicy, PolicyOutput, act_batch
 
 
 class NormalizedPolicy:
@@ -24,6 +24,11 @@ class NormalizedPolicy:
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
         return self.policy.act(self.normalizer.normalise_one(obs), constraint_ms, deterministic, mean_action)
+
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        return act_batch(self.policy, self.normalizer.normalise_one(obs), constraints_ms, deterministic, mean_action)
 
     def smallest_units(self) -> Mapping[str, Mapping[str, int]]:
         return self.policy.smallest_units()

@@ -138,5 +138,66 @@ class D2NNPolicy:
         }
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
 
+    @torch.inference_mode()
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        """:meth:`act` for every row: each control node decides every row in one forward, the base
+        runs every row's mask in one (see :func:`modec.policies.base.act_batch`; while the device
+        samples, the random masks are drawn node by node across the rows, not row by row)."""
+        cfg, control = self.config, self.network.control
+        m, n = cfg.modules, len(obs)
+        x = torch.from_numpy(np.ascontiguousarray(obs))
+        t0 = time.perf_counter()
+        budget = self.network.latency.budget(self.device)
+        constraints = [float(c) for c in constraints_ms]
+        unlimited = [math.isinf(c) for c in constraints]
+        known = torch.full((n,), float(budget is not None))
+        features = control.features(x)
+        before = torch.zeros(n, cfg.layers * m)
+        slack, fit = np.zeros((n, cfg.layers), np.float32), np.full((n, cfg.layers), m, np.int8)
+        counts: list[list[int]] = [[] for _ in range(n)]
+        for layer in range(cfg.layers):
+            for row in range(n):
+                if budget is not None and not unlimited[row]:
+                    slack[row, layer], fit[row, layer] = budget.node(constraints[row], layer, counts[row])
+                elif budget is not None:
+                    slack[row, layer] = SLACK_RANGE[1]
+            node_slack = torch.from_numpy(np.ascontiguousarray(slack[:, layer]))
+            q = control.q(layer, control.inputs(features, before, node_slack, known))
+            for row in range(n):
+                if unlimited[row]:
+                    choice = len(control.sizes) - 1
+                elif budget is None:
+                    choice = int(self.rng.choice(self._by_size[int(self.rng.integers(1, m + 1))]))
+                else:
+                    choice = self._choose(q[row], int(fit[row, layer]), deterministic)
+                before[row, layer * m : (layer + 1) * m] = control.subsets[choice]
+                counts[row].append(self._sizes[choice])
+        t1 = time.perf_counter()
+        mask = before.reshape(n, cfg.layers, m).bool()
+        mean, log_std = self.network.base(x, mask)
+        actions = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
+        t2 = time.perf_counter()
+        wall = {"selection": (t1 - t0) * 1e3 / n, "base": (t2 - t1) * 1e3 / n}
+        masks, actions_np = mask.numpy(), actions.numpy()
+        out = []
+        for row in range(n):
+            base = {**dict.fromkeys(FIXED_UNITS, 1), **{module_unit(layer): c for layer, c in enumerate(counts[row])}}
+            trace = ExecutionTrace(
+                units={"selection": self._selection, "base": base},
+                wall_ms=wall,
+                catalog=self.units,
+                executed_fraction=sum(counts[row]) / masks[row].size,
+            )
+            executed: ExecutedColumns = {
+                "module_mask": masks[row].copy(),
+                "control_slack": slack[row].copy(),
+                "control_fit": fit[row].copy(),
+                "control_sampled": np.bool_(budget is None),
+            }
+            out.append(PolicyOutput(action=actions_np[row].copy(), trace=trace, executed=executed))
+        return out
+
 
 __all__ = ["CONTROL_UNIT", "D2NNPolicy", "control_unit", "d2nn_units"]

@@ -45,11 +45,13 @@ class DRNetPolicy:
         """Routers, guard, stem, input nodes and heads, every conv branch off (skips only)."""
         return decision_units(self.config, [0] * self.cells)
 
-    def _draw(self, cell: int) -> torch.Tensor:
-        """Gates of a uniformly random usage: k of the n conv branches, k uniform in 0..n."""
-        k = int(self.rng.integers(0, self.n + 1))
-        gates = torch.zeros(1, self.n, dtype=torch.bool)
-        gates[0, self.rng.choice(self.n, size=k, replace=False)] = True
+    def _draw(self, cell: int, rows: int = 1) -> torch.Tensor:
+        """Gates of a uniformly random usage, (rows, n): in each row k of the n conv branches, k
+        uniform in 0..n."""
+        gates = torch.zeros(rows, self.n, dtype=torch.bool)
+        for row in range(rows):
+            k = int(self.rng.integers(0, self.n + 1))
+            gates[row, self.rng.choice(self.n, size=k, replace=False)] = True
         return gates
 
     @torch.inference_mode()
@@ -71,6 +73,37 @@ class DRNetPolicy:
         closed = int((decision.request & ~decision.gates).sum()) if not sampling else 0
         executed: ExecutedColumns = {"branch_mask": decision.gates.numpy().copy(), "branches_closed": np.int16(closed)}
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+
+    @torch.inference_mode()
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        """:meth:`act` for every row in one decision (:meth:`DRNetNetwork.decide_rows`; see
+        :func:`modec.policies.base.act_batch`; while the device samples, the random gates are
+        drawn cell by cell across the rows)."""
+        sampling = not bool(self.network.latency.fitted[self.device_index])
+        x = torch.from_numpy(np.ascontiguousarray(obs))
+        constraints = torch.as_tensor(np.asarray(constraints_ms, dtype=np.float32))
+        decision = self.network.decide_rows(x, constraints, self.device_index, self._draw if sampling else None)
+        mean, log_std = decision.mean, decision.log_std
+        actions = (torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]).numpy()
+        ran = decision.gates.sum(2).tolist()
+        closed = (decision.request & ~decision.gates).sum((1, 2)).tolist()
+        gates = decision.gates.numpy()
+        out = []
+        for row in range(len(obs)):
+            trace = ExecutionTrace(
+                units=decision_units(self.config, ran[row]),
+                wall_ms=decision.wall_ms,
+                catalog=self.units,
+                executed_fraction=sum(ran[row]) / (self.cells * self.n),
+            )
+            executed: ExecutedColumns = {
+                "branch_mask": gates[row].copy(),
+                "branches_closed": np.int16(closed[row] if not sampling else 0),
+            }
+            out.append(PolicyOutput(action=actions[row].copy(), trace=trace, executed=executed))
+        return out
 
 
 __all__ = ["DRNetPolicy", "units_for"]

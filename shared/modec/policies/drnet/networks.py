@@ -20,7 +20,6 @@ through the gates, with the trunk's parameters held (as DrQ and SAC-AE share an 
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -243,12 +242,13 @@ class Router(nn.Module):
 
 @dataclass(frozen=True)
 class Decision:
-    """One decision at batch 1: the action's distribution, what ran, what the routers asked for."""
+    """One decision (or a batch's, :meth:`DRNetNetwork.decide_rows`): the action's distribution,
+    what ran, what the routers asked for."""
 
     mean: Tensor
     log_std: Tensor
-    gates: Tensor  # (cells, n) bool: conv branches that ran
-    request: Tensor  # (cells, n) bool: conv branches the routers asked for
+    gates: Tensor  # (cells, n) bool: conv branches that ran ((B, cells, n) for a batch)
+    request: Tensor  # (cells, n) bool: conv branches the routers asked for ((B, cells, n) for a batch)
     wall_ms: dict[str, float]  # host time per latency component
 
 
@@ -305,11 +305,24 @@ class DRNetNetwork(nn.Module):
         latency table closes the least confident of them that do not fit, then the cell runs only
         those. ``draw(cell) -> (1, n) bool`` replaces the request (a device's sampling phase);
         without a deadline every conv branch runs."""
+        one = None if draw is None else lambda cell, _rows: draw(cell)
+        rows = self.decide_rows(obs, torch.tensor([constraint_ms]), device, one)
+        return Decision(rows.mean, rows.log_std, rows.gates[0], rows.request[0], rows.wall_ms)
+
+    def decide_rows(
+        self, obs: Tensor, constraint_ms: Tensor, device: int, draw: Callable[[int, int], Tensor] | None = None
+    ) -> Decision:
+        """:meth:`decide` for every row of ``obs`` (B, obs_dim) under its own constraint (B,): the
+        same decision each row gets alone (a cell computes the conv branches any row opened, at
+        weight 0 in the rows that closed them, which adds nothing to those rows). ``draw(cell, B)
+        -> (B, n) bool`` replaces the requests; the gates and requests are (B, cells, n), the wall
+        times the batch's per row."""
         clock = time.perf_counter
         wall = dict.fromkeys(("selection", "adapter", "base"), 0.0)
         start = clock()
-        unlimited = math.isinf(constraint_ms)
-        remaining, branch_ms = self.latency.remaining(torch.tensor([constraint_ms]), torch.tensor([device]))
+        batch = obs.shape[0]
+        unlimited = torch.isinf(constraint_ms)[:, None]
+        remaining, branch_ms = self.latency.remaining(constraint_ms, torch.full((batch,), device))
         x, onehot = self.trunk.stem(obs)
         gates, requests = [], []
         for c, (cell, router) in enumerate(zip(self.trunk.each_cell(), self.routers, strict=True)):
@@ -320,21 +333,21 @@ class DRNetNetwork(nn.Module):
             guarded = clock()
             wall["selection"] += guarded - routed
             request = p > 0.5
-            if unlimited:
+            if bool(unlimited.all()):  # no deadline: every conv branch (and nothing drawn)
                 chosen = torch.ones_like(request)
-            elif draw is not None:
-                chosen = draw(c)
             else:
-                chosen = guard(p, request, remaining, branch_ms[:, c])
+                chosen = draw(c, batch) if draw is not None else guard(p, request, remaining, branch_ms[:, c])
+                chosen = chosen | unlimited
             remaining = remaining - branch_ms[:, c] * chosen.sum(1)
             start = clock()
             wall["adapter"] += start - guarded
-            x = cell(x0, torch.where(chosen, p, 0.0), set(chosen[0].nonzero().flatten().tolist()))
-            gates.append(chosen[0])
-            requests.append(request[0])
+            x = cell(x0, torch.where(chosen, p, 0.0), set(chosen.any(0).nonzero().flatten().tolist()))
+            gates.append(chosen)
+            requests.append(request)
         mean, log_std = self._out(x, onehot)
         wall["base"] += clock() - start
-        return Decision(mean, log_std, torch.stack(gates), torch.stack(requests), {k: v * 1e3 for k, v in wall.items()})
+        per_row = {k: v * 1e3 / batch for k, v in wall.items()}
+        return Decision(mean, log_std, torch.stack(gates, 1), torch.stack(requests, 1), per_row)
 
     def route_rows(
         self,

@@ -20,7 +20,7 @@ from modec.emulation.costs import Unit, UnitCatalog, catalog, linear
 from modec.emulation.devices import ExecutionTrace
 from modec.emulation.twins import adapter_unit, modular_base_units, module_unit, selector_unit
 from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
-from modec.policies.inference import SoftModularForward, draw_action
+from modec.policies.inference import SoftModularForward, draw_action, draw_actions
 from modec.policies.modec.config import ModecConfig
 from modec.policies.modec.networks import DeviceAdapter, ModecNetwork, layer_counts
 from modec.policies.networks import SoftModularActor
@@ -101,3 +101,43 @@ class ModecPolicy:
         )
         executed: ExecutedColumns = {"module_mask": mask.numpy().copy(), "module_budget": np.int16(ks[choice])}
         return PolicyOutput(action=action, trace=trace, executed=executed)
+
+    @torch.inference_mode()
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        """:meth:`act` for every row of ``obs`` under its own constraint, each stage one forward
+        for all rows (see :func:`modec.policies.base.act_batch`)."""
+        cfg, n = self.config, len(obs)
+        x = torch.from_numpy(np.ascontiguousarray(obs))
+        t0 = time.perf_counter()
+        masks = self.network.selector.masks(x)  # (B, K, L*M)
+        t1 = time.perf_counter()
+        ks = self.network.selector.k
+        constraints = torch.as_tensor(np.asarray(constraints_ms, dtype=np.float32))
+        if bool(self.adapter.fitted):  # the largest budget whose bound fits, else the smallest
+            fits = self.adapter.bound_ms(layer_counts(masks, cfg.layers, cfg.modules)) <= constraints[:, None]
+            choice = torch.where(fits, torch.arange(len(ks)), 0).max(1).values
+        else:  # adapter sampling: every utilisation
+            choice = torch.from_numpy(self.rng.integers(0, len(ks), size=n))
+        choice = torch.where(torch.isinf(constraints), len(ks) - 1, choice)  # no deadline: the full network
+        t2 = time.perf_counter()
+        mask = masks[torch.arange(n), choice].reshape(n, cfg.layers, cfg.modules)
+        actions = draw_actions(self.network.base, obs, self.noise, deterministic or mean_action, mask)
+        t3 = time.perf_counter()
+        wall = {"selection": (t1 - t0) * 1e3 / n, "adapter": (t2 - t1) * 1e3 / n, "base": (t3 - t2) * 1e3 / n}
+        counts, budgets = mask.sum(2).tolist(), ks[choice].tolist()
+        executed = (mask.reshape(n, -1).sum(1).float() / mask[0].numel()).tolist()
+        masks_np = mask.numpy()
+        out = []
+        for row in range(n):
+            base = {**self._fixed, **{module_unit(layer): int(c) for layer, c in enumerate(counts[row])}}
+            trace = ExecutionTrace(
+                units={"selection": self._selection, "adapter": self._adapter, "base": base},
+                wall_ms=wall,
+                catalog=self.units,
+                executed_fraction=float(executed[row]),
+            )
+            columns: ExecutedColumns = {"module_mask": masks_np[row].copy(), "module_budget": np.int16(budgets[row])}
+            out.append(PolicyOutput(action=actions[row], trace=trace, executed=columns))
+        return out

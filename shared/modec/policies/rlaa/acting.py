@@ -112,6 +112,7 @@ class RLAAPolicy:
             )
         self.network = RLAANetwork(env, rlaa)
         self.config, self.device, self.depths = rlaa, device, rlaa.depths
+        self.action_dim = env.action_dim
         self.row = device_index(device)
         self.units = rlaa_units(env, net.image_size, rlaa)
         self.fractions = executed_fractions(self.units, self.depths)
@@ -161,6 +162,43 @@ class RLAAPolicy:
         )
         executed: ExecutedColumns = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
         return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+
+    @torch.inference_mode()
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        """:meth:`act` for every row: the high-level policy in one forward, each row's depth chosen
+        as alone (in row order), the low-level network once per depth any row runs (see
+        :func:`modec.policies.base.act_batch`)."""
+        n = len(obs)
+        x = torch.from_numpy(np.ascontiguousarray(obs))
+        constraints = [float(c) for c in constraints_ms]
+        t0 = time.perf_counter()
+        bounds = self.network.latency.bound_ms[self.row][None].expand(n, -1)
+        logits = self.network.high(x, depth_features(bounds, torch.tensor(constraints)))
+        depths = [self.choose(logits[row], c, deterministic) for row, c in enumerate(constraints)]
+        fitted = bool(self.network.latency.fitted[self.row])
+        t1 = time.perf_counter()
+        actions = np.empty((n, self.action_dim), dtype=np.float32)
+        for depth in sorted(set(depths)):
+            rows = [i for i, d in enumerate(depths) if d == depth]
+            mean, log_std = self.network.low(x[rows], depth)
+            picked = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
+            actions[rows] = picked.numpy()
+        t2 = time.perf_counter()
+        wall = {"selection": (t1 - t0) * 1e3 / n, "base": (t2 - t1) * 1e3 / n}
+        out = []
+        for action, depth, c in zip(actions, depths, constraints, strict=True):
+            trace = ExecutionTrace(
+                units={"selection": self._selection, "base": self._base[depth]},
+                wall_ms=wall,
+                catalog=self.units,
+                executed_fraction=self.fractions[depth],
+            )
+            sampled = not math.isinf(c) and not fitted
+            executed: ExecutedColumns = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
+            out.append(PolicyOutput(action=action, trace=trace, executed=executed))
+        return out
 
 
 __all__ = ["RLAAPolicy", "depth_units", "executed_fractions", "head_unit", "rlaa_units", "trunk_unit"]

@@ -14,7 +14,7 @@ import numpy as np
 from modec.emulation.devices import ExecutionTrace
 from modec.emulation.twins import full_network_units, modular_base_units
 from modec.policies.base import EnvSpec, PolicyBuilder, PolicyOutput
-from modec.policies.inference import SoftModularForward, draw_action
+from modec.policies.inference import SoftModularForward, draw_action, draw_actions
 from modec.policies.networks import SoftModularActor, make_base
 from modec.policies.registry import register
 from modec.policies.sac import SAC_FIGURES, SACLearner
@@ -53,6 +53,16 @@ class StaticPolicy:
         wall_ms = (time.perf_counter() - start) * 1e3
         trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
         return PolicyOutput(action=action, trace=trace, executed=self._executed)
+
+    def act_batch(
+        self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
+    ) -> list[PolicyOutput]:
+        """:meth:`act` for every row of ``obs`` in one forward (see :func:`modec.policies.base.act_batch`)."""
+        start = time.perf_counter()
+        actions = draw_actions(self.network, obs, self.rng, deterministic or mean_action)
+        wall_ms = (time.perf_counter() - start) * 1e3 / len(obs)
+        trace = ExecutionTrace(self._units, {"base": wall_ms}, self.units, executed_fraction=1.0)
+        return [PolicyOutput(action=action, trace=trace, executed=self._executed) for action in actions]
 
 
 class StaticBuilder(PolicyBuilder[None]):
