@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from modec.acting.rollout import charge_decision
 from modec.emulation.devices import DeviceProfile, LatencyBreakdown, apply_deadline
 from modec.encoders.frozen import EncodedEnv
 from modec.envs import Goal, MultiTaskEnv
@@ -115,10 +116,7 @@ class LockstepRollout:
             decisions = act_batch(self.policy, obs, constraints, deterministic=self.deterministic)
         out = []
         for index, lane, decision, constraint in zip(lanes, running, decisions, constraints, strict=True):
-            latency = self.device.charge(decision.trace, lane.rng)
-            encoding = getattr(lane.env, "encoding_trace", None)  # a frozen encoder made this obs (--encoder)
-            if encoding is not None:
-                latency = self.device.charge(encoding, lane.rng) + latency
+            latency = charge_decision(self.device, decision.trace, lane.env, lane.rng)
             action, missed = apply_deadline(decision.action, lane.previous_action, latency.total_ms, float(constraint))
             result = lane.env.step(action)
             lane.started = False

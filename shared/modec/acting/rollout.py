@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from modec.emulation.devices import DeviceProfile, LatencyBreakdown, apply_deadline
+from modec.emulation.devices import DeviceProfile, ExecutionTrace, LatencyBreakdown, apply_deadline
 from modec.envs import MultiTaskEnv  # or an EncodedEnv (modec.encoders.frozen), which charges its encoding
 from modec.policies import ActingPolicy
 from modec.policies.base import ExecutedColumns
@@ -92,10 +92,7 @@ class Rollout:
         decision = self.policy.act(
             self.obs, constraint_ms, deterministic=self.deterministic, mean_action=self.mean_action
         )
-        latency = self.device.charge(decision.trace, self.rng)
-        encoding = getattr(self.env, "encoding_trace", None)  # a frozen encoder made this obs (--encoder)
-        if encoding is not None:
-            latency = self.device.charge(encoding, self.rng) + latency
+        latency = charge_decision(self.device, decision.trace, self.env, self.rng)
         expert = np.asarray(self.env.expert_action(self.obs), dtype=np.float32) if self.experts else None
         expert_acted = expert is not None and self.expert_share > 0 and self.expert_rng.random() < self.expert_share
         proposed = expert if expert is not None and expert_acted else decision.action
@@ -140,6 +137,16 @@ class Rollout:
         self.obs = self.env.reset()
         self.previous_action = np.zeros(self.env.action_dim, dtype=np.float32)
         self.episode_started = True
+
+
+def charge_decision(
+    device: DeviceProfile, trace: ExecutionTrace, env: object, rng: np.random.Generator
+) -> LatencyBreakdown:
+    """The device's latency for a decision on ``env``'s observation: the policy's ``trace``, plus
+    the frozen encoder's that made the observation (``--encoder``: the env has an ``encoding_trace``)."""
+    latency = device.charge(trace, rng)
+    encoding = getattr(env, "encoding_trace", None)
+    return latency if encoding is None else device.charge(encoding, rng) + latency
 
 
 UNLIMITED_MS = math.inf  # no deadline: every policy runs its full network
