@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 
 def evaluation_env(
     settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int, background: bool = False
-) -> MultiTaskEnv:
+) -> MultiTaskEnv | EncodedEnv:
     """The env of evaluation seed ``eval_seed`` of the run (``settings.seed``): the run's tasks
     (their one-hot) visiting ``task_ids``, each on its ``goals`` sampled variations in order, an
     episode ending at its first success; every simulator built now, or on a thread from now
@@ -75,25 +75,10 @@ def evaluation_env(
 def evaluation_lanes(
     settings: ActorSettings, task_ids: list[int], eval_seed: int, goals: int
 ) -> list[MultiTaskEnv | EncodedEnv]:
-    """:func:`evaluation_env`'s episodes, one env per task (a lane each, for lockstep): task
-    ``t``'s lane runs its ``goals`` sampled variations in order on the same simulator (seeded by
-    ``task_seed(eval_env_seed(...), t)``) as the one env would; every simulator built now."""
-    picked = sample_goals(settings.seed, eval_seed, task_ids, goals)
-    lanes = []
-    for task_id in task_ids:
-        env = MultiTaskEnv(
-            resolve_tasks(settings.tasks),
-            [task_id],
-            seed=eval_env_seed(settings.seed, eval_seed),
-            max_episode_steps=settings.max_episode_steps,
-            obs=settings.obs,
-            image_size=settings.net.image_size,
-            goals={task_id: picked[task_id]},
-            end_on_success=True,
-        )
-        env.build_all()
-        lanes.append(observation_env(env, settings.encoder))
-    return lanes
+    """:func:`evaluation_env`'s episodes, one env per task (a lane each, for lockstep): a task's
+    goals and simulator do not depend on the other tasks of the env (:func:`sample_goals` and
+    :func:`~modec.envs.task_seed` go by task id), so its lane runs the same episodes."""
+    return [evaluation_env(settings, [task_id], eval_seed, goals) for task_id in task_ids]
 
 
 class EvalCell(BaseModel):

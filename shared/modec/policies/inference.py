@@ -13,6 +13,8 @@ the full network and for masked ones.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -134,6 +136,28 @@ def draw_action(
         mean, log_std = network(torch.from_numpy(obs).unsqueeze(0), *extra)
         action = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
     return action.squeeze(0).numpy()
+
+
+def actions_by_option(
+    network: Callable[[torch.Tensor, int], tuple[torch.Tensor, torch.Tensor]],
+    obs: torch.Tensor,
+    options: list[int],
+    deterministic: bool = False,
+) -> np.ndarray:
+    """Each row's action from a network that runs one option (a width, a depth) for a whole
+    batch, ``network(obs, option) -> (mean, log_std)``: one forward per option any row chose, on
+    those rows. ``deterministic``: the mean action, else a draw from torch's generator (float32,
+    (B, action_dim))."""
+    actions: np.ndarray | None = None
+    for option in sorted(set(options)):
+        rows = [i for i, o in enumerate(options) if o == option]
+        mean, log_std = network(obs[rows], option)
+        picked = torch.tanh(mean) if deterministic else sample_action(mean, log_std)[0]
+        if actions is None:
+            actions = np.empty((len(options), picked.shape[1]), dtype=np.float32)
+        actions[rows] = picked.numpy()
+    assert actions is not None  # at least one row
+    return actions
 
 
 def draw_actions(

@@ -32,7 +32,7 @@ class SoftModularActor(nn.Module):
     a bool (L, M) tensor shared by every row (unselected modules are not computed: the acting
     path), or a bool (B, L, M) tensor, one mask per row (the training path: every module is
     computed and the unselected ones get zero routing weight, so each row's output and gradients
-    are those of its own masked network).
+    are those of its own masked network; a (1, L, M) mask is the shared one).
     """
 
     def __init__(
@@ -78,6 +78,8 @@ class SoftModularActor(nn.Module):
         state, logits = self.encode(obs)
         if mask is not None and not bool(mask.any(dim=-1).all()):
             raise ValueError("every modular layer needs at least one selected module")
+        if mask is not None and mask.dim() == 3 and len(mask) == 1:
+            mask = mask[0]  # one row's mask is the batch's: only its modules are computed
         if mask is not None and mask.dim() == 3:
             return self._head(self._per_row(state, logits, mask))
 

@@ -87,6 +87,8 @@ class PixelModularActor(nn.Module):
         batch, m = obs.shape[0], cfg.modules
         if mask is not None and not bool(mask.any(dim=-1).all()):
             raise ValueError("every modular layer needs at least one selected module")
+        if mask is not None and mask.dim() == 3 and len(mask) == 1:
+            mask = mask[0]  # one row's mask is the batch's: only its modules are computed
         rows = mask if mask is not None and mask.dim() == 3 else None
         between = logits[:, :-m].reshape(batch, cfg.layers - 1, m, m)
         final = logits[:, -m:]

@@ -89,62 +89,18 @@ class D2NNPolicy:
         p = control.log_policy(q, allowed, self.d2nn.control_alpha).exp().double().numpy()
         return int(self.rng.choice(len(p), p=p / p.sum()))
 
-    @torch.inference_mode()
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
-        cfg, control = self.config, self.network.control
-        m = cfg.modules
-        x = torch.from_numpy(obs).unsqueeze(0)
-        t0 = time.perf_counter()
-        budget = self.network.latency.budget(self.device)
-        unlimited = math.isinf(constraint_ms)
-        known = torch.tensor([float(budget is not None)])
-        features = control.features(x)
-        before = torch.zeros(1, cfg.layers * m)
-        slack, fit = np.zeros(cfg.layers, np.float32), np.full(cfg.layers, m, np.int8)
-        counts: list[int] = []
-        for layer in range(cfg.layers):
-            if budget is not None and not unlimited:
-                slack[layer], fit[layer] = budget.node(constraint_ms, layer, counts)
-            elif budget is not None:
-                slack[layer] = SLACK_RANGE[1]
-            q = control.q(layer, control.inputs(features, before, torch.from_numpy(slack[layer : layer + 1]), known))
-            if unlimited:  # no deadline: the full network
-                choice = len(control.sizes) - 1
-            elif budget is None:  # sampling: every utilisation, so the table can learn them all
-                choice = int(self.rng.choice(self._by_size[int(self.rng.integers(1, m + 1))]))
-            else:
-                choice = self._choose(q[0], int(fit[layer]), deterministic)
-            before[0, layer * m : (layer + 1) * m] = control.subsets[choice]
-            counts.append(self._sizes[choice])
-        t1 = time.perf_counter()
-        mask = before.reshape(cfg.layers, m).bool()
-        mean, log_std = self.network.base(x, mask)
-        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-        t2 = time.perf_counter()
-        base = {**dict.fromkeys(FIXED_UNITS, 1), **{module_unit(layer): n for layer, n in enumerate(counts)}}
-        trace = ExecutionTrace(
-            units={"selection": self._selection, "base": base},
-            wall_ms={"selection": (t1 - t0) * 1e3, "base": (t2 - t1) * 1e3},
-            catalog=self.units,
-            executed_fraction=sum(counts) / mask.numel(),
-        )
-        executed: ExecutedColumns = {
-            "module_mask": mask.numpy().copy(),
-            "control_slack": slack,
-            "control_fit": fit,
-            "control_sampled": np.bool_(budget is None),
-        }
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+        return self.act_batch(obs[None], np.array([constraint_ms]), deterministic, mean_action)[0]
 
     @torch.inference_mode()
     def act_batch(
         self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
     ) -> list[PolicyOutput]:
-        """:meth:`act` for every row: each control node decides every row in one forward, the base
-        runs every row's mask in one (see :func:`modec.policies.base.act_batch`; while the device
-        samples, the random masks are drawn node by node across the rows, not row by row)."""
+        """Each control node decides every row in one forward, then the base runs every row's mask
+        in one (see :func:`modec.policies.base.act_batch`; while the device samples, the random
+        masks are drawn node by node across the rows, not row by row)."""
         cfg, control = self.config, self.network.control
         m, n = cfg.modules, len(obs)
         x = torch.from_numpy(np.ascontiguousarray(obs))

@@ -54,31 +54,16 @@ class DRNetPolicy:
             gates[row, self.rng.choice(self.n, size=k, replace=False)] = True
         return gates
 
-    @torch.inference_mode()
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
-        sampling = not bool(self.network.latency.fitted[self.device_index])
-        x = torch.from_numpy(obs).unsqueeze(0)
-        decision = self.network.decide(x, constraint_ms, self.device_index, self._draw if sampling else None)
-        mean, log_std = decision.mean, decision.log_std
-        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-        ran = decision.gates.sum(1).tolist()
-        trace = ExecutionTrace(
-            units=decision_units(self.config, ran),
-            wall_ms=decision.wall_ms,
-            catalog=self.units,
-            executed_fraction=sum(ran) / (self.cells * self.n),  # the share of conv branches that ran
-        )
-        closed = int((decision.request & ~decision.gates).sum()) if not sampling else 0
-        executed: ExecutedColumns = {"branch_mask": decision.gates.numpy().copy(), "branches_closed": np.int16(closed)}
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+        return self.act_batch(obs[None], np.array([constraint_ms]), deterministic, mean_action)[0]
 
     @torch.inference_mode()
     def act_batch(
         self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
     ) -> list[PolicyOutput]:
-        """:meth:`act` for every row in one decision (:meth:`DRNetNetwork.decide_rows`; see
+        """Every row's decision in one (:meth:`DRNetNetwork.decide_rows`; see
         :func:`modec.policies.base.act_batch`; while the device samples, the random gates are
         drawn cell by cell across the rows)."""
         sampling = not bool(self.network.latency.fitted[self.device_index])
@@ -96,7 +81,7 @@ class DRNetPolicy:
                 units=decision_units(self.config, ran[row]),
                 wall_ms=decision.wall_ms,
                 catalog=self.units,
-                executed_fraction=sum(ran[row]) / (self.cells * self.n),
+                executed_fraction=sum(ran[row]) / (self.cells * self.n),  # the share of conv branches that ran
             )
             executed: ExecutedColumns = {
                 "branch_mask": gates[row].copy(),

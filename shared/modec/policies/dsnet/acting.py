@@ -23,7 +23,7 @@ from modec.policies.base import EnvSpec, PolicyOutput
 from modec.policies.dsnet.config import DSNetConfig
 from modec.policies.dsnet.networks import FULL, RATIOS, make_actor
 from modec.policies.dsnet.twins import decision_units, dsnet_units, width_unit
-from modec.sac.learning import sample_action
+from modec.policies.inference import actions_by_option
 
 
 class DSNetPolicy:
@@ -34,7 +34,7 @@ class DSNetPolicy:
     def __init__(self, env: EnvSpec, image_size: int, dsnet: DSNetConfig, device: str, seed: int = 0) -> None:
         self.network = make_actor(env, dsnet, image_size)
         self.network.latency.is_fitted(device)  # an unknown device fails here, not at the first step
-        self.device, self.action_dim = device, env.action_dim
+        self.device = device
         self.units = dsnet_units(dsnet, image_size, env.n_tasks, env.action_dim)
         self.rng = np.random.default_rng([seed, 0xD5])  # widths drawn while the device samples
         full = self.units[width_unit(FULL)].macs
@@ -45,35 +45,21 @@ class DSNetPolicy:
         """The 0.125 network."""
         return {"base": dict(self._units[0])}
 
-    @torch.inference_mode()
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
-        start = time.perf_counter()
-        option = self.network.latency.choose(self.device, constraint_ms, self.rng)
-        mean, log_std = self.network(torch.from_numpy(obs).unsqueeze(0), option)
-        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-        wall_ms = (time.perf_counter() - start) * 1e3
-        trace = ExecutionTrace(
-            {"base": self._units[option]}, {"base": wall_ms}, self.units, executed_fraction=self._fraction[option]
-        )
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed={"width_option": np.int8(option)})
+        return self.act_batch(obs[None], np.array([constraint_ms]), deterministic, mean_action)[0]
 
     @torch.inference_mode()
     def act_batch(
         self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
     ) -> list[PolicyOutput]:
-        """:meth:`act` for every row: each row's width chosen as alone (in row order), one forward
-        per width that any row runs (see :func:`modec.policies.base.act_batch`)."""
+        """Each row's width chosen as alone (in row order), then one forward per width that any row
+        runs (see :func:`modec.policies.base.act_batch`)."""
         start = time.perf_counter()
         options = [self.network.latency.choose(self.device, float(c), self.rng) for c in constraints_ms]
         x = torch.from_numpy(np.ascontiguousarray(obs))
-        actions = np.empty((len(obs), self.action_dim), dtype=np.float32)
-        for option in sorted(set(options)):
-            rows = [i for i, o in enumerate(options) if o == option]
-            mean, log_std = self.network(x[rows], option)
-            picked = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-            actions[rows] = picked.numpy()
+        actions = actions_by_option(self.network, x, options, deterministic or mean_action)
         wall_ms = (time.perf_counter() - start) * 1e3 / len(obs)
         out = []
         for action, option in zip(actions, options, strict=True):

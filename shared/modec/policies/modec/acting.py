@@ -127,7 +127,6 @@ class ModecPolicy:
         t3 = time.perf_counter()
         wall = {"selection": (t1 - t0) * 1e3 / n, "adapter": (t2 - t1) * 1e3 / n, "base": (t3 - t2) * 1e3 / n}
         counts, budgets = mask.sum(2).tolist(), ks[choice].tolist()
-        executed = (mask.reshape(n, -1).sum(1).float() / mask[0].numel()).tolist()
         masks_np = mask.numpy()
         out = []
         for row in range(n):
@@ -136,7 +135,7 @@ class ModecPolicy:
                 units={"selection": self._selection, "adapter": self._adapter, "base": base},
                 wall_ms=wall,
                 catalog=self.units,
-                executed_fraction=float(executed[row]),
+                executed_fraction=sum(counts[row]) / masks_np[row].size,
             )
             columns: ExecutedColumns = {"module_mask": masks_np[row].copy(), "module_budget": np.int16(budgets[row])}
             out.append(PolicyOutput(action=actions[row], trace=trace, executed=columns))

@@ -32,9 +32,9 @@ from modec.emulation.costs import Op, Unit, UnitCatalog, catalog, conv, linear, 
 from modec.emulation.devices import ExecutionTrace, device_index
 from modec.errors import ConfigError
 from modec.policies.base import EnvSpec, ExecutedColumns, PolicyOutput
+from modec.policies.inference import actions_by_option
 from modec.policies.rlaa.config import RLAAConfig
 from modec.policies.rlaa.networks import RLAANetwork, allowed_depths, depth_features
-from modec.sac.learning import sample_action
 from modec.topology import ModularNetConfig
 
 HIGH_LEVEL = "high_level"
@@ -112,7 +112,6 @@ class RLAAPolicy:
             )
         self.network = RLAANetwork(env, rlaa)
         self.config, self.device, self.depths = rlaa, device, rlaa.depths
-        self.action_dim = env.action_dim
         self.row = device_index(device)
         self.units = rlaa_units(env, net.image_size, rlaa)
         self.fractions = executed_fractions(self.units, self.depths)
@@ -140,35 +139,17 @@ class RLAAPolicy:
         probs = torch.softmax(logits.double(), -1).numpy()
         return int(self.rng.choice(self.depths, p=probs / probs.sum()))
 
-    @torch.inference_mode()
     def act(
         self, obs: np.ndarray, constraint_ms: float, deterministic: bool = False, mean_action: bool = False
     ) -> PolicyOutput:
-        x = torch.from_numpy(obs).unsqueeze(0)
-        t0 = time.perf_counter()
-        features = depth_features(self.network.latency.bound_ms[self.row][None], torch.tensor([constraint_ms]))
-        logits = self.network.high(x, features)[0]
-        depth = self.choose(logits, constraint_ms, deterministic)
-        sampled = not math.isinf(constraint_ms) and not bool(self.network.latency.fitted[self.row])
-        t1 = time.perf_counter()
-        mean, log_std = self.network.low(x, depth)
-        action = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-        t2 = time.perf_counter()
-        trace = ExecutionTrace(
-            units={"selection": self._selection, "base": self._base[depth]},
-            wall_ms={"selection": (t1 - t0) * 1e3, "base": (t2 - t1) * 1e3},
-            catalog=self.units,
-            executed_fraction=self.fractions[depth],
-        )
-        executed: ExecutedColumns = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
-        return PolicyOutput(action=action.squeeze(0).numpy(), trace=trace, executed=executed)
+        return self.act_batch(obs[None], np.array([constraint_ms]), deterministic, mean_action)[0]
 
     @torch.inference_mode()
     def act_batch(
         self, obs: np.ndarray, constraints_ms: np.ndarray, deterministic: bool = False, mean_action: bool = False
     ) -> list[PolicyOutput]:
-        """:meth:`act` for every row: the high-level policy in one forward, each row's depth chosen
-        as alone (in row order), the low-level network once per depth any row runs (see
+        """The high-level policy in one forward, each row's depth chosen as alone (in row order),
+        then the low-level network once per depth any row runs (see
         :func:`modec.policies.base.act_batch`)."""
         n = len(obs)
         x = torch.from_numpy(np.ascontiguousarray(obs))
@@ -179,12 +160,7 @@ class RLAAPolicy:
         depths = [self.choose(logits[row], c, deterministic) for row, c in enumerate(constraints)]
         fitted = bool(self.network.latency.fitted[self.row])
         t1 = time.perf_counter()
-        actions = np.empty((n, self.action_dim), dtype=np.float32)
-        for depth in sorted(set(depths)):
-            rows = [i for i, d in enumerate(depths) if d == depth]
-            mean, log_std = self.network.low(x[rows], depth)
-            picked = torch.tanh(mean) if deterministic or mean_action else sample_action(mean, log_std)[0]
-            actions[rows] = picked.numpy()
+        actions = actions_by_option(self.network.low, x, depths, deterministic or mean_action)
         t2 = time.perf_counter()
         wall = {"selection": (t1 - t0) * 1e3 / n, "base": (t2 - t1) * 1e3 / n}
         out = []
@@ -195,7 +171,7 @@ class RLAAPolicy:
                 catalog=self.units,
                 executed_fraction=self.fractions[depth],
             )
-            sampled = not math.isinf(c) and not fitted
+            sampled = not math.isinf(c) and not fitted  # the depth was drawn while the table samples
             executed: ExecutedColumns = {"depth_option": np.int8(depth), "depth_sampled": np.bool_(sampled)}
             out.append(PolicyOutput(action=action, trace=trace, executed=executed))
         return out
