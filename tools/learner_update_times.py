@@ -80,7 +80,7 @@ def update_times(name: str, learning: str, steps: int, updates: int) -> dict[str
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("policies", nargs="*", default=sorted(available()))
+    parser.add_argument("policies", nargs="*", choices=sorted(available()), default=sorted(available()))
     parser.add_argument("--learning", choices=LEARNING_MODES, default="dagger")
     parser.add_argument("--steps", type=int, default=2500, help="env steps collected first")
     parser.add_argument("--updates", type=int, default=30, help="timed updates per schedule")
