@@ -80,13 +80,13 @@ def update_times(name: str, learning: str, steps: int, updates: int) -> dict[str
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("policies", nargs="*", choices=sorted(available()), default=sorted(available()))
+    parser.add_argument("policies", nargs="*", choices=sorted(available()), help="policies to time (default: all six)")
     parser.add_argument("--learning", choices=LEARNING_MODES, default="dagger")
     parser.add_argument("--steps", type=int, default=2500, help="env steps collected first")
     parser.add_argument("--updates", type=int, default=30, help="timed updates per schedule")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    for name in args.policies:
+    for name in args.policies or sorted(available()):
         for schedule, ms in update_times(name, args.learning, args.steps, args.updates).items():
             print(f"{name}\t{schedule}\t{ms:.1f} ms", flush=True)
 
