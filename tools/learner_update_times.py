@@ -80,11 +80,14 @@ def update_times(name: str, learning: str, steps: int, updates: int) -> dict[str
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("policies", nargs="*", choices=sorted(available()), help="policies to time (default: all six)")
+    parser.add_argument("policies", nargs="*", help=f"policies to time, of {', '.join(available())} (default: all)")
     parser.add_argument("--learning", choices=LEARNING_MODES, default="dagger")
     parser.add_argument("--steps", type=int, default=2500, help="env steps collected first")
     parser.add_argument("--updates", type=int, default=30, help="timed updates per schedule")
     args = parser.parse_args()
+    unknown = [name for name in args.policies if name not in available()]
+    if unknown:
+        parser.error(f"unknown policies {unknown}: choose from {', '.join(available())}")
     torch.set_num_threads(1)
     for name in args.policies or sorted(available()):
         for schedule, ms in update_times(name, args.learning, args.steps, args.updates).items():
