@@ -122,7 +122,7 @@ class UpSettings(
     cut_after_success: int | None = Field(
         default=0, ge=0, description="cut a training episode this many steps after its first success (null: never)"
     )
-    steps: int = Field(default=4000, ge=1, description="environment steps per actor, then stop")
+    steps: int = Field(default=8000, ge=1, description="environment steps per actor, then stop")
     devices: list[DeviceName] = Field(
         default=["nano", "xavier", "orin"],
         description=f"one actor per entry: {DEVICE_CHOICES}",
