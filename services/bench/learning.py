@@ -15,7 +15,9 @@ is evaluated by ``modec eval RUN --devices orin --constraints fixed:1000 --goals
 Stable-Baselines3 side (``services/bench/sb3_learning.py``, run by ``--sb3-python``) trains on one
 env visiting the tasks round-robin (SB3's SAC, MLP [256, 256], replay ratio 1 / ``--sb3-train-freq``,
 batch ``--sb3-batch``) and is evaluated on the very same goals (``modec.envs.sample_goals`` of the
-run's seed). Runs already finished in ``--out`` are kept (an interrupted comparison goes on).
+run's seed). Runs already finished in ``--out`` are kept (an interrupted comparison goes on);
+``--jobs N`` trains N runs at once (each keeps its replay ratio: sharing the cores changes only the
+wall time, which the report's train seconds then include).
 Writes ``learning.json`` and ``learning.md``: per system the mean success over tasks and runs with
 its stratified-bootstrap 95% interval over runs (:func:`modec.stats.mean_over_runs`),
 per task likewise, the wall time of each run, and the probability that a run of each system beats
@@ -32,6 +34,7 @@ import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -158,18 +161,27 @@ def main() -> None:
     parser.add_argument("--sb3-python", default=None, help="an interpreter with stable-baselines3 (none: no SB3)")
     parser.add_argument("--sb3-train-freq", type=int, default=4)
     parser.add_argument("--sb3-batch", type=int, default=128)
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at once")
     args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error(f"--jobs must be at least 1, got {args.jobs}")
     variants = [v.split("=", 1) if "=" in v else (v, "") for v in args.variant] or [("sac", SEED_PROTOCOL)]
     tasks = resolve_tasks(args.tasks)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = []
+    jobs: list[tuple[str | None, str, int]] = []  # (variant, its options, seed) in the report's order; None: SB3
     for seed in range(args.seeds):
         if args.sb3_python:
-            results.append(sb3_run(args.out, seed, args))
-            print(f"sb3 seed {seed}: done", flush=True)
-        for name, options in variants:
-            results.append(modec_run(args.out, name, options, seed, args))
-            print(f"{name} seed {seed}: done", flush=True)
+            jobs.append((None, "", seed))
+        jobs += [(name, options, seed) for name, options in variants]
+
+    def one(job: tuple[str | None, str, int]) -> dict[str, Any]:
+        name, options, seed = job
+        result = sb3_run(args.out, seed, args) if name is None else modec_run(args.out, name, options, seed, args)
+        print(f"{name or 'sb3'} seed {seed}: done", flush=True)
+        return result
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # a failed run's SystemExit comes out of map
+        results = list(pool.map(one, jobs))
     markdown, report = table(results, tasks)
     meta = {"tasks": list(tasks), "steps": args.steps, "seeds": args.seeds, "goals_per_task": args.goals}
     (args.out / "learning.json").write_text(json.dumps({**meta, "systems": report}, indent=1))
