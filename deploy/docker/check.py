@@ -100,8 +100,8 @@ def ensure_engine() -> None:
             run(["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"], env=env)
     if not root:
         raise CheckFailed("the Docker engine is installed but not running, and this is not root: start dockerd")
-    log = open(os.environ.get("MODEC_DOCKERD_LOG", "/tmp/modec-dockerd.log"), "a")
-    subprocess.Popen(["dockerd"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    with open(os.environ.get("MODEC_DOCKERD_LOG", "/tmp/modec-dockerd.log"), "a") as log:  # dockerd keeps its own copy
+        subprocess.Popen(["dockerd"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     wait_for("dockerd answering (see /tmp/modec-dockerd.log)", engine_answers, 90, 1.0)
     say("Docker engine: started (dockerd)")
 
@@ -182,10 +182,8 @@ class Fleet:
     def steps_done(self) -> int:
         total = 0
         for part in (self.folder / "parts").glob("actor-*.json"):
-            try:
+            with contextlib.suppress(ValueError, OSError):  # being written: next time
                 total += int(json.loads(part.read_text()).get("env_steps", 0))
-            except (ValueError, OSError):
-                pass  # being written: next time
         return total
 
     def actors_exited(self) -> bool:
@@ -200,9 +198,8 @@ class Fleet:
         if self.folder.exists():
             shutil.rmtree(self.folder)
         self.compose("up", "-d", "--no-build")
-        say(
-            f"{self.project}: up ({len(self.compose('ps', '-q').stdout.split())} containers) in {time.monotonic() - started:.0f} s"
-        )
+        containers = len(self.compose("ps", "-q").stdout.split())
+        say(f"{self.project}: up ({containers} containers) in {time.monotonic() - started:.0f} s")
 
     def finish(self, timeout_s: float) -> dict[str, Any]:
         started = time.monotonic()
@@ -331,7 +328,9 @@ from modec.wire.security import SecureProfile
 from modec.wire.transport import ZenohTransport, zenoh_config
 attempts = {
     "plain tcp, no credentials": ("tcp/zenoh-router:7447", None),
-    "tls with the public CA, no certificate, user or password": ("tls/zenoh-router:7447", SecureProfile(root_ca=Path("/certs/ca.pem"))),
+    "tls with the public CA, no certificate, user or password": (
+        "tls/zenoh-router:7447", SecureProfile(root_ca=Path("/certs/ca.pem"))
+    ),
 }
 through = []
 for name, (endpoint, profile) in attempts.items():
@@ -360,8 +359,10 @@ def secure_fleet(compose: list[str], steps: int, keep: bool) -> None:
             network = f"{fleet.project.replace('-', '')}_default"
             names = run(["docker", "network", "ls", "--format", "{{.Name}}"]).stdout.split()
             network = next((n for n in names if n.startswith(fleet.project) or n == network), network)
-            intruder = run(["docker", "run", "--rm", "--network", network, "-v", f"{secrets / 'certs'}:/certs:ro", IMAGE,
-                            "python", "-c", INTRUDER], check=False)  # fmt: skip
+            mounts = ["-v", f"{secrets / 'certs'}:/certs:ro"]
+            intruder = run(
+                ["docker", "run", "--rm", "--network", network, *mounts, IMAGE, "python", "-c", INTRUDER], check=False
+            )
             print(intruder.stdout.strip(), flush=True)
             if intruder.returncode != 0:
                 raise CheckFailed(f"the secure profile let a container in: {intruder.stderr.strip()[-600:]}")
