@@ -100,9 +100,10 @@ def ensure_engine() -> None:
             run(["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"], env=env)
     if not root:
         raise CheckFailed("the Docker engine is installed but not running, and this is not root: start dockerd")
-    with open(os.environ.get("MODEC_DOCKERD_LOG", "/tmp/modec-dockerd.log"), "a") as log:  # dockerd keeps its own copy
+    log_path = os.environ.get("MODEC_DOCKERD_LOG", "/tmp/modec-dockerd.log")
+    with open(log_path, "a") as log:  # dockerd keeps its own copy
         subprocess.Popen(["dockerd"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    wait_for("dockerd answering (see /tmp/modec-dockerd.log)", engine_answers, 90, 1.0)
+    wait_for(f"dockerd answering (see {log_path})", engine_answers, 90, 1.0)
     say("Docker engine: started (dockerd)")
 
 
